@@ -290,6 +290,15 @@ def bkg_at(grid, ycent, xcent, y, x):
     return a * (1.0 - t) + b * t
 
 
+@njit(cache=True, nogil=True)
+def bkg_at_points(grid, ycent, xcent, ys, xs):
+    """:func:`bkg_at` at many pixels (float64 array)."""
+    out = np.empty(ys.shape[0])
+    for k in range(ys.shape[0]):
+        out[k] = bkg_at(grid, ycent, xcent, np.float64(ys[k]), np.float64(xs[k]))
+    return out
+
+
 # --------------------------------------------------------------------------------------------
 # detection: one pass, box matched filter on the background-subtracted frame, local maxima
 # --------------------------------------------------------------------------------------------

@@ -104,6 +104,7 @@ class ExtractInfo(NamedTuple):
     gain_e_per_adu: float | None  # gain used for the photon-noise weights (None: background only)
     gain_estimated: bool      # True if the gain was estimated from the sky (sky / rms^2)
     box_px: int               # side of the detection box
+    lines: tuple = ()         # masked straight lines (trails, hot columns): (x0, y0, dx, dy, half_width_px)
 
 
 class _Grid(NamedTuple):
@@ -237,17 +238,6 @@ def _box_radius(fwhm_px: float) -> int:
 
 def _window_half(fwhm_px: float) -> int:
     return int(min(20, max(3, math.ceil(1.5 * fwhm_px))))
-
-
-def _saturation_level(arr: np.ndarray, vmax: float, nmax: int, saturation_adu) -> float:
-    """User value, else the frame maximum when >= 3 pixels share it (a clipped plateau), else the dtype's top."""
-    if saturation_adu is not None:
-        return float(saturation_adu)
-    if nmax >= 3 and np.isfinite(vmax):
-        return float(vmax)
-    if arr.dtype == np.uint16:
-        return 65535.0
-    return math.inf
 
 
 def _effective_gain(g: _Grid, gain_e_per_adu) -> float:
@@ -423,6 +413,338 @@ def _suspect(res, g: _Grid, ys, xs, sigma, gain, threshold_sigma):
 
 
 # ----------------------------------------------------------------------------------------------
+# artefacts: saturation plateaus, saturated defects, bleeding, straight lines (docs/extract.md)
+# ----------------------------------------------------------------------------------------------
+#: pixels within the plateau tolerance of a candidate's peak needed to call it a clipped plateau
+#: (a PSF centred on a pixel corner has 4 near-equal top pixels; a clipped core has more)
+_PLATEAU_MIN_PX = 5
+#: the saturation level used is this fraction of the plateaus' height above the background
+_PLATEAU_MARGIN = 0.95
+#: a saturated object whose brightest unsaturated neighbour is below this fraction of the
+#: saturation level (above the background) has no PSF wings: a hot pixel or warm cluster
+_SATURATED_WING_FRACTION = 0.25
+
+
+def _cell_rms(g: _Grid, ys, xs) -> np.ndarray:
+    return g.rms[np.minimum(ys // g.cell, g.rms.shape[0] - 1), np.minimum(xs // g.cell, g.rms.shape[1] - 1)]
+
+
+def _bkg_at(g: _Grid, ys, xs) -> np.ndarray:
+    return K.bkg_at_points(g.level, g.ycent, g.xcent, np.asarray(ys, np.int64), np.asarray(xs, np.int64))
+
+
+def _windows(arr, ys, xs, h: int) -> np.ndarray:
+    """(N, 2h+1, 2h+1) float64 windows around the pixels (ys, xs); outside the frame NaN."""
+    H, W = arr.shape
+    d = np.arange(-h, h + 1)
+    yy = np.asarray(ys, np.int64)[:, None, None] + d[None, :, None]
+    xx = np.asarray(xs, np.int64)[:, None, None] + d[None, None, :]
+    inside = (yy >= 0) & (yy < H) & (xx >= 0) & (xx < W)
+    win = arr[np.clip(yy, 0, H - 1), np.clip(xx, 0, W - 1)].astype(np.float64)
+    win[~inside] = np.nan
+    return win
+
+
+def _plateau_saturation(arr, g: _Grid, ys, xs, S, gain: float, threshold_sigma: float) -> float | None:
+    """The saturation level from the frame's clipped star cores, or None when it has none.
+
+    A clipped core (the ADC ceiling, or the full well with or without bleeding along the columns)
+    is a connected area of at least :data:`_PLATEAU_MIN_PX` pixels within the noise of the
+    candidate's peak value: no PSF has that many near-equal top pixels, and a single hot pixel or a
+    small warm cluster at any level has fewer (so no hot pixel can set the level).  The level is
+    the lowest plateau top within 3 % of the plateaus' median, less 5 % of its height above the
+    background (full wells differ a little from pixel to pixel).
+    """
+    if ys.size == 0:
+        return None
+    rms_c = _cell_rms(g, ys, xs)
+    # bright candidates only: a clipped core is far above the detection threshold
+    idx = np.flatnonzero(S > 20.0 * threshold_sigma * rms_c)
+    if idx.size == 0:
+        return None
+    if idx.size > 20000:
+        idx = idx[np.argsort(-S[idx], kind="stable")[:20000]]
+    yc, xc = ys[idx].astype(np.int64), xs[idx].astype(np.int64)
+    peak_raw = arr[yc, xc].astype(np.float64)
+    bkg = _bkg_at(g, yc, xc)
+    top = peak_raw - bkg
+    rms = rms_c[idx]
+    tol = np.maximum(4.0 * np.sqrt(rms**2 + (np.maximum(top, 0.0) / gain if gain > 0 else 0.0)), 0.005 * top)
+    win = _windows(arr, yc, xc, 2)
+    near = win >= (peak_raw - tol)[:, None, None]
+    # connected to the peak: the 3 x 3 core and what touches its near pixels
+    core = np.zeros_like(near)
+    core[:, 1:4, 1:4] = near[:, 1:4, 1:4]
+    grown = near & ndimage.binary_dilation(core, structure=np.ones((1, 3, 3), bool))
+    n_near = grown.reshape(idx.size, -1).sum(axis=1)
+    plateau = (n_near >= _PLATEAU_MIN_PX) & (top > 50.0 * rms)
+    if not plateau.any():
+        return None
+    # star-like: at least 4 of the 8 neighbours hold a good part of the peak (a PSF of FWHM
+    # >= 2 px; not a hot pixel, a pair or a cosmic-ray track)
+    ring = win[:, 1:4, 1:4].reshape(idx.size, -1)
+    high = np.nan_to_num(ring - bkg[:, None], nan=0.0) > 0.2 * top[:, None]
+    starlike = high.sum(axis=1) - high[:, 4] >= 4
+    # candidate levels from the lowest up: a clipping level is an upper bound of every star-like
+    # maximum that is not itself a plateau (a trail's ridge is flat too, but stars outshine it)
+    lv = np.sort(peak_raw[plateau])
+    for L in lv:
+        above = starlike & ~plateau & (peak_raw > L + tol)
+        if above.sum() <= max(1, int(0.01 * plateau.sum())):
+            at = plateau & (np.abs(peak_raw - L) <= np.maximum(tol, 0.03 * np.maximum(top, 1.0)))
+            b = float(np.median(bkg[at]))
+            return b + _PLATEAU_MARGIN * (float(L) - b)
+    return None
+
+
+def _saturation_level(arr: np.ndarray, g: _Grid, ys, xs, S, gain, threshold_sigma, saturation_adu) -> float:
+    """The user's (or header's) value, else the level of the frame's clipped star cores
+    (:func:`_plateau_saturation`), else the top of the data type (65535 for 16-bit data), else none.
+    Never the level of single bright pixels: hot pixels clip at levels of their own."""
+    if saturation_adu is not None:
+        return float(saturation_adu)
+    lvl = _plateau_saturation(arr, g, ys, xs, S, gain, threshold_sigma)
+    if lvl is not None:
+        return lvl
+    if arr.dtype == np.uint16:
+        return 65535.0
+    return math.inf
+
+
+def _saturated_objects(arr, g: _Grid, ys, xs, sat: float):
+    """Saturated candidates: which are defects, which share one clipped area, and its core pixel.
+
+    Returns ``(defect, region, core_y, core_x)`` per candidate: ``defect`` when the saturated
+    area has no PSF wings (its brightest unsaturated neighbour is below
+    :data:`_SATURATED_WING_FRACTION` of the saturation level: a hot pixel or warm cluster),
+    ``region`` an id shared by the candidates of one connected saturated area (a star that
+    bleeds along its column gives several maxima), and the area's core: the row where it is
+    widest (the star's centre row for charge that spills both ways), its middle column.
+    """
+    n = ys.size
+    defect = np.zeros(n, bool)
+    region = np.arange(n)
+    cy, cx = ys.astype(np.int64).copy(), xs.astype(np.int64).copy()
+    if n == 0:
+        return defect, region, cy, cx
+    H, W = arr.shape
+    bkg = _bkg_at(g, cy, cx)
+    wing_min = bkg + _SATURATED_WING_FRACTION * (sat - bkg)
+    # fast path: a lone saturated pixel with low neighbours (most hot pixels)
+    w3 = _windows(arr, cy, cx, 1)
+    satw = w3 >= sat
+    lone = satw.reshape(n, -1).sum(axis=1) <= 1
+    with np.errstate(invalid="ignore"):
+        nb = np.where(satw, -np.inf, np.nan_to_num(w3, nan=-np.inf)).reshape(n, -1).max(axis=1)
+    defect |= lone & (nb < wing_min)
+    seen: dict = {}
+    R = 48
+    for k in np.flatnonzero(~(lone & (nb < wing_min))):
+        y0, x0 = max(0, cy[k] - R), max(0, cx[k] - R)
+        cut = arr[y0: min(H, cy[k] + R + 1), x0: min(W, cx[k] + R + 1)]
+        m = cut >= sat
+        lab, _ = ndimage.label(m, structure=np.ones((3, 3), bool))
+        ly, lx = cy[k] - y0, cx[k] - x0
+        sub = lab[max(0, ly - 1): ly + 2, max(0, lx - 1): lx + 2]
+        ids = sub[sub > 0]
+        if ids.size == 0:
+            continue
+        P = lab == ids[0]
+        py, px = np.nonzero(P)
+        key = (int(py[0] + y0), int(px[0] + x0))
+        region[k] = seen.setdefault(key, k)
+        ring = ndimage.binary_dilation(P, structure=np.ones((3, 3), bool)) & ~P
+        ring_vals = cut[ring].astype(np.float64)
+        ring_vals = ring_vals[np.isfinite(ring_vals)]
+        if ring_vals.size and ring_vals.max() < wing_min[k] and P.sum() <= 9:
+            defect[k] = True
+        rows, counts = np.unique(py, return_counts=True)
+        widest = rows[counts == counts.max()]
+        r0 = int(widest[len(widest) // 2])
+        cy[k] = r0 + y0
+        cx[k] = int(round(float(np.mean(px[py == r0])))) + x0
+    return defect, region, cy, cx
+
+
+def _saturated_defects(arr, g: _Grid, ys, xs, sat: float, r: int):
+    """Candidates whose box holds saturated pixels without PSF wings: hot pixels and clusters of
+    up to 3 saturated pixels whose unsaturated neighbours are below
+    :data:`_SATURATED_WING_FRACTION` of the saturation level.  ``r``: half size of the detection
+    box (a candidate is within r of its brightest pixel).  Returns (per candidate True for such
+    a defect, rows, columns of the saturated pixels of those defects)."""
+    lone = np.zeros(ys.size, bool)
+    none = np.zeros(0, np.int64)
+    if ys.size == 0:
+        return lone, none, none
+    h = r + 2
+    w = _windows(arr, ys, xs, h)
+    satw = w >= sat
+    inner = np.zeros((2 * h + 1, 2 * h + 1), bool)
+    inner[2:-2, 2:-2] = True
+    on = np.flatnonzero(satw[:, inner].any(axis=1))
+    if on.size == 0:
+        return lone, none, none
+    w, satw = w[on], satw[on]
+    n_in = satw[:, inner].sum(axis=1)
+    outer_sat = satw[:, ~inner].any(axis=1)
+    bkg = _bkg_at(g, ys[on], xs[on])
+    ring = ndimage.binary_dilation(satw, structure=np.ones((1, 3, 3), bool)) & ~satw
+    nb = np.where(ring, np.nan_to_num(w, nan=-np.inf), -np.inf).reshape(on.size, -1).max(axis=1)
+    d = (n_in <= 3) & ~outer_sat & (nb < bkg + _SATURATED_WING_FRACTION * (sat - bkg))
+    lone[on[d]] = True
+    k, jj, ii = np.nonzero(satw[d])
+    yx = np.column_stack([ys[on[d]][k] + jj - h, xs[on[d]][k] + ii - h]).astype(np.int64)
+    yx = np.unique(yx, axis=0) if yx.size else np.zeros((0, 2), np.int64)
+    return lone, yx[:, 0].copy(), yx[:, 1].copy()
+
+
+def _masks_near(ys, xs, masks, h: int):
+    """Per candidate the masked pixels inside its window, in the layout of :func:`_measure`'s
+    ``masks`` argument, or None."""
+    if masks is None or masks[0].size == 0 or ys.size == 0:
+        return None
+    my, mx = masks
+    lists = cKDTree(np.column_stack([my, mx]).astype(float)).query_ball_point(
+        np.column_stack([ys, xs]).astype(float), r=(h + 1) * math.sqrt(2.0) + 1.0)
+    counts = np.fromiter((len(li) for li in lists), np.int64, len(lists))
+    if counts.sum() == 0:
+        return None
+    flat = np.fromiter((q for li in lists for q in li), np.int64, int(counts.sum()))
+    mlast = np.cumsum(counts)
+    return (mlast - counts, mlast, my[flat], mx[flat])
+
+
+def _settle_saturated(arr, g: _Grid, res, ys, xs, S, group, sat, gain, sigma, h) -> np.ndarray:
+    """Saturated objects, in place in ``res``: defects are returned (to be flagged suspect), the
+    maxima of one clipped area become one star measured about the area's core (the others get
+    status 3, dropped)."""
+    defect_out = np.zeros(res.shape[0], bool)
+    so = np.flatnonzero(res[:, 11] > 0)
+    if so.size == 0:
+        return defect_out
+    defect, region, cy, cx = _saturated_objects(arr, g, ys[so], xs[so], sat)
+    defect_out[so[defect]] = True
+    live = np.flatnonzero(~defect)
+    redo = []
+    for reg in np.unique(region[live]):
+        members = live[region[live] == reg]
+        best = members[np.argmax(S[so[members]])]
+        for m in members:
+            if m != best:
+                res[so[m], 9] = 3
+        if members.size > 1 or cy[best] != ys[so[best]] or cx[best] != xs[so[best]]:
+            redo.append(best)
+    if redo:
+        redo = np.asarray(redo)
+        res[so[redo]] = _measure(arr, g, cy[redo], cx[redo], np.full(redo.size, -1), sat, gain, sigma, h)
+        group[so[redo]] = -1
+    return defect_out
+
+
+def _find_lines(ys, xs, fwhm: float, shape, saturated=None):
+    """Straight lines in the detection maxima: satellite and aircraft trails, hot columns or rows.
+
+    Along a trail the noise gives a local maximum every few pixels; stars are far apart.  Maxima
+    closer than 2.5 FWHM are linked; a linked group at least 10 FWHM long and thin (its minor
+    axis under 0.8 FWHM, 10 times shorter than its length) is a line segment; segments on one
+    line (within 2° and 2 FWHM) are joined.  A group that holds a saturated maximum and runs
+    along a column is a star bleeding, not a line.  Returns a list of ``(x0, y0, dx, dy, half_width_px)``:
+    a point of the line, its unit direction and the half width of the band to mask.
+    """
+    n = ys.size
+    if n < 6:
+        return []
+    pts = np.column_stack([xs, ys]).astype(np.float64)
+    link = max(3.0, 2.5 * fwhm)
+    pairs = cKDTree(pts).query_pairs(link, output_type="ndarray")
+    if pairs.shape[0] < 5:
+        return []
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    graph = coo_matrix((np.ones(pairs.shape[0], np.int8), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+    _, lab = connected_components(graph, directed=False)
+    counts = np.bincount(lab)
+    segs = []
+    for c in np.flatnonzero(counts >= 6):
+        idx = np.flatnonzero(lab == c)
+        p = pts[idx]
+        mu = p.mean(axis=0)
+        q = p - mu
+        evals, evecs = np.linalg.eigh(q.T @ q / len(p))
+        d = evecs[:, 1]
+        t = q @ d
+        length = float(t.max() - t.min())
+        minor = math.sqrt(max(float(evals[0]), 0.0))
+        if length < 10.0 * fwhm or minor > max(1.0, 0.8 * fwhm) or length < 10.0 * max(minor, 0.3):
+            continue
+        if saturated is not None and saturated[idx].any() and abs(d[0]) < 0.02:
+            continue  # a bleeding star
+        segs.append([mu, d, idx])
+    if not segs:
+        return []
+    # join the segments of one line: the union must stay thin and keep the direction
+    thin = max(1.0, 0.8 * fwhm)
+    lines: list = []
+    for mu, d, idx in sorted(segs, key=lambda sg: -sg[2].size):
+        for ln in lines:
+            if abs(d @ ln[1]) < math.cos(math.radians(5.0)):
+                continue
+            q = pts[np.concatenate([ln[2], idx])]
+            q = q - q.mean(axis=0)
+            ev, evec = np.linalg.eigh(q.T @ q / len(q))
+            if math.sqrt(max(float(ev[0]), 0.0)) <= thin:
+                ln[2] = np.concatenate([ln[2], idx])
+                ln[1] = evec[:, 1]
+                break
+        else:
+            lines.append([mu, d, idx])
+    out = []
+    for _, _, idx in lines:
+        p = pts[idx]
+        mu = p.mean(axis=0)
+        q = p - mu
+        evals, evecs = np.linalg.eigh(q.T @ q / len(p))
+        d = evecs[:, 1]
+        perp = q @ evecs[:, 0]
+        hw = max(2.0 * fwhm, 1.5 * fwhm + 3.0 * float(np.std(perp)))
+        out.append((float(mu[0]), float(mu[1]), float(d[0]), float(d[1]), hw))
+    return out
+
+
+def _line_mask_rows(line, shape):
+    """Per row or column the pixel span of a line's band: yields (ys, xs) index arrays."""
+    H, W = shape
+    x0, y0, dx, dy, hw = line
+    if abs(dy) >= abs(dx):   # steep: a span of columns per row
+        yy = np.arange(H)
+        xc = x0 + (yy - y0) * dx / dy
+        half = hw / abs(dy)
+        lo = np.clip(np.floor(xc - half).astype(np.int64), 0, W)
+        hi = np.clip(np.ceil(xc + half).astype(np.int64) + 1, 0, W)
+        cnt = np.maximum(hi - lo, 0)
+        rows = np.repeat(yy, cnt)
+        cols = np.repeat(lo, cnt) + (np.arange(cnt.sum()) - np.repeat(np.cumsum(cnt) - cnt, cnt))
+        return rows, cols
+    xx = np.arange(W)
+    yc = y0 + (xx - x0) * dy / dx
+    half = hw / abs(dx)
+    lo = np.clip(np.floor(yc - half).astype(np.int64), 0, H)
+    hi = np.clip(np.ceil(yc + half).astype(np.int64) + 1, 0, H)
+    cnt = np.maximum(hi - lo, 0)
+    cols = np.repeat(xx, cnt)
+    rows = np.repeat(lo, cnt) + (np.arange(cnt.sum()) - np.repeat(np.cumsum(cnt) - cnt, cnt))
+    return rows, cols
+
+
+def _on_lines(ys, xs, lines) -> np.ndarray:
+    on = np.zeros(ys.size, bool)
+    for x0, y0, dx, dy, hw in lines:
+        on |= np.abs((xs - x0) * dy - (ys - y0) * dx) <= hw
+    return on
+
+
+# ----------------------------------------------------------------------------------------------
 # the entry point
 # ----------------------------------------------------------------------------------------------
 def extract(data, *, gain_e_per_adu=None, saturation_adu=None, threshold_sigma: float = 5.0,
@@ -472,7 +794,7 @@ def extract(data, *, gain_e_per_adu=None, saturation_adu=None, threshold_sigma: 
         det_arr[bad] = K.background_map(arr.shape, g.level, g.ycent, g.xcent)[bad]
         del bad
         ys, xs, S, z, vmax, nmax, _ = _detect(det_arr, g, r, threshold_sigma)
-    sat = _saturation_level(arr, vmax, nmax, saturation_adu)
+    sat = _saturation_level(det_arr, g, ys, xs, S, gain, threshold_sigma, saturation_adu)
     sigma = fwhm0 / _FWHM_PER_SIGMA
     if fwhm_px is None and ys.size:
         est = _estimate_sigma(arr, g, ys, xs, S, z, sat, gain, sigma)
@@ -486,19 +808,37 @@ def extract(data, *, gain_e_per_adu=None, saturation_adu=None, threshold_sigma: 
                 r = r_new
                 ys, xs, S, z, vmax, nmax, _ = _detect(det_arr, g, r, threshold_sigma)
     fwhm = sigma * _FWHM_PER_SIGMA
+    # trails and hot columns: their band is masked (NaN) and their maxima dropped
+    lines = _find_lines(ys, xs, fwhm, arr.shape, det_arr[ys, xs] >= sat) if ys.size else []
+    if lines:
+        on = _on_lines(ys, xs, lines)
+        ys, xs, S, z = ys[~on], xs[~on], S[~on], z[~on]
+        arr = arr.astype(np.float32, copy=True)
+        for ln in lines:
+            arr[_line_mask_rows(ln, arr.shape)] = np.nan
     info = ExtractInfo(noise_adu=g.noise, background_adu=g.sky, fwhm_px=fwhm, saturation_adu=sat,
                        gain_e_per_adu=gain if gain > 0 else None, gain_estimated=gain_e_per_adu is None,
-                       box_px=2 * r + 1)
+                       box_px=2 * r + 1, lines=tuple(lines))
     if ys.size == 0:
         empty = np.zeros(0, STAR_DTYPE)
         return (empty, info) if return_info else empty
+    h = _window_half(fwhm)
+    # saturated hot pixels and small clusters: not candidates, and no weight in their neighbours' fits
+    masks = None
+    if sat < math.inf:
+        lone, my, mx = _saturated_defects(arr, g, ys, xs, sat, r)
+        if lone.any():
+            ys, xs, S, z = ys[~lone], xs[~lone], S[~lone], z[~lone]
+            masks = (my, mx)
     thr_s = float(threshold_sigma) * (2 * r + 1) * g.noise
     keep, group, merged_into = _deblend(det_arr, g, r, ys, xs, S, sigma, thr_s, gain)
     del det_arr
-    h = _window_half(fwhm)
-    res = _measure(arr, g, ys[keep], xs[keep], group, sat, gain, sigma, h)
+    res = _measure(arr, g, ys[keep], xs[keep], group, sat, gain, sigma, h,
+                   masks=_masks_near(ys[keep], xs[keep], masks, h))
     cand = keep.copy()  # candidate index of each measured object
     suspect = _suspect(res, g, ys[keep], xs[keep], sigma, gain, threshold_sigma)
+    if sat < math.inf:
+        suspect |= _settle_saturated(arr, g, res, ys[keep], xs[keep], S[keep], group, sat, gain, sigma, h)
     # stars hidden by a hot pixel or cosmic-ray hit (their own maximum merged into the artefact's,
     # or none left): mask the artefact's pixels, detect again around it and measure on the rest
     sus_idx = keep[suspect]
