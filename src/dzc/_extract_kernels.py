@@ -1132,3 +1132,52 @@ def gaussian_sharpness_diag(s):
     e0 = math.erf(0.5 * k)
     e1 = 0.5 * (math.erf(1.5 * k) - math.erf(0.5 * k))
     return 1.0 - (e1 / e0) ** 2
+
+
+# --------------------------------------------------------------------------------------------
+# defect map (dzc.defects): outlier pixels of one frame against its background
+# --------------------------------------------------------------------------------------------
+@njit(cache=True, nogil=True)
+def outlier_pixels(data, grid, ycent, xcent, noise, cell, k_hi, k_lo, cap):
+    """Linear indices ``y * W + x`` of the pixels above ``background + k_hi * rms`` or below
+    ``background - k_lo * rms`` (at most ``cap``; NaN pixels count as low).  Returns
+    ``(indices, n_found)``: when ``n_found > cap`` the list is cut."""
+    H, W = data.shape
+    out = np.empty(cap, np.int64)
+    n = 0
+    row = np.empty(W + grid.shape[1], np.float64)
+    ncx = noise.shape[1]
+    for y in range(H):
+        _bkg_row(grid, ycent, xcent, y, W, row)
+        cj = min(y // cell, noise.shape[0] - 1)
+        for x in range(W):
+            v = np.float64(data[y, x])
+            rms = noise[cj, min(x // cell, ncx - 1)]
+            b = row[x]
+            if v > b + k_hi * rms or v < b - k_lo * rms or v != v:
+                if n < cap:
+                    out[n] = y * W + x
+                n += 1
+    return out[:min(n, cap)], n
+
+
+@njit(cache=True, nogil=True)
+def column_offsets(data, grid, ycent, xcent, row_step):
+    """Per column the median over every ``row_step``-th row of ``data - background`` (NaN skipped)."""
+    H, W = data.shape
+    nr = (H + row_step - 1) // row_step
+    vals = np.empty((W, nr), np.float64)
+    cnt = np.zeros(W, np.int64)
+    row = np.empty(W + grid.shape[1], np.float64)
+    for y in range(0, H, row_step):
+        _bkg_row(grid, ycent, xcent, y, W, row)
+        for x in range(W):
+            v = np.float64(data[y, x])
+            if v == v:
+                vals[x, cnt[x]] = v - row[x]
+                cnt[x] += 1
+    out = np.full(W, np.nan)
+    for x in range(W):
+        if cnt[x] > 0:
+            out[x] = _median(vals[x], cnt[x])
+    return out

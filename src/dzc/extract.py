@@ -795,6 +795,12 @@ def extract(data, *, gain_e_per_adu=None, saturation_adu=None, threshold_sigma: 
         del bad
         ys, xs, S, z, vmax, nmax, _ = _detect(det_arr, g, r, threshold_sigma)
     sat = _saturation_level(det_arr, g, ys, xs, S, gain, threshold_sigma, saturation_adu)
+    # trails and hot columns (found with the assumed FWHM first, so that their maxima cannot set
+    # the PSF's width): their maxima are dropped, their band is masked (NaN) below
+    lines = _find_lines(ys, xs, fwhm0, arr.shape, det_arr[ys, xs] >= sat) if ys.size else []
+    if lines:
+        on = _on_lines(ys, xs, lines)
+        ys, xs, S, z = ys[~on], xs[~on], S[~on], z[~on]
     sigma = fwhm0 / _FWHM_PER_SIGMA
     if fwhm_px is None and ys.size:
         est = _estimate_sigma(arr, g, ys, xs, S, z, sat, gain, sigma)
@@ -807,12 +813,12 @@ def extract(data, *, gain_e_per_adu=None, saturation_adu=None, threshold_sigma: 
                 # (within that range the box keeps >= 75 % of the optimal filter's SNR)
                 r = r_new
                 ys, xs, S, z, vmax, nmax, _ = _detect(det_arr, g, r, threshold_sigma)
+                lines = _find_lines(ys, xs, sigma * _FWHM_PER_SIGMA, arr.shape, det_arr[ys, xs] >= sat) if ys.size else []
+                if lines:
+                    on = _on_lines(ys, xs, lines)
+                    ys, xs, S, z = ys[~on], xs[~on], S[~on], z[~on]
     fwhm = sigma * _FWHM_PER_SIGMA
-    # trails and hot columns: their band is masked (NaN) and their maxima dropped
-    lines = _find_lines(ys, xs, fwhm, arr.shape, det_arr[ys, xs] >= sat) if ys.size else []
     if lines:
-        on = _on_lines(ys, xs, lines)
-        ys, xs, S, z = ys[~on], xs[~on], S[~on], z[~on]
         arr = arr.astype(np.float32, copy=True)
         for ln in lines:
             arr[_line_mask_rows(ln, arr.shape)] = np.nan

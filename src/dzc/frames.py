@@ -91,6 +91,18 @@ class FrameInfo:
         return math.degrees(math.atan(self.pixel_size_y_um * 1e-3 / self.focal_length_mm)) * 3600.0
 
     @property
+    def saturation_adu(self) -> float | None:
+        """The saturation level the camera wrote (``SATURATE``, else ``DATAMAX``; ADU, after
+        BZERO/BSCALE), or None."""
+        if self.header is None:
+            return None
+        for key in ("SATURATE", "DATAMAX"):
+            v = self.header.get(key)
+            if isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0:
+                return float(v)
+        return None
+
+    @property
     def has_tilt(self) -> bool:
         return self.tilt_x_arcsec is not None and self.tilt_y_arcsec is not None
 

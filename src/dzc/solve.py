@@ -58,6 +58,11 @@ class SolveSettings:
     approx_lat_deg: float | None = None     # override the headers' approximate position
     approx_lon_deg: float | None = None
     refraction_iterations: int = 2
+    defects: str = "auto"                   # defect map: auto | session | cache | off (docs/extract.md)
+    dark: str | None = None                 # user calibration frames (docs/calib.md)
+    flat: str | None = None
+    bias: str | None = None
+    bad_pixels: str | None = None
 
     def to_dict(self) -> dict:
         return {k: getattr(self, k) for k in self.__dataclass_fields__}
@@ -78,6 +83,7 @@ class FrameWork:
     approx_zenith: np.ndarray | None = None
     plate0: object | None = None             # first plate solution (refraction about approx_zenith)
     timing_s: dict = field(default_factory=dict)
+    extraction: dict = field(default_factory=dict)   # saturation level, masked trails/columns
 
 
 # --------------------------------------------------------------------------- stage 1
@@ -139,18 +145,57 @@ def catalog_window_dirs(info: FrameInfo, settings: SolveSettings, catalog=None, 
     return stars, dirs, fov
 
 
-def process_frame(info: FrameInfo, settings: SolveSettings, catalog=None, eop=None) -> FrameWork:
-    """Stage 1 for one frame: pixels → stars → identified catalogue stars (no plate yet)."""
+def _calibration(settings: SolveSettings):
+    """The user's calibration frames for these settings (loaded once per process), or None."""
+    if not (settings.dark or settings.flat or settings.bias or settings.bad_pixels):
+        return None
+    key = ("calib", settings.dark, settings.flat, settings.bias, settings.bad_pixels)
+    if key not in _RESOURCES:
+        from .calib import Calibration
+
+        _RESOURCES[key] = Calibration.load(dark=settings.dark, flat=settings.flat, bias=settings.bias,
+                                           bad_pixels=settings.bad_pixels)
+    return _RESOURCES[key]
+
+
+def read_calibrated(info: FrameInfo, settings: SolveSettings, defects=None):
+    """A frame's pixels ready for extraction: the user's calibration (dark, flat, bad pixels)
+    applied, then the defect map (defect pixels NaN, column/row offsets removed).  Returns
+    ``(data, saturation_adu)``; pixels at the header's saturation level (``SATURATE``/``DATAMAX``)
+    become NaN when the calibration changes the raw values, so they cannot pass as star light."""
+    data = read_frame_data(info.path, info)
+    sat = info.saturation_adu
+    calib = _calibration(settings)
+    if calib is not None:
+        raw_sat = (data >= sat) if sat is not None else None
+        data, bad = calib.apply(data, info.exptime_s, path=info.path)
+        if raw_sat is not None:
+            bad = raw_sat if bad is None else (bad | raw_sat)
+            sat = None
+        if bad is not None and bad.any():
+            data[bad] = np.nan
+    if defects:
+        data = defects.apply(data, path=info.path)
+    return data, sat
+
+
+def process_frame(info: FrameInfo, settings: SolveSettings, catalog=None, eop=None, defects=None) -> FrameWork:
+    """Stage 1 for one frame: pixels → stars → identified catalogue stars (no plate yet).
+    ``defects``: the session's :class:`dzc.defects.DefectMap` (applied before extraction)."""
     from .extract import extract
 
     t0 = time.perf_counter()
-    data = read_frame_data(info.path, info)
+    data, sat = read_calibrated(info, settings, defects)
     t1 = time.perf_counter()
-    stars = extract(data)
+    stars, xinfo = extract(data, saturation_adu=sat, return_info=True)
     del data
     t2 = time.perf_counter()
     work = FrameWork(info=info, stars=stars)
     work.timing_s = {"read": t1 - t0, "extract": t2 - t1}
+    work.extraction = {"saturation_adu": xinfo.saturation_adu if math.isfinite(xinfo.saturation_adu) else None,
+                       "fwhm_px": xinfo.fwhm_px, "noise_adu": xinfo.noise_adu,
+                       "masked_lines": [{"x_px": ln[0], "y_px": ln[1], "dx": ln[2], "dy": ln[3], "half_width_px": ln[4]}
+                                        for ln in xinfo.lines]}
     identify_frame(work, settings, catalog, eop)
     if work.status == "ok":   # the first plate here, in parallel; the main process refines it
         t3 = time.perf_counter()
@@ -202,14 +247,14 @@ def identify_frame(work: FrameWork, settings: SolveSettings, catalog=None, eop=N
     return work
 
 
-def run_frame(info: FrameInfo, settings: SolveSettings, catalog=None, eop=None) -> FrameWork:
+def run_frame(info: FrameInfo, settings: SolveSettings, catalog=None, eop=None, defects=None) -> FrameWork:
     """:func:`process_frame`, with a frame's own problems (an unreadable file, too few stars, a
     failed identification) turned into a dropped frame; problems of the whole session (the
     catalogue, the Earth-orientation table) still raise.  The same in every execution path."""
     from .errors import CatalogError, EOPError
 
     try:
-        return process_frame(info, settings, catalog, eop)
+        return process_frame(info, settings, catalog, eop, defects)
     except (CatalogError, EOPError):
         raise
     except DzcError as exc:
@@ -217,8 +262,21 @@ def run_frame(info: FrameInfo, settings: SolveSettings, catalog=None, eop=None) 
 
 
 def _process_frame_job(args):
+    info, settings, defects = args
+    return run_frame(info, settings, defects=defects)
+
+
+def _outliers_job(args):
+    """A frame's defect candidates (dzc.defects.frame_outliers) after the user's calibration, or
+    None when the frame cannot be read (it is dropped later, with its reason)."""
+    from .defects import frame_outliers
+
     info, settings = args
-    return run_frame(info, settings)
+    try:
+        data, _ = read_calibrated(info, settings)
+        return frame_outliers(data)
+    except DzcError:
+        return None
 
 
 def _empty_stars():
@@ -407,27 +465,32 @@ def write_identified_csv(result: SessionResult, outdir) -> list[Path]:
 # --------------------------------------------------------------------------- orchestration
 
 def _stage1(session: Session, settings: SolveSettings, *, executor: Executor | None, workers: int | None,
-            cache: dict | None, progress: Callable | None) -> list[FrameWork]:
+            cache: dict | None, progress: Callable | None) -> tuple[list[FrameWork], object]:
+    """The per-frame work: (phase A) every frame's defect candidates and the session's defect
+    map, (phase B) extraction and identification of every frame with that map applied.
+    Returns ``(works, defect_map)``."""
     n = len(session.frames)
-    out: list[FrameWork | None] = [None] * n
-    todo = []
-    for k, info in enumerate(session.frames):
-        key = _cache_key(info, settings)
-        if cache is not None and key in cache:
-            out[k] = cache[key]
-        else:
-            todo.append(k)
-    done = n - len(todo)
-    if progress:
-        progress(done, n, "frames")
     if workers is None:
         workers = min(2, os.cpu_count() or 1)
     own = None
-    if executor is None and workers > 1 and len(todo) >= 3:
+    if executor is None and workers > 1 and n >= 3:
         own = executor = ProcessPoolExecutor(max_workers=workers, mp_context=_mp_context())
     try:
+        defects = _session_defects(session, settings, executor, cache)
+        dkey = defects.digest() if defects is not None else None
+        out: list[FrameWork | None] = [None] * n
+        todo = []
+        for k, info in enumerate(session.frames):
+            key = _cache_key(info, settings) + (dkey,)
+            if cache is not None and key in cache:
+                out[k] = cache[key]
+            else:
+                todo.append(k)
+        done = n - len(todo)
+        if progress:
+            progress(done, n, "frames")
         if executor is not None and len(todo) > 1:
-            futs = {executor.submit(_process_frame_job, (session.frames[k], settings)): k for k in todo}
+            futs = {executor.submit(_process_frame_job, (session.frames[k], settings, defects)): k for k in todo}
             from concurrent.futures import as_completed
 
             for fut in as_completed(futs):
@@ -440,7 +503,7 @@ def _stage1(session: Session, settings: SolveSettings, *, executor: Executor | N
             cat = _catalog(settings)
             eop = _eop(settings)
             for k in todo:
-                out[k] = run_frame(session.frames[k], settings, cat, eop)
+                out[k] = run_frame(session.frames[k], settings, cat, eop, defects)
                 done += 1
                 if progress:
                     progress(done, n, session.frames[k].name)
@@ -449,8 +512,69 @@ def _stage1(session: Session, settings: SolveSettings, *, executor: Executor | N
             own.shutdown()
     if cache is not None:
         for k in todo:
-            cache[_cache_key(session.frames[k], settings)] = out[k]
-    return out  # type: ignore[return-value]
+            cache[_cache_key(session.frames[k], settings) + (dkey,)] = out[k]
+    return out, defects  # type: ignore[return-value]
+
+
+def learn_defects(frames, settings: SolveSettings | None = None):
+    """Build the defect map of these frames (FrameInfo list of one sensor) and keep it as their
+    instrument's map for later sessions; returns it, or None when there are too few frames."""
+    from . import defects as D
+
+    settings = settings or SolveSettings()
+    outs = [_outliers_job((f, settings)) for f in frames]
+    outs = [o for o in outs if o is not None and o.shape == frames[0].shape]
+    if len(outs) < D.MIN_FRAMES:
+        return None
+    dm = D.build_defect_map(outs, instrument=D.instrument_key(frames[0]))
+    dm.save_cache()
+    return dm
+
+
+def _session_defects(session: Session, settings: SolveSettings, executor: Executor | None, cache: dict | None):
+    """The defect map used for this session (docs/extract.md, "Defect map"), or None.
+
+    ``auto``: built from the session's own frames when it has at least
+    :data:`dzc.defects.MIN_FRAMES` (and kept as the instrument's map), else the instrument's
+    cached map; ``session``: from the session only; ``cache``: the cached map only; ``off``:
+    none.  A user's bad-pixel mask (``--bad-pixels``) is applied in any case (by the calibration).
+    """
+    from . import defects as D
+
+    mode = settings.defects
+    if mode not in ("auto", "session", "cache", "off"):
+        raise SolveError(f"unknown defect-map mode {mode!r} (choose auto, session, cache or off)")
+    if mode == "off":
+        return None
+    frames = session.frames
+    inst = D.instrument_key(frames[0])
+    shape = frames[0].shape
+    if mode in ("auto", "session") and len(frames) >= D.MIN_FRAMES:
+        outs: list = [None] * len(frames)
+        todo = []
+        for k, info in enumerate(frames):
+            key = ("outliers",) + _cache_key(info, settings)
+            if cache is not None and key in cache:
+                outs[k] = cache[key]
+            else:
+                todo.append(k)
+        jobs = [(frames[k], settings) for k in todo]
+        got = list(executor.map(_outliers_job, jobs)) if executor is not None and len(jobs) > 1 else [_outliers_job(j) for j in jobs]
+        for k, o in zip(todo, got):
+            outs[k] = o
+            if cache is not None and o is not None:
+                cache[("outliers",) + _cache_key(frames[k], settings)] = o
+        outs = [o for o in outs if o is not None and o.shape == shape]
+        if len(outs) >= D.MIN_FRAMES:
+            dm = D.build_defect_map(outs, instrument=inst)
+            if mode == "auto":
+                dm.save_cache()
+            return dm
+    if mode in ("auto", "cache"):
+        dm = D.load_cached(inst, shape)
+        if dm is not None:
+            return dm
+    return D.DefectMap.empty(shape, "none", inst)
 
 
 def _mp_context():
@@ -468,7 +592,8 @@ def _mp_context():
 def _cache_key(info: FrameInfo, settings: SolveSettings):
     st = info.path.stat()
     return (str(info.path.resolve()), st.st_mtime_ns, st.st_size, settings.catalog, settings.approx_lat_deg,
-            settings.approx_lon_deg, settings.eop_file, settings.allow_eop_extrapolation, settings.plate_model)
+            settings.approx_lon_deg, settings.eop_file, settings.allow_eop_extrapolation, settings.plate_model,
+            settings.dark, settings.flat, settings.bias, settings.bad_pixels, settings.defects)
 
 
 def _fill_extras(works: list[FrameWork], plates: list[FramePlate], session: Session, warnings: list[str],
@@ -533,6 +658,7 @@ def solve_session(source, *, catalog: str | None = None, plate_model: str = "aff
                   progress: Callable | None = None, cache: dict | None = None, executor: Executor | None = None,
                   workers: int | None = None, eop_file: str | None = None, allow_eop_extrapolation: bool = False,
                   approx_lat_deg: float | None = None, approx_lon_deg: float | None = None,
+                  defects: str = "auto", dark=None, flat=None, bias=None, bad_pixels=None,
                   settings: SolveSettings | None = None) -> SessionResult:
     """Solve a session (a folder of frames, or a list of files) for the plumb line.
 
@@ -540,6 +666,9 @@ def solve_session(source, *, catalog: str | None = None, plate_model: str = "aff
     :class:`~dzc.errors.DzcError` (one line: file and cause) when no position can be determined.
     ``cache`` (a dict kept by the caller, e.g. ``dzc watch``) keeps the per-frame work between
     calls; ``executor`` runs the per-frame work (default: a process pool over ``workers`` cores).
+    ``defects``: the defect map (``auto``: from the session's frames, else the instrument's
+    cached one; ``session``, ``cache``, ``off``); ``dark``, ``flat``, ``bias``, ``bad_pixels``:
+    the user's calibration files (docs/calib.md).
     """
     t_start = time.perf_counter()
     if settings is None:
@@ -547,7 +676,10 @@ def solve_session(source, *, catalog: str | None = None, plate_model: str = "aff
                                  fill_method=fill_method,
                                  eop_file=None if eop_file is None else str(eop_file),
                                  allow_eop_extrapolation=allow_eop_extrapolation,
-                                 approx_lat_deg=approx_lat_deg, approx_lon_deg=approx_lon_deg)
+                                 approx_lat_deg=approx_lat_deg, approx_lon_deg=approx_lon_deg, defects=defects,
+                                 dark=None if dark is None else str(dark), flat=None if flat is None else str(flat),
+                                 bias=None if bias is None else str(bias),
+                                 bad_pixels=None if bad_pixels is None else str(bad_pixels))
     from .plate import MODELS
 
     if settings.fill_method not in ("paper", "rigorous"):
@@ -561,7 +693,7 @@ def solve_session(source, *, catalog: str | None = None, plate_model: str = "aff
     # refuse early (one clear line) when the epochs are beyond the EOP table
     eop_info = eop.at(session.frames[0].t_mid)
     eop.at(session.frames[-1].t_mid)
-    works = _stage1(session, settings, executor=executor, workers=workers, cache=cache, progress=progress)
+    works, defects = _stage1(session, settings, executor=executor, workers=workers, cache=cache, progress=progress)
     t_stage1 = time.perf_counter()
 
     lat0, lon0 = _approx_position(session.frames[0], settings)
@@ -689,6 +821,8 @@ def solve_session(source, *, catalog: str | None = None, plate_model: str = "aff
         "joint": joint,
         "pairs": pair_rows,
         "frames": frames_out,
+        "defects": defects.summary() if defects is not None else {"source": "off"},
+        "calibration": _calibration(settings).to_dict() if _calibration(settings) is not None else None,
         "warnings": warnings,
         "catalog": {k: v for k, v in cat.describe().items() if isinstance(v, (str, int, float, bool)) or v is None},
         "eop": {"source": getattr(eop_info, "source", "astropy-iers-data"), "predicted": bool(getattr(eop_info, "predicted", False))},
@@ -716,6 +850,7 @@ def _frame_dict(w: FrameWork, fp: FramePlate | None) -> dict:
         "status": status,
         "tilt_x_arcsec": info.tilt_x_arcsec, "tilt_y_arcsec": info.tilt_y_arcsec,
         "identification": w.ident,
+        "extraction": w.extraction,
     }
     if fp is not None and fp.plate is not None:
         d["plate"] = fp.plate.summary()

@@ -243,7 +243,7 @@ def watch(directory: str | os.PathLike, *, out: str | os.PathLike | None = None,
           stop: Any = None, on_update: Callable[[WatchUpdate], None] | None = None,
           on_frame: Callable[[Path, int, int], None] | None = None,
           solve: Callable[..., Any] | None = None, max_frames: int | None = None,
-          solve_kwargs: dict | None = None) -> WatchSummary:
+          solve_kwargs: dict | None = None, learn_defects: bool | None = None) -> WatchSummary:
     """Watch ``directory`` for frames and keep the station's solution up to date.
 
     Parameters
@@ -276,7 +276,12 @@ def watch(directory: str | os.PathLike, *, out: str | os.PathLike | None = None,
     max_frames:
         Stop after this many frames were taken (for tests and replays).
     solve_kwargs:
-        Further keyword arguments for the solver (``eop_file=…``, ``workers=…``).
+        Further keyword arguments for the solver (``eop_file=…``, ``workers=…``, ``dark=…``).
+        The live solutions use the instrument's cached defect map (``defects="cache"``: the
+        per-frame work is then never redone as frames arrive; docs/extract.md).
+    learn_defects:
+        At the end, build this session's defect map and keep it as the instrument's for the
+        next night (default: True with the default solver, at least 5 frames).
 
     Returns a :class:`WatchSummary`.  Solutions that fail (a :class:`DzcError`) are logged
     and the watch goes on; an existing result file is then left as it was.
@@ -290,6 +295,8 @@ def watch(directory: str | os.PathLike, *, out: str | os.PathLike | None = None,
     if poll_s <= 0:
         raise ValueError("poll_s must be > 0")
     out_path = Path(out) if out is not None else directory / "result.json"
+    if learn_defects is None:
+        learn_defects = solve is None
     if solve is None:
         from .solve import solve_session as solve
 
@@ -334,7 +341,7 @@ def watch(directory: str | os.PathLike, *, out: str | os.PathLike | None = None,
                     try:
                         res = _result_dict(solve([f.path for f in infos], catalog=catalog,
                                                  plate_model=plate_model, fill=fill, cache=cache,
-                                                 **(solve_kwargs or {})))
+                                                 **{"defects": "cache", **(solve_kwargs or {})}))
                     except DzcError as exc:
                         log.warning("solution not updated after %s: %s", " + ".join(fresh[-1]), exc)
                         res = None
@@ -368,6 +375,14 @@ def watch(directory: str | os.PathLike, *, out: str | os.PathLike | None = None,
                 time.sleep(poll_s)
     except KeyboardInterrupt:
         summary.reason = "interrupted"
+    if learn_defects and len(infos) >= 5:
+        # the live solutions used the instrument's defect map; keep this night's for the next
+        try:
+            from .solve import learn_defects as learn
+
+            learn(infos)
+        except (DzcError, OSError) as exc:
+            log.info("defect map not updated: %s", exc)
     summary.ignored.update({k: v for k, v in watcher.ignored.items() if k not in summary.ignored})
     summary.elapsed_s = time.monotonic() - t0
     return summary
