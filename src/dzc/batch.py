@@ -122,12 +122,14 @@ def _package_version(name: str) -> str | None:
 
 
 def batch_settings(*, catalog: str | os.PathLike | None = None, plate_model: str = "affine",
-                   fill: bool = True) -> dict:
+                   fill: bool = True, calibration: dict | None = None) -> dict:
     """The settings that decide a session's result (their hash decides a re-run).
 
     The catalogue is identified by its resolved path, size and mtime (``catalog`` given) or as
-    the default store with the versions of the packages it is built from.  The software
-    version is included: a new dzc reprocesses.
+    the default store with the versions of the packages it is built from; so are the user's
+    calibration files (``calibration``: the solver's ``dark``, ``flat``, ``bias``,
+    ``bad_pixels`` paths and ``defects`` mode).  The software version is included: a new dzc
+    reprocesses.
     """
     from . import __version__
     if catalog is None:
@@ -140,8 +142,22 @@ def batch_settings(*, catalog: str | os.PathLike | None = None, plate_model: str
         except OSError as exc:
             raise DzcError(f"cannot read the catalogue ({exc.strerror or exc})", path=p) from None
         cat = {"path": str(p.resolve()), "size": st.st_size, "mtime_ns": st.st_mtime_ns}
-    return {"catalog": cat, "plate_model": str(plate_model), "fill": bool(fill),
-            "software_version": __version__}
+    out = {"catalog": cat, "plate_model": str(plate_model), "fill": bool(fill),
+           "software_version": __version__}
+    if calibration:
+        cal = {}
+        for k, v in sorted(calibration.items()):
+            if k == "defects":
+                cal[k] = str(v)
+                continue
+            p = Path(v)
+            try:
+                st = p.stat()
+            except OSError as exc:
+                raise DzcError(f"cannot read the calibration file ({exc.strerror or exc})", path=p) from None
+            cal[k] = {"path": str(p.resolve()), "size": st.st_size, "mtime_ns": st.st_mtime_ns}
+        out["calibration"] = cal
+    return out
 
 
 def settings_hash(settings: dict) -> str:
@@ -219,6 +235,8 @@ def process_session(session_path: str, settings: dict, *, solve: Callable | None
         fn = solve or _default_solve()
         kwargs = {"catalog": _catalog_arg(settings), "plate_model": settings.get("plate_model", "affine"),
                   "fill": settings.get("fill", True)}
+        for k, v in (settings.get("calibration") or {}).items():
+            kwargs[k] = v if k == "defects" else v["path"]
         if frame_parallel and _accepts(fn, "executor"):
             from distributed import worker_client
             # secede from the worker's thread pool while the frames run as tasks on the cluster
@@ -343,7 +361,8 @@ def run_batch(root: str | os.PathLike, db: str | os.PathLike, *, client=None, wo
               scheduler: str | None = None, catalog: str | os.PathLike | None = None,
               plate_model: str = "affine", fill: bool = True, force: bool = False,
               solve: Callable | None = None, retries: int = 2, checksum: str = "stat",
-              frame_parallel: bool | str = "auto", progress: Callable | None = None) -> BatchSummary:
+              frame_parallel: bool | str = "auto", progress: Callable | None = None,
+              calibration: dict | None = None) -> BatchSummary:
     """Solve every session under ``root`` in parallel and record each in the database ``db``.
 
     Parameters
@@ -362,6 +381,8 @@ def run_batch(root: str | os.PathLike, db: str | os.PathLike, *, client=None, wo
         (a worker that dies is rescheduled by the scheduler itself, up to its
         ``distributed.scheduler.allowed-failures``).
     checksum : ``"stat"`` or ``"content"`` (see the module docstring).
+    calibration : the solver's ``dark``, ``flat``, ``bias``, ``bad_pixels`` (paths) and ``defects``
+        (mode) for every session; part of the settings hash.
     frame_parallel : ``True``/``False``/``"auto"`` (parallel frames when fewer sessions than
         worker threads).
     progress : optional ``progress(done, total, label)`` callback (:mod:`dzc.progress`),
@@ -391,7 +412,7 @@ def run_batch(root: str | os.PathLike, db: str | os.PathLike, *, client=None, wo
     sessions = find_sessions(root)
     if not sessions:
         raise DzcError("no sessions (folders with *.fits, *.fit or *.fts frames) under this folder", path=root)
-    settings = batch_settings(catalog=catalog, plate_model=plate_model, fill=fill)
+    settings = batch_settings(catalog=catalog, plate_model=plate_model, fill=fill, calibration=calibration)
     sh = settings_hash(settings)
     summary = BatchSummary(total=len(sessions))
     prog = _Progress(len(sessions), progress)

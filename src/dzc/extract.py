@@ -449,8 +449,8 @@ def _plateau_saturation(arr, g: _Grid, ys, xs, S, gain: float, threshold_sigma: 
     """The saturation level from the frame's clipped star cores, or None when it has none.
 
     A clipped core (the ADC ceiling, or the full well with or without bleeding along the columns)
-    is a connected area of at least :data:`_PLATEAU_MIN_PX` pixels within the noise of the
-    candidate's peak value: no PSF has that many near-equal top pixels, and a single hot pixel or a
+    is a connected area of at least :data:`_PLATEAU_MIN_PX` pixels within the noise (or 2 %: a
+    flat-fielded frame) of the candidate's peak value: no PSF has that many near-equal top pixels, and a single hot pixel or a
     small warm cluster at any level has fewer (so no hot pixel can set the level).  The level is
     the lowest plateau top within 3 % of the plateaus' median, less 5 % of its height above the
     background (full wells differ a little from pixel to pixel).
@@ -469,7 +469,7 @@ def _plateau_saturation(arr, g: _Grid, ys, xs, S, gain: float, threshold_sigma: 
     bkg = _bkg_at(g, yc, xc)
     top = peak_raw - bkg
     rms = rms_c[idx]
-    tol = np.maximum(4.0 * np.sqrt(rms**2 + (np.maximum(top, 0.0) / gain if gain > 0 else 0.0)), 0.005 * top)
+    tol = np.maximum(4.0 * np.sqrt(rms**2 + (np.maximum(top, 0.0) / gain if gain > 0 else 0.0)), 0.02 * top)
     win = _windows(arr, yc, xc, 2)
     near = win >= (peak_raw - tol)[:, None, None]
     # connected to the peak: the 3 x 3 core and what touches its near pixels

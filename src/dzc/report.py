@@ -631,6 +631,50 @@ def _fig_tilt(frames: list[dict]) -> ReportFigure | None:
     return _make("tilt", "Tilt readings over the session", caption, fig)
 
 
+def _fig_defects(result: dict, frames: list[dict]) -> ReportFigure | None:
+    """The sensor's defect map (result["defects"]) and each frame's masked trails."""
+    d = result.get("defects") or {}
+    xy = np.asarray(d.get("pixels_xy") or [], float).reshape(-1, 2)
+    cols = [c.get("x") for c in d.get("columns") or []]
+    rows = [r.get("y") for r in d.get("rows") or []]
+    lines = [(f.get("file", ""), ln) for f in frames for ln in ((f.get("extraction") or {}).get("masked_lines") or [])]
+    if not (len(xy) or cols or rows or lines):
+        return None
+    w, h = _sensor_extent(result, frames)
+    fig = _figure(6.4, 6.4 * h / w + 0.6 if w > 0 else 6.4)
+    ax = fig.add_subplot(1, 1, 1)
+    if len(xy):
+        ax.plot(xy[:, 0], xy[:, 1], "s", ms=1.6, color="#cf222e", label=f"defect pixels ({int(d.get('n_pixels', len(xy)))})")
+    for k, c in enumerate(cols):
+        ax.axvline(c, color="#8250df", lw=0.9, label="offset columns" if k == 0 else None)
+    for k, r in enumerate(rows):
+        ax.axhline(r, color="#bf8700", lw=0.9, label="offset rows" if k == 0 else None)
+    seen = False
+    for name, ln in lines:
+        x0, y0, dx, dy = (_num(ln.get(k)) for k in ("x_px", "y_px", "dx", "dy"))
+        if not all(math.isfinite(v) for v in (x0, y0, dx, dy)):
+            continue
+        t = np.array([-2.0, 2.0]) * (w + h)
+        ax.plot(x0 + t * dx, y0 + t * dy, "-", color="#1f6feb", lw=0.8, alpha=0.7,
+                label=None if seen else "masked trails / lines (per frame)")
+        seen = True
+    ax.set_xlim(-0.5, w - 0.5)
+    ax.set_ylim(-0.5, h - 0.5)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x = column [px] (origin 0)")
+    ax.set_ylabel("y = row [px] (origin 0)")
+    ax.legend(fontsize=7, loc="upper right", framealpha=0.85)
+    src = d.get("source", "none")
+    ax.set_title(f"Defect map (source: {src}, {d.get('frames_used', 0)} frames)", fontsize=10)
+    fig.tight_layout()
+    caption = ("Pixels that are outliers at the same sensor position in most frames (hot, warm or dead "
+               "pixels), columns and rows with an offset level, all fixed to the sensor while the sky "
+               "turns across it: they are masked (pixels) or levelled (columns, rows) before the stars "
+               "are extracted. Blue lines: straight trails (satellites, aircraft) and other lines found "
+               "in single frames; their band is masked in that frame only.")
+    return _make("defects", "Sensor defects", caption, fig)
+
+
 def _fig_filled(result: dict, frames: list[dict]) -> ReportFigure | None:
     fill_frames = [(i, f) for i, f in enumerate(frames)
                    if int(_num(f.get("stars_filled"), 0)) > 0 or (_stars(f)["kind"] == "filled").any()]
@@ -767,6 +811,9 @@ def build_figures(result: dict, *, study: Any = None) -> tuple[list[ReportFigure
     figs.append(f) if f else notes.add("Residual vectors", "The result carries no residuals of identified stars.")
     f = _fig_tilt(frames)
     figs.append(f) if f else notes.add("Tilt readings", "No frame has tilt readings (TILTX/TILTY absent).")
+    f = _fig_defects(result, frames)
+    figs.append(f) if f else notes.add("Sensor defects", "No defect pixels, offset columns or trails were found "
+                                       "(or the defect map was switched off).")
     f = _fig_filled(result, frames)
     if f:
         figs.append(f)

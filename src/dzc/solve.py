@@ -688,6 +688,11 @@ def solve_session(source, *, catalog: str | None = None, plate_model: str = "aff
         raise SolveError(f"unknown plate model {settings.plate_model!r} (choose from {', '.join(MODELS)})")
     session = read_session(source, require_pairs=True)
     warnings = list(session.warnings)
+    calib = _calibration(settings)
+    if calib is not None and calib.shape is not None and tuple(calib.shape) != session.frames[0].shape:
+        name = next(iter(calib.paths.values()), None)
+        raise SolveError(f"calibration is {calib.shape[1]} x {calib.shape[0]} px but the frames are "
+                         f"{session.frames[0].naxis1} x {session.frames[0].naxis2} px", name)
     cat = _catalog(settings)
     eop = _eop(settings)
     # refuse early (one clear line) when the epochs are beyond the EOP table

@@ -38,12 +38,16 @@ def register(sub) -> None:
                    help="inputs' checksum: file names+sizes+mtimes (stat, default) or contents")
     p.add_argument("--frame-parallel", choices=("auto", "yes", "no"), default="auto",
                    help="process the frames of a session in parallel (auto: when fewer sessions than workers)")
+    from .solve import add_calibration_options
+
+    add_calibration_options(p)
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
     from ..batch import run_batch
     from ..progress import ProgressBar, terminal_progress
+    from .solve import calibration_kwargs
 
     if args.workers is not None and args.workers < 1:
         raise DzcError(f"--workers must be at least 1, not {args.workers}")
@@ -56,7 +60,7 @@ def run(args) -> int:
         s = run_batch(args.root, args.db, workers=args.workers, scheduler=args.scheduler,
                       catalog=args.catalog, plate_model=args.plate_model, fill=not args.no_fill,
                       force=args.force, retries=args.retries, checksum=args.checksum,
-                      frame_parallel=fp, progress=progress)
+                      frame_parallel=fp, progress=progress, calibration=calibration_kwargs(args) or None)
     finally:
         if progress is not None:
             progress.close()

@@ -20,6 +20,49 @@ def add_solve_options(p) -> None:
     p.add_argument("--eop", metavar="FILE", help="IERS finals2000A file to use instead of the bundled tables")
     p.add_argument("--allow-eop-extrapolation", action="store_true",
                    help="accept epochs beyond the Earth-orientation table (UT1-UTC held constant: longitude degrades)")
+    add_calibration_options(p)
+
+
+def add_calibration_options(p) -> None:
+    """The user's calibration frames and the defect map (solve, watch, batch; docs/calib.md)."""
+    g = p.add_argument_group("calibration and defects")
+    g.add_argument("--dark", metavar="FILE", help="master dark (ADU, EXPTIME in its header; scaled to each frame's EXPTIME)")
+    g.add_argument("--flat", metavar="FILE", help="master flat (normalised to 1)")
+    g.add_argument("--bias", metavar="FILE", help="master bias (when the dark is bias-subtracted)")
+    g.add_argument("--bad-pixels", metavar="MASK.fits", help="bad-pixel mask (non-zero = bad): masked before extraction")
+    g.add_argument("--calib", metavar="DIR", help="a folder written by 'dzc calib build' (its master_*.fits and "
+                   "bad_pixels.fits; --dark/--flat/--bias/--bad-pixels override single files)")
+    g.add_argument("--defect-map", choices=("auto", "session", "cache", "off"), default=None,
+                   help="hot pixels and columns found by the turning camera itself: auto (default for solve/batch: "
+                   "from the session's frames, else the instrument's cached map), session, cache (default for "
+                   "watch), off")
+
+
+def calibration_kwargs(args) -> dict:
+    """The solver's keyword arguments for the calibration and defect-map options."""
+    from ..errors import DzcError
+
+    kw = {}
+    calib_dir = getattr(args, "calib", None)
+    if calib_dir:
+        from ..calib import MASTER_FILES
+
+        d = Path(calib_dir)
+        if not d.is_dir():
+            raise DzcError("--calib: not a folder", d)
+        found = {k: d / name for k, name in MASTER_FILES.items() if (d / name).is_file()}
+        if not found:
+            raise DzcError(f"--calib: none of {', '.join(MASTER_FILES.values())} in this folder", d)
+        kw.update({k: str(v) for k, v in found.items()})
+    for k in ("dark", "flat", "bias", "bad_pixels"):
+        v = getattr(args, k, None)
+        if v:
+            if not Path(v).is_file():
+                raise DzcError(f"--{k.replace('_', '-')}: no such file", v)
+            kw[k] = str(v)
+    if getattr(args, "defect_map", None):
+        kw["defects"] = args.defect_map
+    return kw
 
 
 def register(sub) -> None:
@@ -54,7 +97,8 @@ def run(args) -> int:
         result = solve_session(src, catalog=args.catalog, plate_model=args.plate_model, fill=not args.no_fill, fill_method=args.fill_method,
                                progress=bar, workers=args.workers, eop_file=args.eop,
                                allow_eop_extrapolation=args.allow_eop_extrapolation,
-                               approx_lat_deg=args.approx_lat, approx_lon_deg=args.approx_lon)
+                               approx_lat_deg=args.approx_lat, approx_lon_deg=args.approx_lon,
+                               **calibration_kwargs(args))
     out = write_result_json(result, args.out)
     if args.identified_csv:
         write_identified_csv(result, args.identified_csv)

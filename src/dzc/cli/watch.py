@@ -59,7 +59,9 @@ def run(args) -> int:
         from ..catalog import Catalog
 
         Catalog.open(catalog)  # a bad catalogue is an error now, not at the first pair
-    solve_kwargs = {}
+    from .solve import calibration_kwargs
+
+    solve_kwargs = calibration_kwargs(args)
     if getattr(args, "eop", None):
         solve_kwargs["eop_file"] = args.eop
     if getattr(args, "allow_eop_extrapolation", False):
