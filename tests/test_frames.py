@@ -201,3 +201,25 @@ def test_session_requires_pairs_and_frames(tmp_path):
     write(tmp_path, "b.fits", good_header())
     with pytest.raises(SessionError, match="same epoch"):
         read_session(tmp_path)
+
+
+def test_tile_compressed_uint16_reads_like_uncompressed(tmp_path):
+    # .fits.fz (Rice, BZERO 32768): the integers come back raw and must be offset like an
+    # uncompressed HDU's (they read 32768 too low before)
+    rng = np.random.default_rng(12)
+    d = rng.integers(0, 65535, size=(48, 64), dtype=np.uint16)
+    d[0, :4] = [0, 384, 32768, 65535]
+    p = tmp_path / "c.fits.fz"
+    fits.HDUList([fits.PrimaryHDU(), fits.CompImageHDU(data=d, header=good_header())]).writeto(p)
+    info, data = read_frame(p)
+    assert info.shape == (48, 64)
+    assert np.array_equal(np.asarray(data, np.float64), d.astype(np.float64))
+
+
+def test_saturation_level_from_header(tmp_path):
+    h = good_header()
+    assert read_frame_info(write(tmp_path, "a.fits", header=h)).saturation_adu is None
+    h["DATAMAX"] = 60000
+    assert read_frame_info(write(tmp_path, "b.fits", header=h)).saturation_adu == 60000.0
+    h["SATURATE"] = 52000.0
+    assert read_frame_info(write(tmp_path, "c.fits", header=h)).saturation_adu == 52000.0

@@ -334,8 +334,12 @@ def read_frame_data(path, info: FrameInfo | None = None) -> np.ndarray:
         if raw is None or raw.ndim != 2:
             raise FrameError(f"image must be 2-D, has shape {None if raw is None else raw.shape}", path)
         hdr = hdu.header
-        bzero = float(hdr.get("BZERO", 0.0)) if not isinstance(hdu, fits.CompImageHDU) else 0.0
-        bscale = float(hdr.get("BSCALE", 1.0)) if not isinstance(hdu, fits.CompImageHDU) else 1.0
+        bzero = float(hdr.get("BZERO", 0.0))
+        bscale = float(hdr.get("BSCALE", 1.0))
+        if isinstance(hdu, fits.CompImageHDU) and raw.dtype.kind == "f":
+            # astropy versions that decompress to scaled floats despite do_not_scale_image_data
+            # (integer data come back raw, as from an uncompressed HDU: scaled below)
+            bzero, bscale = 0.0, 1.0
         if raw.dtype.kind == "i" and raw.dtype.itemsize == 2 and bzero == 32768.0 and bscale == 1.0:
             # unsigned 16 bit: flip the sign bit while converting to native byte order (one pass)
             out = np.empty(raw.shape, np.uint16)
