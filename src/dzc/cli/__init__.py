@@ -24,6 +24,7 @@ COMMANDS = [
     "catalog",
     "simulate",
     "extract",
+    "calib",
     "platesolve",
     "solve",
     "trajectory",
