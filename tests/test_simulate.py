@@ -431,6 +431,10 @@ def test_refuses_existing_frames(session, tmp_path):
     (dict(psf="airy"), "psf"), (dict(start_utc="yesterday"), "start_utc"), (dict(xi_arcsec=1e4), "xi_arcsec"),
     (dict(focal_length_mm=0.0), "focal_length_mm"), (dict(psf_fwhm_arcsec=1.0), "psf_fwhm_arcsec"),
     (dict(dtype="int8"), "dtype"), (dict(cloud_transmission=2.0), "cloud_transmission"),
+    (dict(defects="nasty"), "defects"), (dict(defect_hot_pixels=-1), "defect_hot_pixels"),
+    (dict(defect_hot_columns=1.5), "defect_hot_columns"), (dict(defect_trail_fraction=2.0), "defect_trail_fraction"),
+    (dict(defects="harsh", noise_free=True), "defects"), (dict(defect_vignetting=1.0), "defect_vignetting"),
+    (dict(defect_fixed_level_max_adu=70000.0), "defect_fixed_level"),
 ])
 def test_bad_options_one_line_error(kw, word):
     with pytest.raises(DzcError, match=word) as exc:
@@ -499,3 +503,268 @@ def test_cloud_cover_fraction():
         gx, gy = np.meshgrid(np.arange(0, 1024, 8), np.arange(0, 1024, 8))
         frac = (SessionSimulator.cloud_transmission(sim.clouds[1], gx, gy) < 0.5).mean()
         assert abs(frac - cover) < 0.02
+
+
+# --------------------------------------------------------------------------- detector defects
+
+def _defect_mask(sim, ft) -> np.ndarray:
+    """Every pixel a defect of frame ``ft`` touches (from the truth alone)."""
+    cfg = sim.cfg
+    m = np.zeros((cfg.ny, cfg.nx), bool)
+    d, fd = sim.defects_truth(), ft["defects"]
+    m[d["hot_pixels"]["y_px"], d["hot_pixels"]["x_px"]] = True
+    w = d["warm_clusters"]
+    for x0, y0, n in zip(w["x0_px"], w["y0_px"], w["size_px"]):
+        m[y0:y0 + n, x0:x0 + n] = True
+    for c in d["hot_columns"] + d["cold_columns"]:
+        m[c["y_start_px"]:c["y_end_px"] + 1, c["x_px"]] = True
+    for px, py in zip(fd["cosmics"]["pixels_x"], fd["cosmics"]["pixels_y"]):
+        m[py, px] = True
+    for b in fd["bleeding"]:
+        m[b["y_min_px"]:b["y_max_px"] + 1, b["x_min_px"]:b["x_max_px"] + 1] = True
+    yy, xx = np.mgrid[0:cfg.ny, 0:cfg.nx]
+    for t in fd["trails"]:
+        dx, dy = t["x1_px"] - t["x0_px"], t["y1_px"] - t["y0_px"]
+        m |= np.abs((xx - t["x0_px"]) * dy - (yy - t["y0_px"]) * dx) / math.hypot(dx, dy) < 6 * t["sigma_px"]
+    return m
+
+
+#: the local defects only (no vignetting, glow or bias offsets): the twin is exact elsewhere
+LOCAL_ONLY = dict(defect_vignetting=0.0, defect_glow_e_per_s=0.0, defect_bias_jitter_adu=0.0)
+
+
+@pytest.fixture(scope="module")
+def harsh_pair():
+    cfg = small(faint_mag_max=11.0, seed=6)
+    return SessionSimulator(cfg), SessionSimulator(cfg.replace(defects="harsh"))
+
+
+def test_defects_none_is_the_defect_free_renderer():
+    """defects none (the default) = the renderer as it was: same pixels, bit for bit; a preset
+    with every amount set to zero too."""
+    import hashlib
+
+    cfg = small(faint_mag_max=11.0, seed=2)
+    assert cfg.defects == "none" and not cfg.defects_active
+    d0, t0 = SessionSimulator(cfg).render(0)
+    # frame 0 of this configuration rendered before the defects existed (same machine stack)
+    assert hashlib.sha256(d0.tobytes()).hexdigest() == \
+        "7ef726c7e3ad21244c292dc590b4b0a892536fd41157cdc18e91b5a7bfa74f57"
+    zero = {k: (False if k == "defect_blooming" else 0) for k in
+            ("defect_hot_pixels", "defect_fixed_pixels", "defect_saturated_pixels", "defect_warm_clusters",
+             "defect_hot_columns", "defect_cold_columns", "defect_trail_fraction", "defect_cosmics_per_frame",
+             "defect_full_well_e", "defect_blooming", "defect_vignetting", "defect_glow_e_per_s",
+             "defect_bias_jitter_adu")}
+    for c in (cfg.replace(defects="none"), cfg.replace(defects="harsh", **zero)):
+        assert not c.defects_active
+        d1, t1 = SessionSimulator(c).render(0)
+        assert np.array_equal(d0, d1) and t0 == t1
+
+
+def test_defect_streams_are_new_purposes():
+    """Every defect kind draws from its own stream, none of them an existing one's."""
+    import re
+    import inspect
+    import dzc.simulate as sim_mod
+
+    names = set(re.findall(r'_rng\("([a-z_]+)"', inspect.getsource(sim_mod)))
+    assert {"instrument", "seeing", "faint", "sensor", "cloud", "cosmic", "pixels"} <= names
+    assert {n for n in names if n.startswith("defect_")} >= {"defect_hot", "defect_fixed", "defect_warm",
+                                                          "defect_columns", "defect_glow", "defect_bias",
+                                                          "defect_trail_frames", "defect_trail", "defect_cosmic",
+                                                          "defect_noise"}
+    code = [sum((k + 1) * ord(ch) for k, ch in enumerate(n)) for n in names]
+    assert len(set(code)) == len(code)
+
+
+def test_harsh_minimum_counts_on_both_presets():
+    for preset in ("small", "kaf16803"):
+        p = SimConfig.preset(preset, defects="harsh").defect_params()
+        assert p["defect_hot_pixels"] + p["defect_fixed_pixels"] + p["defect_saturated_pixels"] >= 1500
+        assert p["defect_fixed_pixels"] > 0 and p["defect_saturated_pixels"] > 0 and p["defect_warm_clusters"] > 0
+        assert p["defect_hot_columns"] == 3 and p["defect_trails_per_frame"] == 2
+        assert p["defect_trail_fraction"] == 0.25 and p["defect_cosmics_per_frame"] == 60
+        assert p["defect_blooming"] and p["defect_vignetting"] > 0 and p["defect_glow_e_per_s"] > 0
+        assert p["defect_bias_jitter_adu"] > 0
+        t = SimConfig.preset(preset, defects="typical").defect_params()
+        assert 100 <= t["defect_hot_pixels"] + t["defect_fixed_pixels"] + t["defect_saturated_pixels"] < 1000
+        assert t["defect_hot_columns"] == 1 and 15 <= t["defect_cosmics_per_frame"] <= 20
+    kaf = SimConfig.preset("kaf16803", defects="harsh").defect_params()
+    assert kaf["defect_hot_pixels"] > SimConfig.preset("small", defects="harsh").defect_params()["defect_hot_pixels"]
+    # a --set value overrides the preset's
+    assert SimConfig.preset("small", defects="harsh", defect_hot_pixels=7).defect_params()["defect_hot_pixels"] == 7
+
+
+def test_harsh_frames_have_the_defects(harsh_pair):
+    sn, sh = harsh_pair
+    d = sh.defects_truth()
+    hp = d["hot_pixels"]
+    assert len(hp["x_px"]) >= 1500 and {"dark", "fixed", "saturated"} == set(hp["kind"])
+    assert len(d["hot_columns"]) == 3 and len(d["cold_columns"]) == 1 and len(d["warm_clusters"]["x0_px"]) >= 30
+    assert len(d["trail_frames"]) == 4  # a quarter of the 16 frames
+    assert d["vignetting"]["corner_falloff"] > 0 and d["glow"]["peak_e"] > 0 and any(d["bias_offset_adu"])
+    assert d["full_well_e"] < sh.cfg.full_well_e and d["blooming"]
+    for i in (0, d["trail_frames"][0]):
+        data, ft = sh.render(i)
+        fd = ft["defects"]
+        assert fd["cosmics"]["source"].count("defect") >= 40
+        assert fd["bias_offset_adu"] == d["bias_offset_adu"][i]
+        assert sum(r["star_index"] is not None and r["bleeding"] for r in fd["bleeding"]) >= 1
+        assert (data == 65535).sum() >= 120
+    # the frame header says nothing about the defects (nor SATURATE)
+    h = sh.header(0)
+    assert h == sn.header(0) and "SATURATE" not in h
+
+
+def test_fixed_level_pixels_are_constant(harsh_pair):
+    _, sh = harsh_pair
+    d = sh.defects_truth()["hot_pixels"]
+    kind = np.array(d["kind"])
+    x, y = np.array(d["x_px"]), np.array(d["y_px"])
+    fixed, sat = kind == "fixed", kind == "saturated"
+    level = np.array([v if v is not None else -1 for v in d["level_adu"]])
+    assert np.all((level[fixed] >= 52000) & (level[fixed] <= 60000)) and np.all(level[sat] == 65535)
+    assert len(set(level[fixed].tolist())) > 10  # each pixel its own level
+    for i in (1, 2):
+        data, _ = sh.render(i)
+        assert np.array_equal(data[y[fixed], x[fixed]], level[fixed])
+        assert np.all(data[y[sat], x[sat]] == 65535)
+
+
+def test_hot_and_cold_columns(harsh_pair):
+    _, sh = harsh_pair
+    data, ft = sh.render(1)
+    img = data.astype(float)
+    d = sh.defects_truth()
+    for c in d["hot_columns"]:
+        ys = np.s_[c["y_start_px"]:c["y_end_px"] + 1]
+        raised = np.median(img[ys, c["x_px"]]) - np.median(np.concatenate([img[ys, c["x_px"] - 2], img[ys, c["x_px"] + 2]]))
+        assert raised == pytest.approx(c["offset_adu"], abs=3)
+        if c["y_start_px"] > 10:  # a partial column: normal below its start
+            below = np.median(img[:c["y_start_px"], c["x_px"]]) - np.median(img[:c["y_start_px"], c["x_px"] + 2])
+            assert abs(below) < 3
+    for c in d["cold_columns"]:
+        ys = np.s_[c["y_start_px"]:c["y_end_px"] + 1]
+        level0 = sh.cfg.bias_adu + ft["defects"]["bias_offset_adu"]
+        assert np.median(img[ys, c["x_px"]]) - level0 < 0.5 * (np.median(img[ys, c["x_px"] + 2]) - level0)
+
+
+def test_bleeding_star_gives_a_column_of_saturated_pixels():
+    """Without anti-blooming a star above the full well spills along its column, up and down;
+    with it (defect_blooming false) the saturated core stays compact."""
+    cfg = small(faint_mag_max=11.0, seed=6, defects="harsh", **LOCAL_ONLY)
+    sim = SessionSimulator(cfg)
+    data, ft = sim.render(0)
+    regions = [r for r in ft["defects"]["bleeding"] if r["star_index"] is not None]
+    r = max(regions, key=lambda r: r["flux_e"])
+    fw = sim.defect_full_well_e
+    assert r["flux_e"] > 10 * fw
+    height, width = r["y_max_px"] - r["y_min_px"] + 1, r["x_max_px"] - r["x_min_px"] + 1
+    assert height >= 6 and height > width + 3
+    col = int(round(r["x_px"]))
+    seg = data[r["y_min_px"]:r["y_max_px"] + 1, col].astype(float)
+    full = cfg.bias_adu + fw / cfg.gain_e_per_adu
+    noise = cfg.read_noise_e / cfg.gain_e_per_adu
+    run = np.abs(seg - full) < 5 * noise  # saturated: the full well + read noise
+    assert run.sum() >= 5
+    assert r["y_min_px"] < r["y_px"] - 2 and r["y_max_px"] > r["y_px"] + 2  # up and down
+    # the same star with anti-blooming: clipped at the full well, no spill
+    data2, ft2 = SessionSimulator(cfg.replace(defect_blooming=False)).render(0)
+    r2 = [q for q in ft2["defects"]["bleeding"] if q["star_index"] == r["star_index"]][0]
+    assert r2["y_max_px"] - r2["y_min_px"] + 1 <= width + 2 and not r2["bleeding"]
+
+
+def test_twin_without_defects_is_identical_away_from_them(harsh_pair):
+    """harsh and none with the same seed: the same stars, geometry, epochs, header; with only
+    the local defects the pixels are identical wherever no defect lies; with the smooth ones
+    (vignetting, glow, bias offset) the same random numbers still decide most pixels."""
+    sn, _ = harsh_pair
+    sl = SessionSimulator(sn.cfg.replace(defects="harsh", **LOCAL_ONLY))
+    for i in (0, sl.trail_frames[0]):
+        dn, tn = sn.render(i)
+        dl, tl = sl.render(i)
+        assert tn["stars"] == tl["stars"] and sn.header(i, tn) == sl.header(i, tl)
+        assert {k: v for k, v in tn.items() if k not in ("defects", "stars")} == \
+            {k: v for k, v in tl.items() if k not in ("defects", "stars")}
+        m = _defect_mask(sl, tl)
+        assert 0.005 < m.mean() < 0.2
+        assert np.array_equal(dn[~m], dl[~m])
+        assert (dn[m] != dl[m]).mean() > 0.5
+    _, sh = harsh_pair
+    dn, tn = sn.render(0)
+    dh, th = sh.render(0)
+    assert tn["stars"] == th["stars"]
+    c = np.s_[412:612, 412:612]  # the centre: hardly vignetted, far from the glow
+    m = _defect_mask(sh, th)[c]
+    same = (dh[c].astype(int) - th["defects"]["bias_offset_adu"] == dn[c].astype(int))[~m]
+    assert same.mean() > 0.6
+
+
+def test_vignetting_dims_sky_and_stars():
+    cfg = small(faint_mag_max=11.0, seed=6)
+    sn, sv = SessionSimulator(cfg), SessionSimulator(cfg.replace(defect_vignetting=0.25))
+    (dn, tn), (dv, tv) = sn.render(0), sv.render(0)
+    st = tn["stars"]
+    x, y, f = np.array(st["x_px"]), np.array(st["y_px"]), np.array(st["flux_e"])
+    vg = sv.defects_truth()["vignetting"]
+    v = 1 - vg["k_per_px2"] * ((x - vg["center_x_px"]) ** 2 + (y - vg["center_y_px"]) ** 2)
+    g, b = cfg.gain_e_per_adu, cfg.bias_adu
+    good, *_ = _isolated(tn, cfg.fwhm_px, cfg.nx, 15)
+    good = [i for i in good if 3e4 < f[i] < 2e5]
+    assert len(good) >= 5
+    for i in good:
+        xi, yi = int(round(x[i])), int(round(y[i]))
+        w = np.s_[yi - 6:yi + 7, xi - 6:xi + 7]
+        ratio = ((dv[w] - b) * g).sum() / ((dn[w].astype(float) - b) * g).sum()
+        assert ratio == pytest.approx(v[i], abs=0.02)
+    corner = np.s_[0:80, 0:80]
+    sky = (dv[corner].astype(float) - b) * g
+    sky = sky[np.abs(sky - np.median(sky)) < 5 * 20]
+    lam = sv._defect_noise.lmap[corner].mean()
+    assert sky.mean() == pytest.approx(lam, abs=5 * 20 / math.sqrt(sky.size))
+    assert lam < 0.85 * sn.sky_e
+
+
+def test_trails_only_on_the_listed_frames(harsh_pair):
+    sn, sh = harsh_pair
+    listed = sh.defects_truth()["trail_frames"]
+    others = [i for i in range(sh.n) if i not in listed]
+    g = sh.cfg.gain_e_per_adu
+    for i in (listed[0], listed[-1], others[0]):
+        dn, _ = sn.render(i)
+        dh, th = sh.render(i)
+        tr = th["defects"]["trails"]
+        if i not in listed:
+            assert tr == []
+            continue
+        assert len(tr) == 2
+        for t in tr:
+            # the trail crosses the frame: its end points lie on the edges
+            for x, y in ((t["x0_px"], t["y0_px"]), (t["x1_px"], t["y1_px"])):
+                assert min(abs(x + 0.5), abs(x - 1023.5), abs(y + 0.5), abs(y - 1023.5)) < 1e-6
+            s = np.linspace(0.1, 0.9, 60)
+            px = np.rint(t["x0_px"] + s * (t["x1_px"] - t["x0_px"])).astype(int)
+            py = np.rint(t["y0_px"] + s * (t["y1_px"] - t["y0_px"])).astype(int)
+            gain = np.median((dh[py, px].astype(float) - dn[py, px]) * g)
+            assert gain > 0.3 * t["e_per_px"] / (math.sqrt(2 * math.pi) * t["sigma_px"])
+
+
+def test_cli_defects(tmp_path, capsys):
+    from dzc.cli import main
+
+    out = tmp_path / "h"
+    rc = main(["-q", "simulate", str(out), "--preset", "small", "--defects", "harsh", "--catalog", "synthetic",
+               "--frames", "2", "--set", "faint_mag_max=10", "--set", "defect_cosmics_per_frame=30"])
+    assert rc == 0
+    truth = json.loads((out / "truth.json").read_text())
+    d = truth["defects"]
+    assert d["preset"] == "harsh" and truth["config"]["defects"] == "harsh"
+    assert d["parameters"]["defect_cosmics_per_frame"] == 30.0 and len(d["hot_pixels"]["x_px"]) >= 1500
+    for f in truth["frames"]:
+        assert {"bias_offset_adu", "trails", "cosmics", "bleeding"} <= set(f["defects"])
+    capsys.readouterr()
+    for argv, word in (["--defects", "nasty"], "defects"), (["--set", "defect_hot_pixels=-5"], "defect_hot_pixels"), \
+            (["--defects", "typical", "--noise-free"], "defects"):
+        rc = main(["simulate", str(tmp_path / "t"), "--preset", "small", *argv])
+        err = capsys.readouterr().err
+        assert rc == 2 and err.startswith("dzc: error:") and word in err and err.count("\n") == 1

@@ -626,6 +626,22 @@ def _normal_equations(V, Wt, ny, nx, F, Ex, Ey, dEx, dEy, sEx, sEy, var0, inv_ga
 
 
 @njit(cache=True, nogil=True)
+def _side_sharp(V, Wt, ja, ia, jb, ib, pv):
+    """1 - (mean of the usable pixels of the two) / pv; NaN when neither is usable."""
+    s = 0.0
+    n = 0
+    if Wt[ja, ia] > 0:
+        s += V[ja, ia]
+        n += 1
+    if Wt[jb, ib] > 0:
+        s += V[jb, ib]
+        n += 1
+    if n == 0:
+        return np.nan
+    return 1.0 - (s / n) / pv
+
+
+@njit(cache=True, nogil=True)
 def measure(data, grid, ycent, xcent, noise, cell, cy, cx, gfirst, glast, sat, gain, s0, h_base,
             edge_px, mfirst, mlast, mky, mkx):
     """Measure each candidate (cy, cx) on a window around it.
@@ -674,8 +690,8 @@ def measure(data, grid, ycent, xcent, noise, cell, cy, cx, gfirst, glast, sat, g
         var0 = rms * rms
         # extent of the saturated core (if any) widens the window
         h = h_base
+        ext = 0
         if data[yc, xc] >= sat:
-            ext = 0
             for d in range(1, hmax):
                 if (xc + d < W and data[yc, xc + d] >= sat) or (xc - d >= 0 and data[yc, xc - d] >= sat) \
                         or (yc + d < H and data[yc + d, xc] >= sat) or (yc - d >= 0 and data[yc - d, xc] >= sat):
@@ -733,9 +749,12 @@ def measure(data, grid, ycent, xcent, noise, cell, cy, cx, gfirst, glast, sat, g
                             break
                     if v >= sat:
                         use = 0.0
-                        nsat += 1
-                        sxs += xx
-                        sys_ += yy
+                        # the star's own saturated core only (a hot pixel elsewhere in the
+                        # window carries no weight but does not make the star saturated)
+                        if abs(yy - yc) <= ext + 1 and abs(xx - xc) <= ext + 1:
+                            nsat += 1
+                            sxs += xx
+                            sys_ += yy
                 if g1 - g0 > 1 and use > 0.0:
                     d0 = (yy - yc) ** 2 + (xx - xc) ** 2
                     for q in range(g0, g1):
@@ -763,9 +782,10 @@ def measure(data, grid, ycent, xcent, noise, cell, cy, cx, gfirst, glast, sat, g
                     jp = j
                     ip = i
         if pv > 0:
-            shx = 1.0 - 0.5 * (V[jp, ip - 1] + V[jp, ip + 1]) / pv
-            shy = 1.0 - 0.5 * (V[jp - 1, ip] + V[jp + 1, ip]) / pv
-            sharp = max(shx, shy)
+            # from the usable neighbours only (a masked neighbour is no evidence of sharpness)
+            shx = _side_sharp(V, Wt, jp, ip - 1, jp, ip + 1, pv)
+            shy = _side_sharp(V, Wt, jp - 1, ip, jp + 1, ip, pv)
+            sharp = max(shx, shy) if shx == shx and shy == shy else (shx if shx == shx else shy)
         # initial guess: 3x3 moments about the candidate pixel
         sw = 0.0
         mx = 0.0

@@ -358,6 +358,11 @@ def _measure(arr, g: _Grid, ys, xs, group, sat, gain, sigma_px, h, masks=None):
                     mfirst[order].astype(np.int64), mlast[order].astype(np.int64), my, mx)
     out = np.empty_like(res)
     out[order] = res
+    if math.isfinite(sat):
+        # "saturated" is the star's own core: saturated pixels elsewhere in the window (a hot
+        # pixel, a neighbour's core) carry no weight in the fit but do not make it saturated
+        w = _windows(arr, ys, xs, 1)
+        out[:, 11] = np.where(np.isnan(w), False, w >= sat).reshape(n, -1).sum(axis=1)
     return out
 
 
@@ -514,19 +519,21 @@ def _saturation_level(arr: np.ndarray, g: _Grid, ys, xs, S, gain, threshold_sigm
 def _saturated_objects(arr, g: _Grid, ys, xs, sat: float):
     """Saturated candidates: which are defects, which share one clipped area, and its core pixel.
 
-    Returns ``(defect, region, core_y, core_x)`` per candidate: ``defect`` when the saturated
+    Returns ``(defect, region, core_y, core_x, centroid)`` per candidate: ``defect`` when the saturated
     area has no PSF wings (its brightest unsaturated neighbour is below
     :data:`_SATURATED_WING_FRACTION` of the saturation level: a hot pixel or warm cluster),
     ``region`` an id shared by the candidates of one connected saturated area (a star that
     bleeds along its column gives several maxima), and the area's core: the row where it is
-    widest (the star's centre row for charge that spills both ways), its middle column.
+    widest (the star's centre row for charge that spills both ways), its middle column; and
+    ``centroid`` (x, y, number of pixels) of the saturated area (NaN for lone pixels).
     """
     n = ys.size
     defect = np.zeros(n, bool)
     region = np.arange(n)
     cy, cx = ys.astype(np.int64).copy(), xs.astype(np.int64).copy()
+    centroid = np.full((n, 3), np.nan)
     if n == 0:
-        return defect, region, cy, cx
+        return defect, region, cy, cx, centroid
     H, W = arr.shape
     bkg = _bkg_at(g, cy, cx)
     wing_min = bkg + _SATURATED_WING_FRACTION * (sat - bkg)
@@ -556,20 +563,21 @@ def _saturated_objects(arr, g: _Grid, ys, xs, sat: float):
         ring = ndimage.binary_dilation(P, structure=np.ones((3, 3), bool)) & ~P
         ring_vals = cut[ring].astype(np.float64)
         ring_vals = ring_vals[np.isfinite(ring_vals)]
-        if ring_vals.size and ring_vals.max() < wing_min[k] and P.sum() <= 9:
-            defect[k] = True
+        if P.sum() <= 9 and np.count_nonzero(ring_vals >= wing_min[k]) < 3:
+            defect[k] = True   # a PSF's saturated core has wings all round; a defect at most one bright neighbour
         rows, counts = np.unique(py, return_counts=True)
         widest = rows[counts == counts.max()]
         r0 = int(widest[len(widest) // 2])
         cy[k] = r0 + y0
         cx[k] = int(round(float(np.mean(px[py == r0])))) + x0
-    return defect, region, cy, cx
+        centroid[k] = (float(np.mean(px)) + x0, float(np.mean(py)) + y0, float(P.sum()))
+    return defect, region, cy, cx, centroid
 
 
 def _saturated_defects(arr, g: _Grid, ys, xs, sat: float, r: int):
     """Candidates whose box holds saturated pixels without PSF wings: hot pixels and clusters of
-    up to 3 saturated pixels whose unsaturated neighbours are below
-    :data:`_SATURATED_WING_FRACTION` of the saturation level.  ``r``: half size of the detection
+    up to 3 x 3 saturated pixels with fewer than 3 unsaturated neighbours above
+    :data:`_SATURATED_WING_FRACTION` of the saturation level (a saturated star has wings all round).  ``r``: half size of the detection
     box (a candidate is within r of its brightest pixel).  Returns (per candidate True for such
     a defect, rows, columns of the saturated pixels of those defects)."""
     lone = np.zeros(ys.size, bool)
@@ -589,13 +597,66 @@ def _saturated_defects(arr, g: _Grid, ys, xs, sat: float, r: int):
     outer_sat = satw[:, ~inner].any(axis=1)
     bkg = _bkg_at(g, ys[on], xs[on])
     ring = ndimage.binary_dilation(satw, structure=np.ones((1, 3, 3), bool)) & ~satw
-    nb = np.where(ring, np.nan_to_num(w, nan=-np.inf), -np.inf).reshape(on.size, -1).max(axis=1)
-    d = (n_in <= 3) & ~outer_sat & (nb < bkg + _SATURATED_WING_FRACTION * (sat - bkg))
+    wing_min = bkg + _SATURATED_WING_FRACTION * (sat - bkg)
+    n_wing = (ring & (np.nan_to_num(w, nan=-np.inf) >= wing_min[:, None, None])).reshape(on.size, -1).sum(axis=1)
+    d = (n_in <= 9) & ~outer_sat & (n_wing < 3)
     lone[on[d]] = True
     k, jj, ii = np.nonzero(satw[d])
     yx = np.column_stack([ys[on[d]][k] + jj - h, xs[on[d]][k] + ii - h]).astype(np.int64)
     yx = np.unique(yx, axis=0) if yx.size else np.zeros((0, 2), np.int64)
     return lone, yx[:, 0].copy(), yx[:, 1].copy()
+
+
+def _sharp_pixels(arr, g: _Grid, ys, xs, r: int, sigma: float, gain: float, k_sigma: float = 8.0):
+    """Hot pixels at any level next to the candidates: pixels far above the background
+    (``k_sigma`` rms) whose brightest neighbour (of 8) is, by 4 sigma of its noise, below 80 % of
+    what the PSF's nearest pixel holds (``1 - sharpness`` of the pixel-integrated Gaussian times
+    the pixel).  A star's peak has a neighbour that bright wherever its centre lies; a hot pixel,
+    also one in a star's wing, stands far above its neighbours.  Returns the (rows, columns) of
+    such pixels within ``r + 1`` of a candidate."""
+    none = np.zeros(0, np.int64)
+    if ys.size == 0:
+        return none, none
+    h = r + 2
+    w = _windows(arr, ys, xs, h)
+    bkg = _bkg_at(g, ys, xs)[:, None, None]
+    rms = _cell_rms(g, ys, xs)[:, None, None]
+    e = np.nan_to_num(w - bkg, nan=-np.inf)
+    q = 0.8 * (1.0 - float(K.gaussian_sharpness(sigma)))
+    # brightest of the 8 neighbours of every inner pixel
+    nb = np.full((ys.size, 2 * h - 1, 2 * h - 1), -np.inf)
+    for dj in (-1, 0, 1):
+        for di in (-1, 0, 1):
+            if dj or di:
+                nb = np.maximum(nb, e[:, 1 + dj: 2 * h + dj, 1 + di: 2 * h + di])
+    c = e[:, 1:-1, 1:-1]
+    nb0 = np.maximum(nb, 0.0)
+    noise_nb = np.sqrt(rms**2 + (nb0 / gain if gain > 0 else 0.0))
+    hot = (c > k_sigma * rms) & (q * c - nb0 > 4.0 * noise_nb)
+    k, jj, ii = np.nonzero(hot)
+    if k.size == 0:
+        return none, none
+    yx = np.unique(np.column_stack([ys[k] + jj - (h - 1), xs[k] + ii - (h - 1)]).astype(np.int64), axis=0)
+    return yx[:, 0].copy(), yx[:, 1].copy()
+
+
+def _only_defect(arr, g: _Grid, ys, xs, S, r: int, masks, threshold_sigma: float) -> np.ndarray:
+    """Candidates whose box sum falls below the detection threshold without the masked pixels."""
+    my, mx = masks
+    lists = cKDTree(np.column_stack([my, mx]).astype(float)).query_ball_point(
+        np.column_stack([ys, xs]).astype(float), r=r * math.sqrt(2.0) + 0.01)
+    counts = np.fromiter((len(li) for li in lists), np.int64, len(lists))
+    out = np.zeros(ys.size, bool)
+    if counts.sum() == 0:
+        return out
+    q = np.fromiter((i for li in lists for i in li), np.int64, int(counts.sum()))
+    k = np.repeat(np.arange(ys.size), counts)
+    inbox = (np.abs(my[q] - ys[k]) <= r) & (np.abs(mx[q] - xs[k]) <= r)
+    q, k = q[inbox], k[inbox]
+    v = np.nan_to_num(arr[my[q], mx[q]].astype(np.float64) - _bkg_at(g, my[q], mx[q]))
+    rest = S - np.bincount(k, weights=v, minlength=ys.size)
+    hit = np.bincount(k, minlength=ys.size) > 0
+    return hit & (rest < threshold_sigma * (2 * r + 1) * _cell_rms(g, ys, xs))
 
 
 def _masks_near(ys, xs, masks, h: int):
@@ -622,7 +683,7 @@ def _settle_saturated(arr, g: _Grid, res, ys, xs, S, group, sat, gain, sigma, h)
     so = np.flatnonzero(res[:, 11] > 0)
     if so.size == 0:
         return defect_out
-    defect, region, cy, cx = _saturated_objects(arr, g, ys[so], xs[so], sat)
+    defect, region, cy, cx, centroid = _saturated_objects(arr, g, ys[so], xs[so], sat)
     defect_out[so[defect]] = True
     live = np.flatnonzero(~defect)
     redo = []
@@ -638,6 +699,19 @@ def _settle_saturated(arr, g: _Grid, res, ys, xs, S, group, sat, gain, sigma, h)
         redo = np.asarray(redo)
         res[so[redo]] = _measure(arr, g, cy[redo], cx[redo], np.full(redo.size, -1), sat, gain, sigma, h)
         group[so[redo]] = -1
+    # a clipped area of >= 5 pixels leaves too little of the PSF for a fit: the star is at the
+    # centre of the area (clipping is symmetric about the star; so is bleeding up and down the
+    # column); its uncertainty is a good part of a pixel (the solver down-weights it further)
+    big = np.flatnonzero(~defect & (res[so, 9] != 3) & (centroid[:, 2] >= _PLATEAU_MIN_PX))
+    if big.size:
+        rows_ = so[big]
+        res[rows_, 0] = centroid[big, 0]
+        res[rows_, 1] = centroid[big, 1]
+        res[rows_, 2] = np.maximum(np.nan_to_num(res[rows_, 2], nan=0.0), 0.3)
+        res[rows_, 3] = np.maximum(np.nan_to_num(res[rows_, 3], nan=0.0), 0.3)
+        res[rows_, 9] = 2
+        bad_flux = ~(res[rows_, 4] > 0)
+        res[rows_[bad_flux], 4] = 1.0
     return defect_out
 
 
@@ -647,8 +721,8 @@ def _find_lines(ys, xs, fwhm: float, shape, saturated=None):
     Along a trail the noise gives a local maximum every few pixels; stars are far apart.  Maxima
     closer than 2.5 FWHM are linked; a linked group at least 10 FWHM long and thin (its minor
     axis under 0.8 FWHM, 10 times shorter than its length) is a line segment; segments on one
-    line (within 2° and 2 FWHM) are joined.  A group that holds a saturated maximum and runs
-    along a column is a star bleeding, not a line.  Returns a list of ``(x0, y0, dx, dy, half_width_px)``:
+    line are joined (the union stays thin).  A group along a column whose maxima are mostly
+    saturated is a star bleeding, not a line.  Returns a list of ``(x0, y0, dx, dy, half_width_px)``:
     a point of the line, its unit direction and the half width of the band to mask.
     """
     n = ys.size
@@ -678,8 +752,8 @@ def _find_lines(ys, xs, fwhm: float, shape, saturated=None):
         minor = math.sqrt(max(float(evals[0]), 0.0))
         if length < 10.0 * fwhm or minor > max(1.0, 0.8 * fwhm) or length < 10.0 * max(minor, 0.3):
             continue
-        if saturated is not None and saturated[idx].any() and abs(d[0]) < 0.02:
-            continue  # a bleeding star
+        if saturated is not None and saturated[idx].mean() > 0.25 and abs(d[0]) < 0.02:
+            continue  # a bleeding star: its maxima lie on its saturated column
         segs.append([mu, d, idx])
     if not segs:
         return []
@@ -702,14 +776,64 @@ def _find_lines(ys, xs, fwhm: float, shape, saturated=None):
     out = []
     for _, _, idx in lines:
         p = pts[idx]
-        mu = p.mean(axis=0)
-        q = p - mu
-        evals, evecs = np.linalg.eigh(q.T @ q / len(p))
+        keep = np.ones(len(p), bool)
+        for _ in range(3):   # the line through its own maxima: stars linked to the chain are dropped
+            mu = p[keep].mean(axis=0)
+            q = p[keep] - mu
+            evals, evecs = np.linalg.eigh(q.T @ q / len(q))
+            perp = (p - mu) @ evecs[:, 0]
+            s_perp = 1.4826 * float(np.median(np.abs(perp[keep])))
+            new = np.abs(perp) <= max(3.0 * s_perp, 0.5)
+            if new.sum() < 6 or (new == keep).all():
+                break
+            keep = new
         d = evecs[:, 1]
-        perp = q @ evecs[:, 0]
-        hw = max(2.0 * fwhm, 1.5 * fwhm + 3.0 * float(np.std(perp)))
+        hw = 1.5 * fwhm + 3.0 * float(np.std(perp[keep]))
         out.append((float(mu[0]), float(mu[1]), float(d[0]), float(d[1]), hw))
     return out
+
+
+def _axis_aligned(line) -> bool:
+    """A line along a column or a row (a detector defect, not a trail)."""
+    return abs(line[2]) < 0.01 or abs(line[3]) < 0.01
+
+
+#: rows (columns) per block when a hot column (row) is levelled: partial columns are common
+_LEVEL_BLOCK_PX = 128
+
+
+def _level_lines(arr, det_arr, g: _Grid, lines):
+    """Subtract the offset of the columns (rows) under axis-aligned lines, block by block: the
+    median of ``data - background`` over 128 rows (columns), where it exceeds 5 times its error.
+    Returns ``(arr, det_arr, levelled)`` (float32 copies when anything was levelled)."""
+    H, W = arr.shape
+    todo = []
+    for x0, y0, dx, dy, hw in lines:
+        vertical = abs(dx) < 0.01
+        c0 = int(round(x0 if vertical else y0))
+        n_along = H if vertical else W
+        for c in range(c0 - 2, c0 + 3):
+            if not (0 <= c < (W if vertical else H)):
+                continue
+            for b0 in range(0, n_along, _LEVEL_BLOCK_PX):
+                b1 = min(n_along, b0 + _LEVEL_BLOCK_PX)
+                t = np.arange(b0, b1)
+                yy, xx = (t, np.full(t.size, c)) if vertical else (np.full(t.size, c), t)
+                v = arr[yy, xx].astype(np.float64) - _bkg_at(g, yy, xx)
+                off = float(np.nanmedian(v)) if np.isfinite(v).any() else 0.0
+                err = 1.25 * float(np.median(_cell_rms(g, yy, xx))) / math.sqrt(t.size)
+                if abs(off) > 5.0 * err:
+                    todo.append((yy, xx, off))
+    if not todo:
+        return arr, det_arr, False
+    same = det_arr is arr
+    arr = arr.astype(np.float32, copy=True)
+    det_arr = arr if same else det_arr.astype(np.float32, copy=True)
+    for yy, xx, off in todo:
+        arr[yy, xx] -= np.float32(off)
+        if not same:
+            det_arr[yy, xx] -= np.float32(off)
+    return arr, det_arr, True
 
 
 def _line_mask_rows(line, shape):
@@ -798,6 +922,12 @@ def extract(data, *, gain_e_per_adu=None, saturation_adu=None, threshold_sigma: 
     # trails and hot columns (found with the assumed FWHM first, so that their maxima cannot set
     # the PSF's width): their maxima are dropped, their band is masked (NaN) below
     lines = _find_lines(ys, xs, fwhm0, arr.shape, det_arr[ys, xs] >= sat) if ys.size else []
+    if any(_axis_aligned(ln) for ln in lines):
+        # hot (cold) columns and rows: levelled, not masked (stars across them stay whole)
+        arr, det_arr, levelled = _level_lines(arr, det_arr, g, [ln for ln in lines if _axis_aligned(ln)])
+        if levelled:
+            ys, xs, S, z, vmax, nmax, _ = _detect(det_arr, g, r, threshold_sigma)
+            lines = _find_lines(ys, xs, fwhm0, arr.shape, det_arr[ys, xs] >= sat) if ys.size else []
     if lines:
         on = _on_lines(ys, xs, lines)
         ys, xs, S, z = ys[~on], xs[~on], S[~on], z[~on]
@@ -830,12 +960,21 @@ def extract(data, *, gain_e_per_adu=None, saturation_adu=None, threshold_sigma: 
         return (empty, info) if return_info else empty
     h = _window_half(fwhm)
     # saturated hot pixels and small clusters: not candidates, and no weight in their neighbours' fits
+    # hot pixels at any level, and saturated hot pixels and small clusters: masked (no weight in
+    # any fit); a candidate that was only the defect is dropped (and searched again around below)
     masks = None
+    lone_yx = (ys[:0], xs[:0])
+    my, mx = _sharp_pixels(arr, g, ys, xs, r, sigma, gain)
+    lone = np.zeros(ys.size, bool)
     if sat < math.inf:
-        lone, my, mx = _saturated_defects(arr, g, ys, xs, sat, r)
-        if lone.any():
-            ys, xs, S, z = ys[~lone], xs[~lone], S[~lone], z[~lone]
-            masks = (my, mx)
+        lone, sy, sx = _saturated_defects(arr, g, ys, xs, sat, r)
+        my, mx = np.concatenate([my, sy]), np.concatenate([mx, sx])
+    if my.size:
+        masks = (my, mx)
+        lone |= _only_defect(arr, g, ys, xs, S, r, masks, threshold_sigma)
+    if lone.any():
+        lone_yx = (ys[lone], xs[lone])
+        ys, xs, S, z = ys[~lone], xs[~lone], S[~lone], z[~lone]
     thr_s = float(threshold_sigma) * (2 * r + 1) * g.noise
     keep, group, merged_into = _deblend(det_arr, g, r, ys, xs, S, sigma, thr_s, gain)
     del det_arr
@@ -847,9 +986,12 @@ def extract(data, *, gain_e_per_adu=None, saturation_adu=None, threshold_sigma: 
         suspect |= _settle_saturated(arr, g, res, ys[keep], xs[keep], S[keep], group, sat, gain, sigma, h)
     # stars hidden by a hot pixel or cosmic-ray hit (their own maximum merged into the artefact's,
     # or none left): mask the artefact's pixels, detect again around it and measure on the rest
-    sus_idx = keep[suspect]
+    # (the saturated defects dropped before the deblending too: a star's maximum can be hidden by one)
+    n_c = ys.size
+    ys_r, xs_r = np.concatenate([ys, lone_yx[0]]), np.concatenate([xs, lone_yx[1]])
+    sus_idx = np.concatenate([keep[suspect], np.arange(n_c, n_c + lone_yx[0].size)])
     if sus_idx.size:
-        res2, cand2 = _redetect(arr, g, r, threshold_sigma, ys, xs, keep, suspect, sus_idx, sat, gain, sigma, h)
+        res2, cand2 = _redetect(arr, g, r, threshold_sigma, ys_r, xs_r, keep, suspect, sus_idx, sat, gain, sigma, h)
         if res2.shape[0]:
             res = np.vstack([res, res2])
             suspect = np.concatenate([suspect, np.zeros(res2.shape[0], bool)])

@@ -35,6 +35,14 @@ The forward model is written independently of the solver (the solver is its inve
    sensor, cosmic rays, seeing-induced whole-frame image motion, cloud masks, tiltmeter and
    meteo keywords (see :mod:`dzc.simulate_render` for the pixel kernels).
 
+5. **Detector defects** (``defects``: none | typical | harsh, and the ``defect_*`` fields):
+   extra hot pixels, pixels stuck at a fixed level or at the ADC maximum, warm clusters, hot
+   and cold columns, satellite trails, more cosmic rays, bleeding of charge above a lower full
+   well, vignetting, amplifier glow and a bias offset per frame.  Each kind has its own random
+   stream, and the frame is rendered on top of its defect-free twin (the same session with
+   ``defects="none"``, which is bit-identical to the renderer without defects): pixels no
+   defect touches keep the twin's values exactly (see :class:`dzc.simulate_render.DefectNoise`).
+
 Conventions: pixel origin 0 = centre of the first pixel, x = column, y = row; east-positive
 longitudes; ITRS unit vectors.  Library errors are :class:`dzc.errors.DzcError`.
 """
@@ -86,6 +94,32 @@ PRESETS: dict[str, dict[str, Any]] = {
 }
 
 SCHEMES = ("cycle16", "cycle8", "pairs", "list")
+
+#: detector-defect presets (``SimConfig.defects``).  A count given as (per Mpx, minimum) scales
+#: with the sensor's pixel count: round(max(minimum, per_Mpx * Mpx)); every value can be
+#: overridden by the SimConfig field of the same name (``--set defect_hot_pixels=500``).
+DEFECT_PRESETS: dict[str, dict[str, Any]] = {
+    "none": dict(defect_hot_pixels=0, defect_hot_rate_e_per_s=0.0, defect_fixed_pixels=0,
+                 defect_saturated_pixels=0, defect_warm_clusters=0, defect_warm_rate_e_per_s=0.0,
+                 defect_hot_columns=0, defect_hot_column_adu=0.0, defect_cold_columns=0,
+                 defect_trail_fraction=0.0, defect_trails_per_frame=0, defect_trail_e_per_px=0.0,
+                 defect_cosmics_per_frame=0.0, defect_full_well_e=0.0, defect_blooming=False,
+                 defect_vignetting=0.0, defect_glow_e_per_s=0.0, defect_bias_jitter_adu=0.0),
+    "typical": dict(defect_hot_pixels=(15.0, 150), defect_hot_rate_e_per_s=200.0, defect_fixed_pixels=(3.0, 30),
+                    defect_saturated_pixels=(1.0, 8), defect_warm_clusters=(0.5, 5), defect_warm_rate_e_per_s=40.0,
+                    defect_hot_columns=1, defect_hot_column_adu=40.0, defect_cold_columns=0,
+                    defect_trail_fraction=0.1, defect_trails_per_frame=1, defect_trail_e_per_px=1500.0,
+                    defect_cosmics_per_frame=18.0, defect_full_well_e=0.0, defect_blooming=False,
+                    defect_vignetting=0.08, defect_glow_e_per_s=15.0, defect_bias_jitter_adu=2.0),
+    "harsh": dict(defect_hot_pixels=(100.0, 1100), defect_hot_rate_e_per_s=500.0, defect_fixed_pixels=(30.0, 300),
+                  defect_saturated_pixels=(10.0, 120), defect_warm_clusters=(3.0, 30), defect_warm_rate_e_per_s=150.0,
+                  defect_hot_columns=3, defect_hot_column_adu=150.0, defect_cold_columns=1,
+                  defect_trail_fraction=0.25, defect_trails_per_frame=2, defect_trail_e_per_px=3000.0,
+                  defect_cosmics_per_frame=60.0, defect_full_well_e=8000.0, defect_blooming=True,
+                  defect_vignetting=0.25, defect_glow_e_per_s=150.0, defect_bias_jitter_adu=8.0),
+}
+#: the SimConfig fields a defect preset sets (None in the config: take the preset's value)
+DEFECT_FIELDS = tuple(DEFECT_PRESETS["none"])
 
 
 @dataclass
@@ -166,6 +200,30 @@ class SimConfig:
     hot_pixel_fraction: float = 2e-5
     hot_pixel_rate_e_per_s: float = 300.0  # median dark rate of a hot pixel
     cosmic_rate_per_cm2_s: float = 0.02
+    # --- detector defects (docs/simulate.md): a preset, and its values (None: the preset's)
+    defects: str = "none"  # none | typical | harsh
+    defect_hot_pixels: int | None = None  # extra dark-rate hot pixels (count)
+    defect_hot_rate_e_per_s: float | None = None  # their median dark rate (lognormal, sigma 1)
+    defect_fixed_pixels: int | None = None  # hot pixels stuck at a constant level below the ADC ceiling
+    defect_fixed_level_min_adu: float = 52000.0  # ... level drawn uniformly (integer ADU) in [min, max]
+    defect_fixed_level_max_adu: float = 60000.0
+    defect_saturated_pixels: int | None = None  # pixels stuck at adc_max
+    defect_warm_clusters: int | None = None  # 2 x 2 / 3 x 3 groups of warm pixels
+    defect_warm_rate_e_per_s: float | None = None  # their dark rate (per pixel, x U(0.5, 1.5))
+    defect_hot_columns: int | None = None  # columns with a constant ADU offset (whole or partial)
+    defect_hot_column_adu: float | None = None  # the offset (per column x U(0.5, 1.5))
+    defect_cold_columns: int | None = None  # columns of reduced response
+    defect_cold_column_factor: float = 0.3  # ... the fraction of the signal above bias they keep
+    defect_trail_fraction: float | None = None  # fraction of the frames crossed by satellite/aircraft trails
+    defect_trails_per_frame: int | None = None  # trails on such a frame
+    defect_trail_e_per_px: float | None = None  # median trail brightness (e- per px of length, lognormal 0.5)
+    defect_cosmics_per_frame: float | None = None  # extra cosmic-ray tracks per frame (Poisson mean)
+    defect_full_well_e: float | None = None  # full well of the defect sensor (0: full_well_e)
+    defect_blooming: bool | None = None  # no anti-blooming: charge above the full well bleeds along the column
+    defect_vignetting: float | None = None  # fractional fall-off (sky and stars) at the sensor corner, quadratic in r
+    defect_glow_e_per_s: float | None = None  # amplifier glow at its corner (e-/s per px)
+    defect_glow_length: float = 0.1  # ... e-folding length, fraction of the sensor width
+    defect_bias_jitter_adu: float | None = None  # rms of the random bias offset per frame (integer ADU)
     # --- clouds (0-based frame indices)
     clouds: tuple[int, ...] = ()
     cloud_transmission: float = 0.0  # 0 opaque; e.g. 0.3 thin
@@ -201,6 +259,40 @@ class SimConfig:
             if isinstance(v, tuple):
                 d[k] = list(v)
         return d
+
+    # ------------------------------------------------------------------ defects
+    def defect_params(self) -> dict[str, Any]:
+        """The defect parameters in force: the preset's (counts scaled with the sensor's
+        pixel count), overridden by every field that is not None."""
+        if self.defects not in DEFECT_PRESETS:
+            raise DzcError(f"simulation option defects = {self.defects!r}: choose from {', '.join(DEFECT_PRESETS)}")
+        mpx = self.nx * self.ny / 1e6
+        out: dict[str, Any] = {}
+        for name, v in DEFECT_PRESETS[self.defects].items():
+            own = getattr(self, name)
+            if own is not None:
+                v = own
+            elif isinstance(v, tuple):
+                v = int(round(max(v[1], v[0] * mpx)))
+            out[name] = v
+        for name in ("defect_fixed_level_min_adu", "defect_fixed_level_max_adu", "defect_cold_column_factor",
+                     "defect_glow_length"):
+            out[name] = getattr(self, name)
+        return out
+
+    @property
+    def defects_active(self) -> bool:
+        """Whether any defect is rendered (False: exactly the defect-free renderer)."""
+        p = self.defect_params()
+        return any([
+            p["defect_hot_pixels"] > 0 and p["defect_hot_rate_e_per_s"] > 0,
+            p["defect_fixed_pixels"] > 0, p["defect_saturated_pixels"] > 0,
+            p["defect_warm_clusters"] > 0 and p["defect_warm_rate_e_per_s"] > 0,
+            p["defect_hot_columns"] > 0 and p["defect_hot_column_adu"] > 0, p["defect_cold_columns"] > 0,
+            p["defect_trail_fraction"] > 0 and p["defect_trails_per_frame"] > 0 and p["defect_trail_e_per_px"] > 0,
+            p["defect_cosmics_per_frame"] > 0, 0 < p["defect_full_well_e"] < self.full_well_e,
+            bool(p["defect_blooming"]), p["defect_vignetting"] > 0, p["defect_glow_e_per_s"] > 0,
+            p["defect_bias_jitter_adu"] > 0])
 
     # ------------------------------------------------------------------ derived values
     @property
@@ -315,6 +407,7 @@ class SimConfig:
         for c in self.clouds:
             if not 0 <= int(c) < n:
                 bad("clouds", f"frame index {c} is not among the {n} frames (0-based)")
+        self._check_defects(bad)
         if self.faint_mag_max > 22:
             bad("faint_mag_max", "at most G = 22")
         try:
@@ -325,6 +418,41 @@ class SimConfig:
                 Time(self.start_utc, scale="utc")
         except Exception:
             bad("start_utc", "not an ISO 8601 UTC epoch (YYYY-MM-DDThh:mm:ss)")
+
+
+    def _check_defects(self, bad) -> None:
+        if self.defects not in DEFECT_PRESETS:
+            bad("defects", f"unknown defect preset (choose from {', '.join(DEFECT_PRESETS)})")
+        for name in DEFECT_FIELDS:
+            v = getattr(self, name)
+            if v is None or name == "defect_blooming":
+                continue
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v >= 0):
+                bad(name, "must be a non-negative number")
+            if name in ("defect_hot_pixels", "defect_fixed_pixels", "defect_saturated_pixels", "defect_warm_clusters",
+                        "defect_hot_columns", "defect_cold_columns", "defect_trails_per_frame") and int(v) != v:
+                bad(name, "must be a whole number")
+        if self.defect_blooming is not None and not isinstance(self.defect_blooming, bool):
+            bad("defect_blooming", "must be true or false")
+        if self.defect_trail_fraction is not None and self.defect_trail_fraction > 1:
+            bad("defect_trail_fraction", "must be within [0, 1]")
+        if self.defect_vignetting is not None and self.defect_vignetting >= 1:
+            bad("defect_vignetting", "must be within [0, 1)")
+        if not 0.0 <= self.defect_cold_column_factor <= 1.0:
+            bad("defect_cold_column_factor", "must be within [0, 1]")
+        if not (math.isfinite(self.defect_glow_length) and self.defect_glow_length > 0):
+            bad("defect_glow_length", "must be a positive number")
+        if not self.bias_adu < self.defect_fixed_level_min_adu <= self.defect_fixed_level_max_adu <= self.adc_max:
+            bad("defect_fixed_level_min_adu", "need bias_adu < defect_fixed_level_min_adu <= "
+                                              "defect_fixed_level_max_adu <= adc_max")
+        p = self.defect_params()
+        npx = int(self.nx) * int(self.ny)
+        if p["defect_hot_pixels"] + p["defect_fixed_pixels"] + p["defect_saturated_pixels"] > npx // 4:
+            bad("defect_hot_pixels", "hot, fixed and saturated pixels together exceed a quarter of the sensor")
+        if p["defect_hot_columns"] + p["defect_cold_columns"] > int(self.nx) // 4:
+            bad("defect_hot_columns", "hot and cold columns together exceed a quarter of the columns")
+        if self.noise_free and self.defects_active:
+            bad("defects", "detector defects are not rendered in noise-free mode (use defects none)")
 
 
 def standard_pressure_hpa(height_m: float) -> float:
@@ -590,6 +718,8 @@ class SessionSimulator:
         a = self.sky_e + cfg.dark_e_per_s * cfg.exptime_s - bx * (cfg.nx - 1) / 2 - by * (cfg.ny - 1) / 2
         self.sky_plane = (a, bx, by)
         self._noise = None
+        self._defect_noise = None
+        self._setup_defects()
 
     # ------------------------------------------------------------------ set-up helpers
     def _rng(self, purpose: str, i: int = 0) -> np.random.Generator:
@@ -829,19 +959,29 @@ class SessionSimulator:
                         hw[keep], rpsf[keep] + 1.0, rcore, psf, sigma_px, alpha, float(cfg.moffat_beta), nsub)
         tm["stars"] = time.perf_counter()
         n_cosmic = 0
+        cosmic_tracks: list = []
+        stars_only = None
+        if self.defects_on and not cfg.noise_free:
+            stars_only = self._defect_noise_model().work()[3]
+            np.copyto(stars_only, star_e)
         if not cfg.noise_free:
             np.add.at(star_e, (self.hot_y, self.hot_x), (self.hot_rate_e_per_s * cfg.exptime_s).astype(np.float32))
-            n_cosmic = self._cosmics(star_e, i)
+            n_cosmic = self._cosmics(star_e, i, record=cosmic_tracks)
         nm = self._noise_model()
         dtype = np.uint16 if cfg.dtype == "uint16" else np.float32
+        frame_defects = None
         if cfg.noise_free:
             data = nm.expected(star_e, dtype=dtype)
         else:
             seed = int(self._rng("pixels", i).integers(0, 2**32 - 1))
-            if dtype == np.uint16:
+            if self.defects_on:
+                data, frame_defects = self._render_defects(i, star_e, stars_only, seed, dtype, cosmic_tracks)
+            elif dtype == np.uint16:
                 data = nm.expose(star_e, seed, dtype=np.uint16)
             else:
                 data = nm.expose(star_e, seed, dtype=np.float32)
+        if frame_defects is None:
+            frame_defects = self._frame_defects_record(i, [], cosmic_tracks, [], [])
         tm["noise"] = time.perf_counter()
         geo = self.frame_geometry(i)
         gi = sel[keep]
@@ -860,7 +1000,9 @@ class SessionSimulator:
                  "trail_substeps": int(tx.shape[1]), "cosmic_rays": n_cosmic, "cloud": cloud,
                  "zenith_ra_deg": float(self.zenith_ra_deg[i]), "zenith_dec_deg": float(self.zenith_dec_deg[i]),
                  "n_stars": len(keep), "n_catalog_stars": int(self.star_in_cat[gi].sum()),
-                 "stars": stars}
+                 "stars": stars, "defects": frame_defects}
+        if frame_defects.get("bleeding"):
+            self._bleeding_stars(frame_defects["bleeding"], mean_x[keep], mean_y[keep], flux[keep], stars)
         tm["truth"] = time.perf_counter()
         keys = list(tm)
         #: seconds spent in the stages of the last render (apparent places, star stamps, noise, truth)
@@ -868,8 +1010,9 @@ class SessionSimulator:
         self.last_timing_s["total"] = tm["truth"] - tm["start"]
         return data, truth
 
-    def _cosmics(self, star_e, i) -> int:
-        """Cosmic-ray tracks (straight, 0–15 px long, ~1500 e- per px) added to ``star_e``."""
+    def _cosmics(self, star_e, i, record=None) -> int:
+        """Cosmic-ray tracks (straight, 0–15 px long, ~1500 e- per px) added to ``star_e``;
+        ``record`` (a list) receives each track's (pixels x, pixels y, electrons)."""
         cfg = self.cfg
         rng = self._rng("cosmic", i)
         area_cm2 = cfg.nx * cfg.pixel_size_x_um * cfg.ny * cfg.pixel_size_y_um * 1e-8
@@ -883,7 +1026,284 @@ class SessionSimulator:
             yy = np.clip(np.rint(y0 + t * math.sin(ang)), 0, cfg.ny - 1).astype(int)
             dep = rng.lognormal(math.log(1500.0), 0.5) / 2 * np.ones(k)
             np.add.at(star_e, (yy, xx), dep.astype(np.float32))
+            if record is not None:
+                record.append((xx, yy, float(dep.sum())))
         return n
+
+    # ------------------------------------------------------------------ detector defects
+    def _setup_defects(self):
+        """The defects fixed on the sensor for the session, each kind from its own stream."""
+        cfg = self.cfg
+        p = self.defect_params = cfg.defect_params()
+        self.defects_on = cfg.defects_active
+        if not self.defects_on:  # nothing rendered, nothing listed
+            p = {**p, **{k: 0 for k in ("defect_hot_pixels", "defect_fixed_pixels", "defect_saturated_pixels",
+                                        "defect_warm_clusters", "defect_hot_columns", "defect_cold_columns",
+                                        "defect_trail_fraction")}}
+        nx, ny, npx = cfg.nx, cfg.ny, cfg.nx * cfg.ny
+        # extra dark-rate hot pixels
+        rng = self._rng("defect_hot")
+        n = int(p["defect_hot_pixels"])
+        idx = rng.choice(npx, size=n, replace=False) if n else np.zeros(0, np.int64)
+        self.dhot_y, self.dhot_x = np.divmod(idx, nx)
+        self.dhot_rate_e_per_s = float(p["defect_hot_rate_e_per_s"]) * rng.lognormal(0.0, 1.0, n)
+        # pixels stuck at a fixed level (below the ADC ceiling) or at adc_max
+        rng = self._rng("defect_fixed")
+        nf, ns = int(p["defect_fixed_pixels"]), int(p["defect_saturated_pixels"])
+        idx = rng.choice(npx, size=nf + ns, replace=False) if nf + ns else np.zeros(0, np.int64)
+        self.fixed_y, self.fixed_x = np.divmod(idx, nx)
+        lo, hi = math.ceil(cfg.defect_fixed_level_min_adu), math.floor(cfg.defect_fixed_level_max_adu)
+        self.fixed_level_adu = np.concatenate([rng.integers(lo, max(hi, lo) + 1, nf),
+                                               np.full(ns, int(cfg.adc_max))]).astype(np.int64)
+        # warm clusters (2 x 2 or 3 x 3)
+        rng = self._rng("defect_warm")
+        nw = int(p["defect_warm_clusters"])
+        size = np.where(rng.random(nw) < 0.6, 2, 3)
+        wx0 = rng.integers(0, nx - 2, nw) if nw else np.zeros(0, np.int64)
+        wy0 = rng.integers(0, ny - 2, nw) if nw else np.zeros(0, np.int64)
+        rate = float(p["defect_warm_rate_e_per_s"]) * rng.lognormal(0.0, 0.5, nw)
+        self.warm_clusters = {"x0_px": wx0.tolist(), "y0_px": wy0.tolist(), "size_px": size.tolist(),
+                              "rate_e_per_s": np.round(rate, 2).tolist()}
+        wx, wy, wr = [], [], []
+        for k in range(nw):
+            gy, gx = np.mgrid[0:size[k], 0:size[k]]
+            wx.append(wx0[k] + gx.ravel())
+            wy.append(wy0[k] + gy.ravel())
+            wr.append(rate[k] * rng.uniform(0.5, 1.5, size[k] ** 2))
+        cat = (lambda a, t: np.concatenate(a).astype(t) if a else np.zeros(0, t))
+        self.warm_x, self.warm_y, self.warm_rate_e_per_s = cat(wx, np.int64), cat(wy, np.int64), cat(wr, float)
+        # hot columns (constant ADU offset) and cold columns, whole or from a defect row to the top
+        rng = self._rng("defect_columns")
+        nh, nc = int(p["defect_hot_columns"]), int(p["defect_cold_columns"])
+        cols = rng.choice(nx - 4, size=nh + nc, replace=False) + 2 if nh + nc else np.zeros(0, np.int64)
+        self.hot_columns, self.cold_columns = [], []
+        for k, x in enumerate(cols):
+            y0 = int(rng.integers(0, ny // 2)) if rng.random() < 0.5 else 0
+            if k < nh:
+                off = max(1, int(round(float(p["defect_hot_column_adu"]) * rng.uniform(0.5, 1.5))))
+                self.hot_columns.append({"x_px": int(x), "y_start_px": y0, "y_end_px": ny - 1, "offset_adu": off})
+            else:
+                self.cold_columns.append({"x_px": int(x), "y_start_px": y0, "y_end_px": ny - 1,
+                                          "factor": float(cfg.defect_cold_column_factor)})
+        # amplifier glow from one corner, vignetting about the principal point
+        rng = self._rng("defect_glow")
+        corner = int(rng.integers(0, 4))
+        gx, gy = (0.0 if corner in (0, 2) else nx - 1.0), (0.0 if corner in (0, 1) else ny - 1.0)
+        self.glow = {"x_px": gx, "y_px": gy, "peak_e": float(p["defect_glow_e_per_s"]) * cfg.exptime_s,
+                     "length_px": float(cfg.defect_glow_length) * nx,
+                     "formula": "glow_e = peak_e * exp(-hypot(x - x_px, y - y_px) / length_px)"}
+        ppx, ppy = self.poses[0].pp_x_px, self.poses[0].pp_y_px
+        rc2 = (math.hypot(nx - 1, ny - 1) / 2.0) ** 2
+        self.vignetting = {"center_x_px": ppx, "center_y_px": ppy, "corner_falloff": float(p["defect_vignetting"]),
+                           "k_per_px2": float(p["defect_vignetting"]) / rc2,
+                           "formula": "v = max(0, 1 - k_per_px2 * ((x - center_x_px)^2 + (y - center_y_px)^2)); "
+                                      "multiplies the sky photons and the stars (not dark current)"}
+        # per frame: bias offsets, the frames with trails
+        self.bias_offset_adu = np.rint(self._rng("defect_bias").normal(0.0, float(p["defect_bias_jitter_adu"]),
+                                                                       self.n)).astype(np.int64)
+        frac = float(p["defect_trail_fraction"])
+        k = min(self.n, max(1, int(round(frac * self.n)))) if frac > 0 and p["defect_trails_per_frame"] > 0 else 0
+        self.trail_frames = sorted(int(f) for f in self._rng("defect_trail_frames").choice(self.n, size=k, replace=False)) \
+            if k else []
+        fw = float(p["defect_full_well_e"])
+        self.defect_full_well_e = min(fw, cfg.full_well_e) if fw > 0 else float(cfg.full_well_e)
+        self._static_add = None
+
+    def _defect_noise_model(self) -> "sr.DefectNoise":
+        if self._defect_noise is None:
+            cfg = self.cfg
+            v, g = self.vignetting, self.glow
+            self._defect_noise = sr.DefectNoise(
+                self._noise_model(), dark_e=cfg.dark_e_per_s * cfg.exptime_s,
+                vignetting=(v["k_per_px2"], v["center_x_px"], v["center_y_px"]),
+                glow=(g["peak_e"], g["x_px"], g["y_px"], g["length_px"]),
+                full_well_e=self.defect_full_well_e, blooming=bool(self.defect_params["defect_blooming"]))
+            # the dark charge of the extra hot pixels and warm clusters (sparse)
+            self._static_add = ((np.concatenate([self.dhot_y, self.warm_y]), np.concatenate([self.dhot_x, self.warm_x])),
+                                (np.concatenate([self.dhot_rate_e_per_s, self.warm_rate_e_per_s])
+                                 * cfg.exptime_s).astype(np.float32))
+        return self._defect_noise
+
+    def _render_defects(self, i, star0, stars, seed, dtype, rate_cosmics):
+        """Frame ``i`` with its defects on top of the defect-free twin (``star0``: the twin's
+        non-sky electrons, ``stars``: the stars' part, ``seed``: the twin's pixel seed)."""
+        cfg = self.cfg
+        dn = self._defect_noise_model()
+        add = dn.work()[4]
+        add.fill(0.0)
+        np.add.at(add, self._static_add[0], self._static_add[1])
+        trails = self._trails(i, add, dn)
+        dcos = self._defect_cosmics(i, add)
+        dseed = int(self._rng("defect_noise", i).integers(0, 2**32 - 1))
+        off = int(self.bias_offset_adu[i])
+        out, bled = dn.expose(star0, stars, add, seed, dseed, dtype=dtype, offset_adu=off)
+        # after the ADC: column offsets, cold columns, stuck pixels
+        level0 = cfg.bias_adu + off
+        for c in self.hot_columns:
+            sl = np.s_[c["y_start_px"]:c["y_end_px"] + 1, c["x_px"]]
+            out[sl] = np.clip(out[sl].astype(np.float64) + c["offset_adu"], 0, cfg.adc_max)
+        for c in self.cold_columns:
+            sl = np.s_[c["y_start_px"]:c["y_end_px"] + 1, c["x_px"]]
+            out[sl] = np.clip(np.floor(level0 + (out[sl].astype(np.float64) - level0) * c["factor"] + 0.5), 0, cfg.adc_max)
+        out[self.fixed_y, self.fixed_x] = self.fixed_level_adu
+        bleeding = self._bled_regions(bled) if bled is not None else []
+        return out, self._frame_defects_record(i, trails, rate_cosmics, dcos, bleeding)
+
+    def _trails(self, i, add, dn) -> list:
+        """Satellite/aircraft trails of frame ``i`` (straight across the frame, Gaussian
+        cross-section of about the PSF's width) added to ``add`` (vignetted)."""
+        if i not in self.trail_frames:
+            return []
+        cfg, p = self.cfg, self.defect_params
+        rng = self._rng("defect_trail", i)
+        nx, ny = cfg.nx, cfg.ny
+        sigma0 = self.fwhm_px / (2 * math.sqrt(2 * math.log(2)))
+        k_v, cx, cy = dn.vig
+        out = []
+        for _ in range(int(p["defect_trails_per_frame"])):
+            xc, yc = rng.uniform(0.1, 0.9) * (nx - 1), rng.uniform(0.1, 0.9) * (ny - 1)
+            ang = rng.uniform(0.0, math.pi)
+            sig = sigma0 * rng.uniform(1.0, 1.6)
+            dens = float(p["defect_trail_e_per_px"]) * rng.lognormal(0.0, 0.5)
+            ux, uy = math.cos(ang), math.sin(ang)
+            # where the line enters and leaves the sensor [-0.5, n - 0.5]
+            t0, t1 = -1e18, 1e18
+            for c, u_, n_ in ((xc, ux, nx), (yc, uy, ny)):
+                if abs(u_) > 1e-12:
+                    a, b = (-0.5 - c) / u_, (n_ - 0.5 - c) / u_
+                    t0, t1 = max(t0, min(a, b)), min(t1, max(a, b))
+            horiz = abs(ux) >= abs(uy)
+            along = np.arange(nx if horiz else ny, dtype=float)
+            cos_ = abs(ux) if horiz else abs(uy)
+            h = int(math.ceil(5 * sig / cos_)) + 1
+            if horiz:
+                line = yc + (along - xc) * uy / ux
+            else:
+                line = xc + (along - yc) * ux / uy
+            across = np.rint(line)[:, None] + np.arange(-h, h + 1)[None, :]
+            d = (across - line[:, None]) * cos_
+            val = dens / (math.sqrt(2 * math.pi) * sig) * np.exp(-0.5 * (d / sig) ** 2)
+            A = np.broadcast_to(along[:, None], across.shape)
+            X, Y = (A, across) if horiz else (across, A)
+            ok = (X >= 0) & (X <= nx - 1) & (Y >= 0) & (Y <= ny - 1) & (val > 1e-3)
+            X, Y, val = X[ok].astype(np.int64), Y[ok].astype(np.int64), val[ok]
+            v = np.clip(1.0 - k_v * ((X - cx) ** 2 + (Y - cy) ** 2), 0.0, None)
+            np.add.at(add, (Y, X), (val * v).astype(np.float32))
+            out.append({"x0_px": xc + t0 * ux, "y0_px": yc + t0 * uy, "x1_px": xc + t1 * ux, "y1_px": yc + t1 * uy,
+                        "angle_deg": math.degrees(ang), "sigma_px": sig, "fwhm_px": sig * 2 * math.sqrt(2 * math.log(2)),
+                        "e_per_px": dens})
+        return out
+
+    def _defect_cosmics(self, i, add) -> list:
+        """Extra cosmic-ray hits of frame ``i`` (spots and tracks up to ~80 px, the charge shared
+        bilinearly between neighbouring pixels) added to ``add``; returns (x, y, electrons)."""
+        cfg = self.cfg
+        mean = float(self.defect_params["defect_cosmics_per_frame"])
+        if mean <= 0:
+            return []
+        rng = self._rng("defect_cosmic", i)
+        nx, ny = cfg.nx, cfg.ny
+        out = []
+        for _ in range(int(rng.poisson(mean))):
+            x0, y0 = rng.uniform(0, nx - 1), rng.uniform(0, ny - 1)
+            ang = rng.uniform(0, 2 * math.pi)
+            if rng.random() < 0.45:  # a spot (near-normal incidence)
+                length = rng.uniform(0.0, 1.5)
+                total = rng.lognormal(math.log(2000.0), 0.6)
+            else:  # a track (grazing)
+                length = min(rng.exponential(12.0) + 2.0, 80.0)
+                total = rng.lognormal(math.log(1200.0), 0.5) * length
+            m = max(2, int(math.ceil(2 * length)) + 1)
+            t = np.linspace(0.0, length, m)
+            px = np.clip(x0 + t * math.cos(ang), 0, nx - 1)
+            py = np.clip(y0 + t * math.sin(ang), 0, ny - 1)
+            ix, iy = np.minimum(np.floor(px).astype(np.int64), nx - 2), np.minimum(np.floor(py).astype(np.int64), ny - 2)
+            fx, fy = px - ix, py - iy
+            q = total / m
+            X = np.concatenate([ix, ix + 1, ix, ix + 1])
+            Y = np.concatenate([iy, iy, iy + 1, iy + 1])
+            W = np.concatenate([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy]) * q
+            keep = W > 1.0
+            X, Y, W = X[keep], Y[keep], W[keep]
+            np.add.at(add, (Y, X), W.astype(np.float32))
+            u = np.unique(Y * nx + X)
+            out.append((u % nx, u // nx, float(W.sum())))
+        return out
+
+    def _bled_regions(self, bled) -> list:
+        """Connected regions of saturated / bled pixels: bounding boxes and sizes.  ``bled``:
+        (columns, mask in these columns); charge moves along columns only."""
+        from scipy import ndimage
+
+        cols, sub = bled
+        # neighbouring columns side by side, a blank column between the others
+        gap = np.concatenate([[0], np.cumsum(np.diff(cols) > 1)])
+        pos = np.arange(len(cols)) + gap
+        wide = np.zeros((sub.shape[0], pos[-1] + 1), np.uint8)
+        wide[:, pos] = sub
+        lab, _ = ndimage.label(wide, structure=np.ones((3, 3), int))
+        xmap = np.full(wide.shape[1], -1)
+        xmap[pos] = cols
+        res = []
+        for k, sl in enumerate(ndimage.find_objects(lab)):
+            xs = xmap[sl[1]]
+            xs = xs[xs >= 0]
+            res.append({"x_min_px": int(xs.min()), "x_max_px": int(xs.max()),
+                        "y_min_px": int(sl[0].start), "y_max_px": int(sl[0].stop - 1),
+                        "n_px": int((lab[sl] == k + 1).sum())})
+        return res
+
+    def _bleeding_stars(self, regions, x, y, flux, stars) -> None:
+        """Name the star behind each saturated region (the brightest star inside it)."""
+        for r in regions:
+            inside = np.flatnonzero((x >= r["x_min_px"] - 2) & (x <= r["x_max_px"] + 2)
+                                    & (y >= r["y_min_px"] - 2) & (y <= r["y_max_px"] + 2))
+            if inside.size:
+                j = int(inside[np.argmax(flux[inside])])
+                r.update({"star_index": j, "catalog_id": stars["catalog_id"][j], "x_px": float(x[j]),
+                          "y_px": float(y[j]), "flux_e": float(flux[j])})
+            else:
+                r.update({"star_index": None, "catalog_id": None, "x_px": None, "y_px": None, "flux_e": None})
+            r["bleeding"] = bool(self.defect_params["defect_blooming"]) and r["y_max_px"] > r["y_min_px"] + 1
+
+    def _frame_defects_record(self, i, trails, rate_cosmics, defect_cosmics, bleeding) -> dict:
+        both = [("rate", c) for c in rate_cosmics] + [("defect", c) for c in defect_cosmics]
+        return {"bias_offset_adu": int(self.bias_offset_adu[i]) if self.defects_on else 0,
+                "trails": trails,
+                "cosmics": {"source": [s for s, _ in both],
+                            "x_px": [round(float(np.mean(c[0])), 3) for _, c in both],
+                            "y_px": [round(float(np.mean(c[1])), 3) for _, c in both],
+                            "electrons": [round(c[2], 1) for _, c in both],
+                            "pixels_x": [np.asarray(c[0]).tolist() for _, c in both],
+                            "pixels_y": [np.asarray(c[1]).tolist() for _, c in both]},
+                "bleeding": bleeding}
+
+    def defects_truth(self) -> dict:
+        """The session's defects block of truth.json (pixels origin 0)."""
+        cfg, p = self.cfg, self.defect_params
+        kinds = ["dark"] * len(self.dhot_x)
+        nf = int(p["defect_fixed_pixels"])
+        kinds += ["fixed"] * nf + ["saturated"] * (len(self.fixed_x) - nf)
+        on = self.defects_on
+        return {
+            "preset": cfg.defects, "active": on, "parameters": p,
+            "full_well_e": self.defect_full_well_e if on else float(cfg.full_well_e),
+            "blooming": bool(p["defect_blooming"]),
+            "hot_pixels": {"x_px": np.concatenate([self.dhot_x, self.fixed_x]).tolist(),
+                           "y_px": np.concatenate([self.dhot_y, self.fixed_y]).tolist(),
+                           "kind": kinds,
+                           "rate_e_per_s": np.round(self.dhot_rate_e_per_s, 2).tolist() + [None] * len(self.fixed_x),
+                           "level_adu": [None] * len(self.dhot_x) + self.fixed_level_adu.tolist()},
+            "warm_clusters": self.warm_clusters,
+            "hot_columns": self.hot_columns, "cold_columns": self.cold_columns,
+            "vignetting": self.vignetting if p["defect_vignetting"] > 0 else None,
+            "glow": self.glow if p["defect_glow_e_per_s"] > 0 else None,
+            "trail_frames": self.trail_frames,
+            "bias_offset_adu": self.bias_offset_adu.tolist() if on else [0] * self.n,
+            "notes": "hot_pixels lists the defect preset's pixels; derived.hot_pixels the dark-rate hot pixels of "
+                     "every session; per frame: frames[i].defects (bias offset, trails, cosmic rays of both "
+                     "sources with their pixels, saturated/bleeding regions with their star)",
+        }
 
     def header(self, i: int, truth: dict | None = None):
         """The frame-contract FITS header of frame ``i``."""
@@ -947,6 +1367,7 @@ class SessionSimulator:
                 "apparent_places": "astropy SkyCoord.apply_space_motion -> AltAz at EarthLocation(Lambda, Phi, h) "
                                    "with refraction (pressure, temperature, relative_humidity, obswl)",
             },
+            "defects": self.defects_truth(),
         }
 
     def run(self, outdir, *, overwrite: bool = False, progress=None) -> dict:

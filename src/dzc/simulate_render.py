@@ -238,6 +238,11 @@ def sky_levels(lam_min_e: float, lam_max_e: float):
     return lam_min_e, step, nlev
 
 
+def _block_rows(nx: int) -> int:
+    """Rows per block of uniforms (~8 MB); the defect pass regenerates the same blocks."""
+    return max(1, (1 << 20) // nx)
+
+
 @njit(cache=True)
 def _seed(seed):
     np.random.seed(seed)
@@ -245,7 +250,7 @@ def _seed(seed):
 
 @njit(cache=True)
 def _expose_kernel(out, star_e, ublock, y0, a, bx, by, lam_min, step, nlev, cdf, guide, adu0,
-                   read_noise_e, gain, bias, full_well_e, adc_max):
+                   read_noise_e, gain, bias, full_well_e, adc_max, record, rec_e, rec_r):
     nby, nx = ublock.shape
     ncol = guide.shape[1]
     inv_gain = 1.0 / gain
@@ -301,9 +306,15 @@ def _expose_kernel(out, star_e, ublock, y0, a, bx, by, lam_min, step, nlev, cdf,
                 e = float(np.random.poisson(lj) + kk)
             else:
                 e = float(np.random.poisson(lam + s))
+            if record:
+                # the direct path's electrons (before the full-well clip) for the defect pass
+                rec_e[y, x] = e
             if e > full_well_e:
                 e = full_well_e
-            v = math.floor(bias + (e + read_noise_e * np.random.normal()) * inv_gain + 0.5)
+            r = read_noise_e * np.random.normal()
+            if record:
+                rec_r[y, x] = r
+            v = math.floor(bias + (e + r) * inv_gain + 0.5)
             if v < 0.0:
                 v = 0.0
             if v > adc_max:
@@ -344,21 +355,30 @@ class NoiseModel:
         self.full_well_e, self.adc_max = float(full_well_e), float(adc_max)
         self.cdf, self.guide, self.adu0 = adu_tables(levels, self.gain, self.read_noise_e, self.bias, self.adc_max)
 
-    def expose(self, star_e: np.ndarray, seed: int, dtype=np.uint16) -> np.ndarray:
-        """Noisy ADU image (``dtype``) for the expected non-sky electrons ``star_e``."""
+    def expose(self, star_e: np.ndarray, seed: int, dtype=np.uint16, record=None) -> np.ndarray:
+        """Noisy ADU image (``dtype``) for the expected non-sky electrons ``star_e``.
+
+        ``record``: optional pair of float32 images (electrons, read noise) that receive, for
+        every pixel drawn on the direct path, its photo-electrons (before the full-well clip)
+        and its read-noise deviate (e-); the other pixels are left untouched (the defect pass,
+        :func:`apply_defects`, starts from them).  The image itself does not depend on it."""
         out = np.empty(self.shape, dtype=dtype)
         ss = np.random.SeedSequence(int(seed))
         rng = np.random.default_rng(ss)
         _seed(int(ss.generate_state(1)[0]))  # numba's stream for the (few) direct-path pixels
         ny, nx = self.shape
-        rows = max(1, (1 << 20) // nx)  # uniforms in blocks of ~8 MB
+        rows = _block_rows(nx)
         ublock = np.empty((rows, nx))
+        if record is None:
+            rec_e = rec_r = np.zeros((1, 1), np.float32)
+        else:
+            rec_e, rec_r = record
         for y0 in range(0, ny, rows):
             ub = ublock[: min(rows, ny - y0)]
             rng.random(out=ub)
             _expose_kernel(out, star_e, ub, y0, self.a, self.bx, self.by, self.lam_min, self.step,
                            self.nlev, self.cdf, self.guide, self.adu0, self.read_noise_e, self.gain,
-                           self.bias, self.full_well_e, self.adc_max)
+                           self.bias, self.full_well_e, self.adc_max, record is not None, rec_e, rec_r)
         return out
 
     def expected(self, star_e: np.ndarray, dtype=np.float32) -> np.ndarray:
@@ -369,3 +389,317 @@ class NoiseModel:
         if np.dtype(dtype).kind in "ui":
             out = np.floor(out + 0.5)
         return out.astype(dtype)
+
+
+# --------------------------------------------------------------------------- detector defects
+#
+# The defect pass starts from the defect-free frame drawn by NoiseModel.expose (the "twin":
+# bit-identical to a session without defects) and changes only what a defect physically
+# changes, re-using the twin's random numbers wherever it can (common random numbers):
+#
+# * a pixel the twin drew directly (stars, hot pixels, cosmic rays, ~1 % of the sky) keeps its
+#   photo-electrons e and read-noise deviate r; vignetting thins e binomially to the lower mean
+#   (Binomial(Poisson(μ), p) = Poisson(p·μ), exact), additive light or charge (glow, trails,
+#   cosmic rays, hot and warm pixels) adds an independent Poisson draw;
+# * a sky pixel the twin drew from the tables is re-drawn from tables of the vignetted, glowing
+#   sky with the *same* uniform deviate; a sky pixel that receives additive charge is drawn
+#   directly (a fresh stream);
+# * then charge above the full well bleeds along the column (no anti-blooming), read noise,
+#   bias (+ the frame's bias offset), gain, rounding and clipping follow as in expose().
+#
+# Pixels nothing touches keep the twin's value exactly.
+
+@njit(cache=True)
+def _smooth_at(x, y, vig_k, vcx, vcy, glow_e, gx, gy, inv_len):
+    """Vignetting factor v (≤ 1) and amplifier glow (e-) at pixel (x, y)."""
+    v = 1.0
+    if vig_k > 0.0:
+        dx = x - vcx
+        dy = y - vcy
+        v = 1.0 - vig_k * (dx * dx + dy * dy)
+        if v < 0.0:
+            v = 0.0
+    g = 0.0
+    if glow_e > 0.0:
+        dx = x - gx
+        dy = y - gy
+        g = glow_e * math.exp(-math.sqrt(dx * dx + dy * dy) * inv_len)
+    return v, g
+
+
+@njit(cache=True)
+def _defect_kernel(out, mode, E, R, colsat, ublock, nby, y0, use_u, rec_e, rec_r, star0, stars, add_e,
+                   a, bx, by, dark_e, smooth, vig_k, vcx, vcy, glow_e, gx, gy, inv_len, lmap,
+                   lam_min, step, nlev, cdf, guide, adu0, read_noise_e, full_well_e, base_full_well_e):
+    """``lmap``: the changed sky level (sky·v + dark + glow) on the sensor (used when
+    ``smooth``).  ``E``, ``R`` may be the same arrays as ``rec_e``, ``rec_r`` (each pixel is
+    read before it is written)."""
+    nx = out.shape[1]
+    ncol = guide.shape[1]
+    inv_step = 1.0 / step
+    for yy in range(nby):
+        y = y0 + yy
+        for x in range(nx):
+            add = add_e[y, x]
+            eb = rec_e[y, x]
+            m = 0
+            if eb < 0.0 and add <= 0.0 and not smooth:
+                mode[y, x] = 0
+                continue
+            lam0 = a + bx * x + by * y
+            if lam0 < 0.0:
+                lam0 = 0.0
+            sky = lam0 - dark_e
+            if sky < 0.0:
+                sky = 0.0
+            v = 1.0
+            g = 0.0
+            lam1 = lam0
+            if smooth:
+                lam1 = lmap[y, x]
+                if eb >= 0.0:
+                    v, g = _smooth_at(float(x), float(y), vig_k, vcx, vcy, glow_e, gx, gy, inv_len)
+            if eb >= 0.0:
+                # drawn directly in the twin: keep its electrons, thin and add
+                e = eb
+                if v < 1.0:
+                    s0 = star0[y, x]
+                    st = stars[y, x]
+                    mu0 = lam0 + s0
+                    if mu0 > 0.0:
+                        p = (v * (sky + st) + (lam0 - sky) + (s0 - st)) / mu0
+                        if p < 1.0:
+                            if p < 0.0:
+                                p = 0.0
+                            e = float(np.random.binomial(int(eb), p))
+                extra = add + g
+                if extra > 0.0:
+                    e += float(np.random.poisson(extra))
+                if e != eb or (e > full_well_e and full_well_e < base_full_well_e):
+                    m = 2
+                    E[y, x] = e
+                    R[y, x] = rec_r[y, x]
+            elif add > 0.0:
+                E[y, x] = float(np.random.poisson(lam1 + add))
+                R[y, x] = read_noise_e * np.random.normal()
+                m = 2
+            elif smooth and use_u:
+                # the twin's uniform through the tables of the changed sky level
+                u = ublock[yy, x]
+                j = int((lam1 - lam_min) * inv_step)
+                if j >= nlev:
+                    j = nlev - 1
+                if j < 0:
+                    j = 0
+                lj = lam_min + j * step
+                delta = lam1 - lj
+                if delta < 0.0:
+                    delta = 0.0
+                t = -1.0
+                q = 1.0 - delta
+                p0 = 1.0
+                if u < q:
+                    t = u / q
+                else:
+                    p0 = math.exp(-delta)
+                    if u < p0:
+                        t = (u - q) / (math.expm1(-delta) + delta)
+                if t >= 0.0:
+                    if t >= 1.0:
+                        t = 0.9999999999999999
+                    gi = guide[j, int(t * ncol)]
+                    while cdf[j, gi] <= t:
+                        gi += 1
+                    out[y, x] = adu0 + gi
+                    m = 1
+                else:
+                    u2 = (u - p0) / (-math.expm1(-delta))
+                    pk = delta * p0 / (-math.expm1(-delta))
+                    c = pk
+                    kk = 1
+                    while u2 >= c and kk < 1000:
+                        kk += 1
+                        pk *= delta / kk
+                        c += pk
+                    E[y, x] = float(np.random.poisson(lj) + kk)
+                    R[y, x] = read_noise_e * np.random.normal()
+                    m = 2
+            mode[y, x] = m
+            if m == 2 and E[y, x] > full_well_e:
+                colsat[x] = 1
+
+
+@njit(cache=True)
+def _bleed_kernel(mode, E, R, bled, colsat, rec_e, rec_r, a, bx, by, smooth, lmap, read_noise_e,
+                  full_well_e, blooming):
+    """Charge above the full well: with ``blooming``, half of the excess spills up and half
+    down the column, filling each pixel to the full well (charge reaching the sensor edge is
+    lost); without, it is clipped.  Marks the saturated and the filled pixels in ``bled``."""
+    ny, nx = E.shape
+    fw = full_well_e
+    for x in range(nx):
+        if colsat[x] == 0:
+            continue
+        for y in range(ny):
+            if mode[y, x] != 2 or E[y, x] <= fw:
+                continue
+            ex = E[y, x] - fw
+            E[y, x] = fw
+            bled[y, x] = 1
+            if not blooming:
+                continue
+            for d in (1, -1):
+                rem = 0.5 * ex
+                k = y + d
+                while rem > 0.0 and 0 <= k < ny:
+                    if mode[k, x] != 2:
+                        # a pixel the pass left alone: its electrons (the twin's, or fresh sky)
+                        if rec_e[k, x] >= 0.0:
+                            E[k, x] = rec_e[k, x]
+                            R[k, x] = rec_r[k, x]
+                        else:
+                            if smooth:
+                                lam = float(lmap[k, x])
+                            else:
+                                lam = a + bx * x + by * k
+                                if lam < 0.0:
+                                    lam = 0.0
+                            E[k, x] = float(np.random.poisson(lam))
+                            R[k, x] = read_noise_e * np.random.normal()
+                        mode[k, x] = 2
+                    room = fw - E[k, x]
+                    if room > 0.0:
+                        take = room if room < rem else rem
+                        E[k, x] += take
+                        rem -= take
+                        bled[k, x] = 1
+                    k += d
+
+
+@njit(cache=True)
+def _finalize_kernel(out, mode, E, R, gain, bias, full_well_e, adc_max, offset):
+    ny, nx = out.shape
+    inv_gain = 1.0 / gain
+    for y in range(ny):
+        for x in range(nx):
+            m = mode[y, x]
+            if m == 2:
+                e = E[y, x]
+                if e > full_well_e:
+                    e = full_well_e
+                v = math.floor(bias + (e + R[y, x]) * inv_gain + 0.5)
+                if v < 0.0:
+                    v = 0.0
+                if v > adc_max:
+                    v = adc_max
+            else:
+                v = float(out[y, x])
+            if offset != 0.0:
+                v += offset
+                if v < 0.0:
+                    v = 0.0
+                if v > adc_max:
+                    v = adc_max
+            out[y, x] = v
+
+
+class DefectNoise:
+    """The defect pass on top of a :class:`NoiseModel` (see the comment above).
+
+    ``vignetting``: (k, cx, cy) with v = 1 − k·((x − cx)² + (y − cy)²) on sky photons and
+    stars; ``glow``: (e-, gx, gy, e-folding length px), glow = e·exp(−d/length), d the
+    distance (px) from (gx, gy); ``dark_e``: the dark current included in the sky plane (not
+    vignetted); ``full_well_e``: the defect sensor's full well (≤ the twin's); ``blooming``:
+    charge above it bleeds along the columns.  The maps and work images are made once and
+    re-used for every frame."""
+
+    def __init__(self, base: NoiseModel, *, dark_e=0.0, vignetting=(0.0, 0.0, 0.0), glow=(0.0, 0.0, 0.0, 1.0),
+                 full_well_e=None, blooming=False, max_levels=2048):
+        self.base = base
+        ny, nx = base.shape
+        self.dark_e = float(dark_e)
+        self.vig = tuple(float(v) for v in vignetting)
+        g0, gx, gy, length = (float(v) for v in glow)
+        self.glow = (g0, gx, gy, max(length, 1e-9))
+        self.smooth = self.vig[0] > 0.0 or g0 > 0.0
+        self.full_well_e = min(float(full_well_e), base.full_well_e) if full_well_e else base.full_well_e
+        self.blooming = bool(blooming)
+        if self.smooth:
+            yy, xx = np.ogrid[0:ny, 0:nx]
+            gmap = g0 * np.exp(-np.hypot(xx - gx, yy - gy) / self.glow[3]) if g0 > 0 else 0.0
+            lam0 = np.maximum(base.a + base.bx * xx + base.by * yy, 0.0)
+            sky = np.maximum(lam0 - self.dark_e, 0.0)
+            self.lmap = (self.vignetting_map(np.float64) * sky + (lam0 - sky) + gmap).astype(np.float32)
+            del gmap, lam0, sky
+            lo = max(float(self.lmap.min()) - 1e-3, 0.0)
+            hi = float(self.lmap.max()) + 1e-3
+            span = hi - lo
+            step = max(MAX_LEVEL_STEP_E, span / (max_levels - 1))
+            nlev = int(math.floor(span / step)) + 1
+            self.lam_min, self.step, self.nlev = lo, step, nlev
+            levels = lo + step * np.arange(nlev)
+            self.cdf, self.guide, self.adu0 = adu_tables(levels, base.gain, base.read_noise_e, base.bias, base.adc_max)
+        else:
+            self.lmap = np.zeros((1, 1), np.float32)
+            self.lam_min, self.step, self.nlev = 0.0, 1.0, 1
+            self.cdf = np.ones((1, 1))
+            self.guide = np.zeros((1, 8), np.int32)
+            self.adu0 = 0
+        self._work = None
+
+    def vignetting_map(self, dtype=np.float32):
+        """v(x, y) on the whole sensor."""
+        ny, nx = self.base.shape
+        k, cx, cy = self.vig
+        yy, xx = np.ogrid[0:ny, 0:nx]
+        return np.clip(1.0 - k * ((xx - cx) ** 2 + (yy - cy) ** 2), 0.0, None).astype(dtype)
+
+    def work(self):
+        """Work images re-used from frame to frame: (electrons, read noise, mode, the stars'
+        part, additive electrons)."""
+        if self._work is None:
+            sh = self.base.shape
+            self._work = tuple(np.empty(sh, t) for t in (np.float32, np.float32, np.uint8, np.float32, np.float32))
+        return self._work
+
+    def expose(self, star0, stars, add_e, seed: int, defect_seed: int, dtype=np.uint16, offset_adu: int = 0):
+        """(ADU image, None or (the columns with saturated pixels, the mask of saturated and
+        bled pixels in these columns)).
+
+        ``star0``: the twin's non-sky electrons (stars + its hot pixels and cosmic rays),
+        ``stars``: the stars' part of it (vignetted here), ``add_e``: additive defect
+        electrons (not vignetted here), ``seed``: the twin's pixel seed, ``defect_seed``: the
+        defect pass's own stream, ``offset_adu``: this frame's bias offset (integer ADU)."""
+        b = self.base
+        ny, nx = b.shape
+        rec_e, rec_r, mode = self.work()[:3]
+        E, R = rec_e, rec_r  # in place: the recorded values become the pass's
+        rec_e.fill(-1.0)
+        out = b.expose(star0, seed, dtype=dtype, record=(rec_e, rec_r))
+        colsat = np.zeros(nx, np.uint8)
+        rows = _block_rows(nx)
+        use_u = self.smooth
+        rng = np.random.default_rng(np.random.SeedSequence(int(seed)))  # the twin's uniforms, block by block
+        ublock = np.empty((rows, nx)) if use_u else np.zeros((1, 1))
+        _seed(int(np.random.SeedSequence(int(defect_seed)).generate_state(1)[0]))
+        for y0 in range(0, ny, rows):
+            nby = min(rows, ny - y0)
+            if use_u:
+                ub = ublock[:nby]
+                rng.random(out=ub)
+            else:
+                ub = ublock
+            _defect_kernel(out, mode, E, R, colsat, ub, nby, y0, use_u, rec_e, rec_r, star0, stars, add_e,
+                           b.a, b.bx, b.by, self.dark_e, self.smooth, self.vig[0], self.vig[1], self.vig[2],
+                           self.glow[0], self.glow[1], self.glow[2], 1.0 / self.glow[3], self.lmap,
+                           self.lam_min, self.step, self.nlev, self.cdf, self.guide, self.adu0,
+                           b.read_noise_e, self.full_well_e, b.full_well_e)
+        bled = None
+        if colsat.any():
+            bled = np.zeros(b.shape, np.uint8)
+            _bleed_kernel(mode, E, R, bled, colsat, rec_e, rec_r, b.a, b.bx, b.by, self.smooth, self.lmap,
+                          b.read_noise_e, self.full_well_e, self.blooming)
+            cols = np.flatnonzero(colsat)
+            bled = (cols, bled[:, cols])
+        _finalize_kernel(out, mode, E, R, b.gain, b.bias, self.full_well_e, b.adc_max, float(offset_adu))
+        return out, bled

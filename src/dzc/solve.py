@@ -43,6 +43,9 @@ SATURATED_SIGMA_FACTOR = 3.0
 REFRACTION_CONSTANT_MAX_RAD = 3.0e-4
 #: minimum identified stars for a frame's plate solution
 MIN_STARS = 8
+#: a header (geodetic) position further than this from the solved astronomical one is wrong:
+#: ξ, η are not reported (the largest deflections of the vertical on Earth are about 1')
+MAX_HEADER_OFFSET_ARCSEC = 120.0
 
 
 @dataclass(frozen=True)
@@ -58,6 +61,7 @@ class SolveSettings:
     approx_lat_deg: float | None = None     # override the headers' approximate position
     approx_lon_deg: float | None = None
     refraction_iterations: int = 2
+    blind: bool = True                      # identify blindly when the local identification fails (docs/identify.md)
     defects: str = "auto"                   # defect map: auto | session | cache | off (docs/extract.md)
     dark: str | None = None                 # user calibration frames (docs/calib.md)
     flat: str | None = None
@@ -84,6 +88,7 @@ class FrameWork:
     plate0: object | None = None             # first plate solution (refraction about approx_zenith)
     timing_s: dict = field(default_factory=dict)
     extraction: dict = field(default_factory=dict)   # saturation level, masked trails/columns
+    approx_site_deg: tuple | None = None     # (lat, lon) replacing a wrong header position (blind identification)
 
 
 # --------------------------------------------------------------------------- stage 1
@@ -127,20 +132,24 @@ def _catalog(settings: SolveSettings):
     return _RESOURCES[key]
 
 
-def catalog_window_dirs(info: FrameInfo, settings: SolveSettings, catalog=None, eop=None):
-    """Catalogue stars of the eq. 16 window around the approximate zenith and their unrefracted
-    apparent ITRS directions at the frame's epoch: ``(stars, dirs, fov)``."""
+def catalog_window_dirs(info: FrameInfo, settings: SolveSettings, catalog=None, eop=None, approx=None):
+    """Catalogue stars of the eq. 16 window around the approximate zenith (``approx`` = (lat,
+    lon) in degrees, default the settings' or the header's) and their unrefracted apparent ITRS
+    directions at the frame's epoch: ``(stars, dirs, fov)``."""
     from .apparent import ApparentPlaces, Site, zenith_radec_deg
     from .fov import field_of_view
 
     catalog = _catalog(settings) if catalog is None else catalog
     eop = _eop(settings) if eop is None else eop
-    lat, lon = _approx_position(info, settings)
+    lat, lon = _approx_position(info, settings) if approx is None else approx
     fov = field_of_view(pixels_x=info.naxis1, pixels_y=info.naxis2, pixel_size_x_um=info.pixel_size_x_um,
                         pixel_size_y_um=info.pixel_size_y_um, focal_length_mm=info.focal_length_mm, latitude_deg=lat)
     ra0, dec0 = zenith_radec_deg(info.t_mid, lat, lon, eop)
     stars = catalog.query_box(float(ra0), float(dec0), fov.window_lon_deg, fov.window_lat_deg)
-    site = Site(info.site_lat_deg, info.site_lon_deg, info.site_height_m)
+    # the observer for the topocentric corrections (diurnal aberration, parallax): the header's
+    # site, or the given approximate position when that replaces a wrong header
+    site = Site(info.site_lat_deg, info.site_lon_deg, info.site_height_m) if approx is None else \
+        Site(float(lat), float(lon), info.site_height_m)
     dirs = ApparentPlaces(info.t_mid, site, eop=eop).directions_itrs(stars) if len(stars) else np.zeros((0, 3))
     return stars, dirs, fov
 
@@ -234,7 +243,18 @@ def identify_frame(work: FrameWork, settings: SolveSettings, catalog=None, eop=N
                    shape=info.shape)
     t4 = time.perf_counter()
     work.timing_s.update(catalog=t3 - t2, identify=t4 - t3)
+    blind = None
+    if not res.ok and settings.blind:
+        # no prior: the whole-sky index gives the frame's direction, the local identification
+        # (paper 000) is then run again about it
+        blind, res2, cat2, dirs2, zen2 = _identify_blind(work, settings, xy, stars["flux"][gi], scale, catalog, eop)
+        work.timing_s["blind"] = time.perf_counter() - t4
+        if res2 is not None and res2.ok:
+            res, cat, dirs, zen = res2, cat2, dirs2, zen2
+            work.approx_zenith = zen
     work.ident = res.summary()
+    if blind is not None:
+        work.ident["blind"] = blind
     if not res.ok:
         work.status = f"dropped: identification failed ({res.reason})"
         return work
@@ -245,6 +265,48 @@ def identify_frame(work: FrameWork, settings: SolveSettings, catalog=None, eop=N
     epoch_jyear = info.t_mid.tt.jyear
     work.sigma_cat_arcsec = np.asarray(sigma_pos_mas_at(work.cat, epoch_jyear), float) / 1000.0
     return work
+
+
+def _identify_blind(work: FrameWork, settings: SolveSettings, xy, flux, scale_rad_per_px, catalog, eop):
+    """Blind identification of a frame (dzc.blind) and, when it succeeds, the local
+    identification about the zenith it implies.  Returns ``(blind summary, identification or
+    None, catalogue window, its directions, approximate zenith)``."""
+    from .apparent import ApparentPlaces, Site
+    from .blind import blind_identify
+    from .catalog import CATALOG_DTYPE
+    from .identify import identify
+
+    info = work.info
+    catalog = _catalog(settings) if catalog is None else catalog
+    eop = _eop(settings) if eop is None else eop
+    try:
+        br = blind_identify(xy, flux, scale_rad_per_px=scale_rad_per_px, center_px=np.array(info.center_px),
+                            shape=info.shape, catalog=catalog, epoch_jyear=float(info.t_mid.tt.jyear))
+    except DzcError as exc:
+        return {"ok": False, "reason": exc.message}, None, None, None, None
+    summary = br.summary()
+    if not br.ok:
+        return summary, None, None, None, None
+    # the frame centre's terrestrial direction at the epoch: the approximate zenith (twice: the
+    # second time seen from that position rather than the header's)
+    star = np.zeros(1, CATALOG_DTYPE)
+    star["ra_deg"], star["dec_deg"] = br.ra_deg, br.dec_deg
+    star["ref_epoch_jyear"] = br.epoch_jyear if br.epoch_jyear is not None else float(info.t_mid.tt.jyear)
+    lat, lon = info.site_lat_deg, info.site_lon_deg
+    for _ in range(2):
+        zen = ApparentPlaces(info.t_mid, Site(float(lat), float(lon), info.site_height_m), eop=eop).directions_itrs(star)[0]
+        lon, lat = lonlat_deg(zen)
+    work.approx_site_deg = (float(lat), float(lon))
+    summary["zenith_latitude_deg"], summary["zenith_longitude_deg"] = float(lat), float(lon)
+    summary["header_offset_deg"] = float(np.degrees(np.arccos(np.clip(
+        zen @ vector_from_lonlat_deg(*_approx_position(info, settings)[::-1]), -1.0, 1.0))))
+    cat, dirs, fov = catalog_window_dirs(info, settings, catalog, eop, approx=(float(lat), float(lon)))
+    if len(cat) < MIN_STARS:
+        return summary, None, None, None, None
+    res = identify(xy, flux, dirs, cat["mag"], center_dir=zen, scale_rad_per_px=scale_rad_per_px,
+                   center_px=np.array(info.center_px), max_offset_rad=math.radians(max(fov.approx_max_lat_error_deg, 0.5)),
+                   shape=info.shape)
+    return summary, res, cat, dirs, zen
 
 
 def run_frame(info: FrameInfo, settings: SolveSettings, catalog=None, eop=None, defects=None) -> FrameWork:
@@ -593,7 +655,7 @@ def _cache_key(info: FrameInfo, settings: SolveSettings):
     st = info.path.stat()
     return (str(info.path.resolve()), st.st_mtime_ns, st.st_size, settings.catalog, settings.approx_lat_deg,
             settings.approx_lon_deg, settings.eop_file, settings.allow_eop_extrapolation, settings.plate_model,
-            settings.dark, settings.flat, settings.bias, settings.bad_pixels, settings.defects)
+            settings.dark, settings.flat, settings.bias, settings.bad_pixels, settings.defects, settings.blind)
 
 
 def _fill_extras(works: list[FrameWork], plates: list[FramePlate], session: Session, warnings: list[str],
@@ -645,7 +707,8 @@ def _fill_extras(works: list[FrameWork], plates: list[FramePlate], session: Sess
         ids, xy, sig_px = ids[keep], xy[keep], sig_px[keep]
         cat = np.array([rows[int(c)] for c in ids], dtype=works[nbrs[0]].cat.dtype)
         info = w.info
-        site = Site(info.site_lat_deg, info.site_lon_deg, info.site_height_m)
+        site = Site(info.site_lat_deg, info.site_lon_deg, info.site_height_m) if w.approx_site_deg is None else \
+            Site(w.approx_site_deg[0], w.approx_site_deg[1], info.site_height_m)
         dirs = ApparentPlaces(info.t_mid, site, eop=eop).directions_itrs(cat)
         sig_arcsec = np.hypot(np.where(np.isfinite(sig_px), sig_px, 0.3), 0.05) * info.pixel_scale_x_arcsec
         extras[k] = {"xy": xy, "dirs": dirs, "ids": ids.astype(np.int64), "weights": 1.0 / sig_arcsec ** 2}
@@ -658,7 +721,7 @@ def solve_session(source, *, catalog: str | None = None, plate_model: str = "aff
                   progress: Callable | None = None, cache: dict | None = None, executor: Executor | None = None,
                   workers: int | None = None, eop_file: str | None = None, allow_eop_extrapolation: bool = False,
                   approx_lat_deg: float | None = None, approx_lon_deg: float | None = None,
-                  defects: str = "auto", dark=None, flat=None, bias=None, bad_pixels=None,
+                  blind: bool = True, defects: str = "auto", dark=None, flat=None, bias=None, bad_pixels=None,
                   settings: SolveSettings | None = None) -> SessionResult:
     """Solve a session (a folder of frames, or a list of files) for the plumb line.
 
@@ -676,7 +739,7 @@ def solve_session(source, *, catalog: str | None = None, plate_model: str = "aff
                                  fill_method=fill_method,
                                  eop_file=None if eop_file is None else str(eop_file),
                                  allow_eop_extrapolation=allow_eop_extrapolation,
-                                 approx_lat_deg=approx_lat_deg, approx_lon_deg=approx_lon_deg, defects=defects,
+                                 approx_lat_deg=approx_lat_deg, approx_lon_deg=approx_lon_deg, blind=blind, defects=defects,
                                  dark=None if dark is None else str(dark), flat=None if flat is None else str(flat),
                                  bias=None if bias is None else str(bias),
                                  bad_pixels=None if bad_pixels is None else str(bad_pixels))
@@ -701,8 +764,14 @@ def solve_session(source, *, catalog: str | None = None, plate_model: str = "aff
     works, defects = _stage1(session, settings, executor=executor, workers=workers, cache=cache, progress=progress)
     t_stage1 = time.perf_counter()
 
-    lat0, lon0 = _approx_position(session.frames[0], settings)
-    zenith = vector_from_lonlat_deg(lon0, lat0)
+    # the first vertical: the frames' approximate zeniths (the header's, or a blind solution's)
+    zs = [w.approx_zenith for w in works if w.status == "ok" and w.approx_zenith is not None]
+    if zs:
+        zenith = np.mean(zs, axis=0)
+        zenith /= np.linalg.norm(zenith)
+    else:
+        lat0, lon0 = _approx_position(session.frames[0], settings)
+        zenith = vector_from_lonlat_deg(lon0, lat0)
     plates: list[FramePlate | None] = [None] * len(works)
     pair_rows: list[dict] = []
     extras: dict[int, dict] = {}
@@ -779,6 +848,17 @@ def solve_session(source, *, catalog: str | None = None, plate_model: str = "aff
 
     f0 = session.frames[0]
     xi, eta = deflection_arcsec(mean.lat_deg, mean.lon_deg, f0.site_lat_deg, f0.site_lon_deg)
+    n_blind = sum(1 for w in works if w.status == "ok" and (w.ident.get("blind") or {}).get("ok"))
+    if n_blind:
+        warnings.append(f"{n_blind} of {len(works)} frames identified without a prior (blind identification): "
+                        "the local identification about the header position failed")
+    off_arcsec = math.hypot(xi, eta)
+    if off_arcsec > MAX_HEADER_OFFSET_ARCSEC:
+        off = f"{off_arcsec / 3600.0:.1f}°" if off_arcsec >= 3600.0 else f"{off_arcsec:.0f}\""
+        warnings.append(f"the header position SITELAT/SITELONG is {off} from the astronomical position; ξ, η are "
+                        f"not computed (they need a trustworthy geodetic position; no deflection of the vertical "
+                        f"on Earth exceeds {MAX_HEADER_OFFSET_ARCSEC:.0f}\")")
+        xi = eta = None
     for r, u in zip(pair_rows, used):
         r["used"] = bool(u)
         r.pop("_u", None)

@@ -34,7 +34,7 @@ def approx_position_study(source, *, max_offset_deg: float = 5.0, step_deg: floa
     lat0, lon0 = reference if reference is not None else (info.site_lat_deg, info.site_lon_deg)
     stars = extract(read_frame_data(info.path, info))
     cat = Catalog.open(catalog)
-    settings = SolveSettings(catalog=catalog)
+    settings = SolveSettings(catalog=catalog, blind=False)   # the local identification alone (paper 000)
     eop = _eop(settings)
     fov = field_of_view(pixels_x=info.naxis1, pixels_y=info.naxis2, pixel_size_x_um=info.pixel_size_x_um,
                         pixel_size_y_um=info.pixel_size_y_um, focal_length_mm=info.focal_length_mm, latitude_deg=lat0)

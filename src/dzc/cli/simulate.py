@@ -39,6 +39,8 @@ OPTIONS = [
     ("--faint-mag", "faint_mag_max", float, "non-catalogue stars down to this G"),
     ("--cloud-transmission", "cloud_transmission", float, "transmission under the clouds (0 opaque, e.g. 0.3 thin)"),
     ("--dtype", "dtype", str, "pixel type: uint16 (BZERO 32768) or float32"),
+    ("--defects", "defects", str, "detector defects: none (default: the ideal detector), typical (a normal camera "
+     "night) or harsh (stress test); fine-tune with --set defect_...=VALUE (docs/simulate.md)"),
 ]
 
 
@@ -56,7 +58,7 @@ def register(sub) -> None:
     for flag, _name, typ, helptext in OPTIONS:
         p.add_argument(flag, type=typ, help=helptext, dest=flag.lstrip("-").replace("-", "_"))
     p.add_argument("--clouds", help="0-based indices of cloudy frames, e.g. 3,7")
-    p.add_argument("--noise-free", action="store_true", help="no noise, hot pixels nor cosmic rays (expected values)")
+    p.add_argument("--noise-free", action="store_true", help="no noise, hot pixels, cosmic rays nor defects (expected values)")
     p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                    help="set any SimConfig parameter (see docs/simulate.md), e.g. --set sky_gradient=0.2; repeatable")
     p.add_argument("--overwrite", action="store_true", help="replace the frames and truth.json in OUTDIR")

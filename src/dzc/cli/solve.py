@@ -20,6 +20,9 @@ def add_solve_options(p) -> None:
     p.add_argument("--eop", metavar="FILE", help="IERS finals2000A file to use instead of the bundled tables")
     p.add_argument("--allow-eop-extrapolation", action="store_true",
                    help="accept epochs beyond the Earth-orientation table (UT1-UTC held constant: longitude degrades)")
+    p.add_argument("--no-blind", action="store_true",
+                   help="do not identify a frame blindly (whole-sky index) when the local identification about the "
+                   "header position fails")
     add_calibration_options(p)
 
 
@@ -62,6 +65,8 @@ def calibration_kwargs(args) -> dict:
             kw[k] = str(v)
     if getattr(args, "defect_map", None):
         kw["defects"] = args.defect_map
+    if getattr(args, "no_blind", False):
+        kw["blind"] = False
     return kw
 
 
@@ -84,7 +89,8 @@ def summary_lines(d: dict) -> list[str]:
     return [
         f"astronomical latitude  {d['astronomical_latitude_deg']:+.7f} deg  ± {d['sigma_latitude_arcsec']:.3f}\"",
         f"astronomical longitude {d['astronomical_longitude_deg']:+.7f} deg  ± {d['sigma_longitude_arcsec']:.3f}\" (east-west arc)",
-        f"deflection xi {d['xi_arcsec']:+.3f}\"  eta {d['eta_arcsec']:+.3f}\"  ({d['pairs_used']} pairs of {len(d['pairs'])})",
+        (f"deflection xi {d['xi_arcsec']:+.3f}\"  eta {d['eta_arcsec']:+.3f}\"" if d.get("xi_arcsec") is not None
+         else "deflection xi, eta not computed (see the warnings)") + f"  ({d['pairs_used']} pairs of {len(d['pairs'])})",
     ]
 
 

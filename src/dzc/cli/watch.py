@@ -33,6 +33,10 @@ def register(subparsers) -> None:
     p.set_defaults(func=run)
 
 
+def _num(v) -> float:
+    return float("nan") if v is None else float(v)
+
+
 def _fmt_update(u) -> str:
     r = u.result
     name = lambda s: Path(s).stem  # noqa: E731
@@ -40,7 +44,7 @@ def _fmt_update(u) -> str:
     return (f"{time.strftime('%H:%M:%S')}  pairs {u.n_pairs:2d} (new {pair})  "
             f"Φ {r['astronomical_latitude_deg']:.7f}° ±{r['sigma_latitude_arcsec']:.3f}″  "
             f"Λ {r['astronomical_longitude_deg']:.7f}° ±{r['sigma_longitude_arcsec']:.3f}″  "
-            f"ξ {r.get('xi_arcsec', float('nan')):+.2f}″  η {r.get('eta_arcsec', float('nan')):+.2f}″  "
+            f"ξ {_num(r.get('xi_arcsec')):+.2f}″  η {_num(r.get('eta_arcsec')):+.2f}″  "
             f"[{u.n_frames} frames, {u.solve_s:.1f} s]")
 
 

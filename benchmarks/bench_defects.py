@@ -1,0 +1,195 @@
+"""Real-camera defects (issue 12): does a session with detector defects give its clean twin's answer?
+
+    .venv/bin/python benchmarks/bench_defects.py [--preset small|kaf16803|both] [--frames 200]
+        [--defects typical,harsh] [--seed 100] [--workdir DIR] [--check]
+
+For each session the simulator renders the same sky twice: without defects and with the
+``typical`` or ``harsh`` preset (hot pixels at a fixed level and saturated, warm clusters, hot and
+cold columns, trails, ~60 cosmic-ray tracks a frame, bleeding stars below the full well,
+vignetting, amplifier glow, bias offsets; docs/simulate.md); the simulator's noise streams are
+per purpose, so stars, noise and geometry are identical.  Both are solved (defect map from the
+session, ``defects="session"``; nothing written to the instrument cache).  Printed per preset:
+
+* frames identified (of those rendered), and frames refused;
+* matched stars that are artefacts: an identified detection more than 1 px from where the
+  simulator put that catalogue star (a hot pixel, a cosmic, a trail or a bleed taken for it);
+* the difference of Φ, Λ·cos Φ from the defect-free twin (largest over the sessions), and the
+  errors against the truth in units of the reported σ;
+* the extraction time of one frame: raw (no defect map), with the session's map applied, and
+  the defect-free twin's, best of 5.
+
+``--check`` exits 1 when a target of issue 12 is missed: 100 % of frames identified, no artefact
+among the matched stars, |ΔΦ|, |ΔΛ cos Φ| ≤ 0.01" from the twin.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from dzc.errors import DzcError
+from dzc.extract import extract
+from dzc.frames import read_frame_data
+from dzc.simulate import SimConfig, simulate_session
+from dzc.solve import SolveSettings, solve_session
+
+TOL_ARCSEC = 0.01
+ARTEFACT_PX = 1.0
+
+
+def ensure(d: Path, cfg: SimConfig) -> dict:
+    if (d / "truth.json").exists():
+        t = json.loads((d / "truth.json").read_text())
+        if t.get("config") == json.loads(json.dumps(cfg.to_dict())):
+            return t
+    return simulate_session(d, cfg, overwrite=True)
+
+
+def artefacts(r: dict, truth: dict) -> tuple[int, int]:
+    """(identified detections further than ARTEFACT_PX from their catalogue star's true position, identified)."""
+    bad = n = 0
+    for f, tf in zip(r["frames"], truth["frames"]):
+        ts = tf["stars"]
+        true = {c: (x, y) for c, x, y in zip(ts["catalog_id"], ts["x_px"], ts["y_px"]) if c is not None}
+        st = f["stars"]
+        for x, y, cid, kind in zip(st["x_px"], st["y_px"], st["catalog_id"], st["kind"]):
+            if kind != "identified":
+                continue
+            n += 1
+            if cid not in true or math.hypot(x - true[cid][0], y - true[cid][1]) > ARTEFACT_PX:
+                bad += 1
+    return bad, n
+
+
+def errors(r: dict, truth: dict) -> tuple[float, float]:
+    lat = truth["astronomical_latitude_deg"]
+    return ((r["astronomical_latitude_deg"] - lat) * 3600.0,
+            ((r["astronomical_longitude_deg"] - truth["astronomical_longitude_deg"] + 180) % 360 - 180) * 3600.0
+            * math.cos(math.radians(lat)))
+
+
+def best_time(fn, n=5) -> float:
+    best = math.inf
+    for _ in range(n):
+        t = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t)
+    return best
+
+
+def run_preset(preset: str, kind: str, n_frames: int, seed0: int, work: Path, workers: int) -> dict:
+    n_sessions = max(1, math.ceil(n_frames / 16))
+    rows = []
+    for k in range(n_sessions):
+        seed = seed0 + k
+        lat = [34.316, -33.9, 60.2, 5.0, 47.4, -20.0, 70.0][k % 7]
+        base = dict(seed=seed, lat_deg=lat, lon_deg=(37.0 * k) % 360 - 180,
+                    start_utc=f"2026-0{1 + k % 9}-1{k % 10}T2{k % 4}:00:00.000")
+        cfg0 = SimConfig.preset(preset, **base)
+        cfg1 = SimConfig.preset(preset, defects=kind, **base)
+        d0, d1 = work / f"{preset}-none-{seed}", work / f"{preset}-{kind}-{seed}"
+        truth = ensure(d0, cfg0)
+        ensure(d1, cfg1)
+        out = {"seed": seed, "lat": lat}
+        for tag, d in (("none", d0), (kind, d1)):
+            try:
+                out[tag] = solve_session(d, settings=SolveSettings(plate_model="affine+radial", defects="session"),
+                                         workers=workers).to_dict()
+            except DzcError as exc:
+                out[tag] = {"error": str(exc)}
+        rows.append((out, truth, d1))
+    # figures
+    res = {"preset": preset, "defects": kind, "sessions": len(rows), "frames": 0, "identified": 0,
+           "artefacts": 0, "matched": 0, "d_lat": [], "d_lon": [], "z": [], "refused": []}
+    for out, truth, d1 in rows:
+        r = out[kind]
+        if "error" in r:
+            res["refused"].append(f"seed {out['seed']}: {r['error']}")
+            res["frames"] += len(truth["frames"])
+            continue
+        res["frames"] += len(r["frames"])
+        res["identified"] += sum(1 for f in r["frames"] if f["status"] == "ok")
+        a, n = artefacts(r, truth)
+        res["artefacts"] += a
+        res["matched"] += n
+        if "error" not in out["none"]:
+            e0, e1 = errors(out["none"], truth), errors(r, truth)
+            res["d_lat"].append(e1[0] - e0[0])
+            res["d_lon"].append(e1[1] - e0[1])
+        el, eo = errors(r, truth)
+        res["z"] += [el / r["sigma_latitude_arcsec"], eo / r["sigma_longitude_arcsec"]]
+    # extraction time on the first frame of the last session
+    out, truth, d1 = rows[-1]
+    f1 = sorted(d1.glob("frame_*.fits"))[0]
+    f0 = Path(str(f1).replace(f"-{kind}-", "-none-"))
+    raw = read_frame_data(f1)
+    twin = read_frame_data(f0)
+    from dzc.defects import build_defect_map, frame_outliers
+
+    dm = build_defect_map([frame_outliers(read_frame_data(p)) for p in sorted(d1.glob("frame_*.fits"))])
+    masked = dm.apply(raw)
+    extract(raw)
+    res["t_raw"] = best_time(lambda: extract(raw))
+    res["t_map"] = best_time(lambda: extract(masked))
+    res["t_twin"] = best_time(lambda: extract(twin))
+    res["t_outliers"] = best_time(lambda: frame_outliers(raw))
+    return res
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--preset", default="both", choices=["small", "kaf16803", "both"])
+    ap.add_argument("--frames", type=int, default=None, help="frames per preset (default: 200 small, 112 kaf16803)")
+    ap.add_argument("--defects", default="typical,harsh")
+    ap.add_argument("--seed", type=int, default=100)
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--workdir", type=Path, default=None, help="keep the rendered sessions here (re-used)")
+    ap.add_argument("--check", action="store_true", help="exit 1 when a target is missed")
+    a = ap.parse_args(argv)
+    presets = ["small", "kaf16803"] if a.preset == "both" else [a.preset]
+    work = a.workdir or Path(tempfile.mkdtemp(prefix="dzc-bench-defects-"))
+    work.mkdir(parents=True, exist_ok=True)
+    results = []
+    for preset in presets:
+        n = a.frames or (200 if preset == "small" else 112)
+        for kind in a.defects.split(","):
+            t0 = time.perf_counter()
+            r = run_preset(preset, kind.strip(), n, a.seed, work, a.workers)
+            r["elapsed_s"] = time.perf_counter() - t0
+            results.append(r)
+            print(f"  ({preset} {kind}: {r['elapsed_s']:.0f} s)", file=sys.stderr, flush=True)
+    print()
+    print("| preset | defects | sessions | frames identified | artefacts among matched stars | max abs ΔΦ from twin | "
+          "max abs ΔΛ·cos Φ from twin | RMS error/σ | extraction raw / with map / twin (1 frame) |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    ok = True
+    for r in results:
+        dl = max((abs(v) for v in r["d_lat"]), default=float("nan"))
+        do = max((abs(v) for v in r["d_lon"]), default=float("nan"))
+        z = np.asarray(r["z"])
+        rms_z = float(np.sqrt(np.mean(z ** 2))) if z.size else float("nan")
+        print(f"| {r['preset']} | {r['defects']} | {r['sessions']} | {r['identified']} / {r['frames']} | "
+              f"{r['artefacts']} of {r['matched']} | {dl:.4f}\" | {do:.4f}\" | {rms_z:.2f} | "
+              f"{r['t_raw'] * 1e3:.0f} / {r['t_map'] * 1e3:.0f} / {r['t_twin'] * 1e3:.0f} ms |")
+        for msg in r["refused"]:
+            print(f"    refused: {msg}")
+        ok &= (r["identified"] == r["frames"] and r["artefacts"] == 0 and not r["refused"]
+               and dl <= TOL_ARCSEC and do <= TOL_ARCSEC)
+    print()
+    print("Defect-map pass (dzc.defects.frame_outliers) per frame: "
+          + ", ".join(f"{r['preset']} {r['t_outliers'] * 1e3:.0f} ms" for r in results))
+    print(f"sessions rendered in {work}")
+    if a.check and not ok:
+        print("TARGET MISSED (issue 12: 100 % identified, no artefact, within 0.01\" of the twin)")
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
