@@ -1201,3 +1201,65 @@ def column_offsets(data, grid, ycent, xcent, row_step):
         if cnt[x] > 0:
             out[x] = _median(vals[x], cnt[x])
     return out
+
+
+@njit(cache=True, nogil=True)
+def gather_windows(data, ys, xs, h):
+    """(N, 2h+1, 2h+1) float64 windows of ``data`` around the pixels (ys, xs); outside: NaN."""
+    H, W = data.shape
+    n = ys.shape[0]
+    L = 2 * h + 1
+    out = np.empty((n, L, L))
+    for k in range(n):
+        y0 = ys[k] - h
+        x0 = xs[k] - h
+        for j in range(L):
+            yy = y0 + j
+            for i in range(L):
+                xx = x0 + i
+                if yy < 0 or yy >= H or xx < 0 or xx >= W:
+                    out[k, j, i] = np.nan
+                else:
+                    out[k, j, i] = data[yy, xx]
+    return out
+
+
+@njit(cache=True, nogil=True)
+def sharp_pixels(data, grid, ycent, xcent, noise, cell, ys, xs, h, q, k_sigma, inv_gain):
+    """Pixels within ``h`` of the candidates that stand far above their 8 neighbours: excess
+    over the background > ``k_sigma`` rms and ``q * excess - brightest neighbour's excess`` >
+    4 sigma of that neighbour (rms and photon noise).  Returns (rows, columns), duplicates possible."""
+    H, W = data.shape
+    n = ys.shape[0]
+    cap = 64 + 4 * n
+    oy = np.empty(cap, np.int64)
+    ox = np.empty(cap, np.int64)
+    m = 0
+    for k in range(n):
+        rms = noise[min(ys[k] // cell, noise.shape[0] - 1), min(xs[k] // cell, noise.shape[1] - 1)]
+        b = bkg_at(grid, ycent, xcent, np.float64(ys[k]), np.float64(xs[k]))
+        for yy in range(max(1, ys[k] - h), min(H - 1, ys[k] + h + 1)):
+            for xx in range(max(1, xs[k] - h), min(W - 1, xs[k] + h + 1)):
+                c = np.float64(data[yy, xx]) - b
+                if not (c > k_sigma * rms):
+                    continue
+                nb = 0.0
+                for dy in range(-1, 2):
+                    for dx in range(-1, 2):
+                        if dy != 0 or dx != 0:
+                            v = np.float64(data[yy + dy, xx + dx]) - b
+                            if v > nb:
+                                nb = v
+                if q * c - nb > 4.0 * math.sqrt(rms * rms + nb * inv_gain):
+                    if m == cap:
+                        ny2 = np.empty(2 * cap, np.int64)
+                        nx2 = np.empty(2 * cap, np.int64)
+                        ny2[:cap] = oy
+                        nx2[:cap] = ox
+                        oy = ny2
+                        ox = nx2
+                        cap *= 2
+                    oy[m] = yy
+                    ox[m] = xx
+                    m += 1
+    return oy[:m], ox[:m]

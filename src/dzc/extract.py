@@ -358,11 +358,6 @@ def _measure(arr, g: _Grid, ys, xs, group, sat, gain, sigma_px, h, masks=None):
                     mfirst[order].astype(np.int64), mlast[order].astype(np.int64), my, mx)
     out = np.empty_like(res)
     out[order] = res
-    if math.isfinite(sat):
-        # "saturated" is the star's own core: saturated pixels elsewhere in the window (a hot
-        # pixel, a neighbour's core) carry no weight in the fit but do not make it saturated
-        w = _windows(arr, ys, xs, 1)
-        out[:, 11] = np.where(np.isnan(w), False, w >= sat).reshape(n, -1).sum(axis=1)
     return out
 
 
@@ -440,14 +435,7 @@ def _bkg_at(g: _Grid, ys, xs) -> np.ndarray:
 
 def _windows(arr, ys, xs, h: int) -> np.ndarray:
     """(N, 2h+1, 2h+1) float64 windows around the pixels (ys, xs); outside the frame NaN."""
-    H, W = arr.shape
-    d = np.arange(-h, h + 1)
-    yy = np.asarray(ys, np.int64)[:, None, None] + d[None, :, None]
-    xx = np.asarray(xs, np.int64)[:, None, None] + d[None, None, :]
-    inside = (yy >= 0) & (yy < H) & (xx >= 0) & (xx < W)
-    win = arr[np.clip(yy, 0, H - 1), np.clip(xx, 0, W - 1)].astype(np.float64)
-    win[~inside] = np.nan
-    return win
+    return K.gather_windows(arr, np.asarray(ys, np.int64), np.asarray(xs, np.int64), int(h))
 
 
 def _plateau_saturation(arr, g: _Grid, ys, xs, S, gain: float, threshold_sigma: float) -> float | None:
@@ -478,9 +466,13 @@ def _plateau_saturation(arr, g: _Grid, ys, xs, S, gain: float, threshold_sigma: 
     win = _windows(arr, yc, xc, 2)
     near = win >= (peak_raw - tol)[:, None, None]
     # connected to the peak: the 3 x 3 core and what touches its near pixels
-    core = np.zeros_like(near)
-    core[:, 1:4, 1:4] = near[:, 1:4, 1:4]
-    grown = near & ndimage.binary_dilation(core, structure=np.ones((1, 3, 3), bool))
+    core = np.zeros((idx.size, 7, 7), bool)
+    core[:, 2:5, 2:5] = near[:, 1:4, 1:4]
+    dil = np.zeros_like(near)
+    for dj in range(3):
+        for di in range(3):
+            dil |= core[:, dj:dj + 5, di:di + 5]
+    grown = near & dil
     n_near = grown.reshape(idx.size, -1).sum(axis=1)
     plateau = (n_near >= _PLATEAU_MIN_PX) & (top > 50.0 * rms)
     if not plateau.any():
@@ -493,13 +485,15 @@ def _plateau_saturation(arr, g: _Grid, ys, xs, S, gain: float, threshold_sigma: 
     # candidate levels from the lowest up: a clipping level is an upper bound of every star-like
     # maximum that is not itself a plateau (a trail's ridge is flat too, but stars outshine it)
     lv = np.sort(peak_raw[plateau])
-    for L in lv:
-        above = starlike & ~plateau & (peak_raw > L + tol)
-        if above.sum() <= max(1, int(0.01 * plateau.sum())):
-            at = plateau & (np.abs(peak_raw - L) <= np.maximum(tol, 0.03 * np.maximum(top, 1.0)))
-            b = float(np.median(bkg[at]))
-            return b + _PLATEAU_MARGIN * (float(L) - b)
-    return None
+    v = np.sort((peak_raw - tol)[starlike & ~plateau])      # such a star outshines a level L when v > L
+    n_above = v.size - np.searchsorted(v, lv, side="right")
+    ok = np.flatnonzero(n_above <= max(1, int(0.01 * plateau.sum())))
+    if ok.size == 0:
+        return None
+    L = float(lv[ok[0]])
+    at = plateau & (np.abs(peak_raw - L) <= np.maximum(tol, 0.03 * np.maximum(top, 1.0)))
+    b = float(np.median(bkg[at]))
+    return b + _PLATEAU_MARGIN * (L - b)
 
 
 def _saturation_level(arr: np.ndarray, g: _Grid, ys, xs, S, gain, threshold_sigma, saturation_adu) -> float:
@@ -514,6 +508,28 @@ def _saturation_level(arr: np.ndarray, g: _Grid, ys, xs, S, gain, threshold_sigm
     if arr.dtype == np.uint16:
         return 65535.0
     return math.inf
+
+
+def _saturated_area(arr, sat: float, yc: int, xc: int, r_max: int = 512):
+    """Rows and columns of the 8-connected saturated area through (yc, xc) (or its 3 x 3),
+    labelled on a cut-out that grows until it holds the whole area."""
+    H, W = arr.shape
+    R = 12
+    while True:
+        y0, x0 = max(0, yc - R), max(0, xc - R)
+        y1, x1 = min(H, yc + R + 1), min(W, xc + R + 1)
+        lab, _ = ndimage.label(arr[y0:y1, x0:x1] >= sat, structure=np.ones((3, 3), bool))
+        ly, lx = yc - y0, xc - x0
+        sub = lab[max(0, ly - 1): ly + 2, max(0, lx - 1): lx + 2]
+        ids = sub[sub > 0]
+        if ids.size == 0:
+            return np.array([yc]), np.array([xc])
+        py, px = np.nonzero(lab == ids[0])
+        touches = ((py.min() == 0 and y0 > 0) or (px.min() == 0 and x0 > 0)
+                   or (py.max() == y1 - y0 - 1 and y1 < H) or (px.max() == x1 - x0 - 1 and x1 < W))
+        if not touches or R >= r_max:
+            return py + y0, px + x0
+        R *= 2
 
 
 def _saturated_objects(arr, g: _Grid, ys, xs, sat: float):
@@ -544,33 +560,95 @@ def _saturated_objects(arr, g: _Grid, ys, xs, sat: float):
     with np.errstate(invalid="ignore"):
         nb = np.where(satw, -np.inf, np.nan_to_num(w3, nan=-np.inf)).reshape(n, -1).max(axis=1)
     defect |= lone & (nb < wing_min)
-    seen: dict = {}
-    R = 48
-    for k in np.flatnonzero(~(lone & (nb < wing_min))):
-        y0, x0 = max(0, cy[k] - R), max(0, cx[k] - R)
-        cut = arr[y0: min(H, cy[k] + R + 1), x0: min(W, cx[k] + R + 1)]
-        m = cut >= sat
-        lab, _ = ndimage.label(m, structure=np.ones((3, 3), bool))
-        ly, lx = cy[k] - y0, cx[k] - x0
-        sub = lab[max(0, ly - 1): ly + 2, max(0, lx - 1): lx + 2]
-        ids = sub[sub > 0]
-        if ids.size == 0:
-            continue
-        P = lab == ids[0]
-        py, px = np.nonzero(P)
-        key = (int(py[0] + y0), int(px[0] + x0))
-        region[k] = seen.setdefault(key, k)
-        ring = ndimage.binary_dilation(P, structure=np.ones((3, 3), bool)) & ~P
-        ring_vals = cut[ring].astype(np.float64)
-        ring_vals = ring_vals[np.isfinite(ring_vals)]
-        if P.sum() <= 9 and np.count_nonzero(ring_vals >= wing_min[k]) < 3:
-            defect[k] = True   # a PSF's saturated core has wings all round; a defect at most one bright neighbour
+    todo = np.flatnonzero(~(lone & (nb < wing_min)))
+    if todo.size == 0:
+        return defect, region, cy, cx, centroid
+    # the saturated pixels within 6 px of these candidates, joined into 8-connected areas at once
+    h = 6
+    win = _windows(arr, cy[todo], cx[todo], h)
+    kk, jj, ii = np.nonzero(np.nan_to_num(win, nan=-np.inf) >= sat)
+    lin = np.unique((cy[todo][kk] + jj - h) * W + (cx[todo][kk] + ii - h))
+    py_all, px_all = np.divmod(lin, W)
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    a_idx, b_idx = [], []
+    for dy, dx in ((0, 1), (1, -1), (1, 0), (1, 1)):
+        ny_, nx_ = py_all + dy, px_all + dx
+        ok = (nx_ >= 0) & (nx_ < W) & (ny_ < H)
+        tgt = ny_ * W + nx_
+        pos = np.searchsorted(lin, tgt)
+        hit = ok & (pos < lin.size) & (lin[np.minimum(pos, lin.size - 1)] == tgt)
+        a_idx.append(np.flatnonzero(hit))
+        b_idx.append(pos[hit])
+    a_idx, b_idx = np.concatenate(a_idx), np.concatenate(b_idx)
+    _, comp = connected_components(coo_matrix((np.ones(a_idx.size, np.int8), (a_idx, b_idx)),
+                                              shape=(lin.size, lin.size)), directed=False)
+    # each candidate's area: the one holding a saturated pixel of its 3 x 3 (centre first)
+    cand_comp = np.full(todo.size, -1)
+    for dy, dx in ((1, 1), (1, -1), (-1, 1), (-1, -1), (0, 1), (1, 0), (0, -1), (-1, 0), (0, 0)):
+        tgt = (cy[todo] + dy) * W + (cx[todo] + dx)
+        pos = np.minimum(np.searchsorted(lin, tgt), lin.size - 1)
+        hit = lin[pos] == tgt
+        cand_comp[hit] = comp[pos[hit]]
+    nc = int(comp.max()) + 1
+    # per area: size, centre, extent from the candidate that found it (vectorised)
+    n_px = np.bincount(comp, minlength=nc).astype(float)
+    mx_ = np.bincount(comp, weights=px_all, minlength=nc) / np.maximum(n_px, 1)
+    my_ = np.bincount(comp, weights=py_all, minlength=nc) / np.maximum(n_px, 1)
+    has = cand_comp >= 0
+    ucomp, first = np.unique(cand_comp[has], return_index=True)
+    k_first = todo[has][first]            # the first candidate of each area
+    owner = np.full(nc, -1)
+    owner[ucomp] = k_first
+    # areas reaching the edge of the search window are larger (a bleed): labelled on their own
+    ext = np.zeros(nc)
+    np.maximum.at(ext, comp, np.maximum(np.abs(py_all - cy[owner[comp]]), np.abs(px_all - cx[owner[comp]])) * (owner[comp] >= 0))
+    big = {}
+    for c in ucomp[ext[ucomp] >= h - 1]:
+        k = owner[c]
+        py, px = _saturated_area(arr, sat, int(cy[k]), int(cx[k]))
+        big[int(c)] = (py, px)
+        n_px[c], mx_[c], my_[c] = py.size, float(np.mean(px)), float(np.mean(py))
+    # defects: small areas (<= 9 px) with fewer than 3 bright unsaturated neighbours
+    small = (n_px <= 9) & (owner >= 0)
+    sel = small[comp]
+    ring_cnt = np.zeros(nc)
+    if sel.any():
+        ry, rx, rc = [], [], []
+        for dy in (-1, 0, 1):
+            for dx in (-1, 0, 1):
+                if dy or dx:
+                    ry.append(py_all[sel] + dy)
+                    rx.append(px_all[sel] + dx)
+                    rc.append(comp[sel])
+        ry, rx, rc = np.concatenate(ry), np.concatenate(rx), np.concatenate(rc).astype(np.int64)
+        ok = (ry >= 0) & (ry < H) & (rx >= 0) & (rx < W)
+        key = np.unique(rc[ok] * (H * W) + ry[ok] * W + rx[ok])
+        rc, rp = key // (H * W), key % (H * W)
+        pos = np.minimum(np.searchsorted(lin, rp), lin.size - 1)
+        outside = lin[pos] != rp       # not itself saturated
+        ry, rx = np.divmod(rp, W)
+        vals = np.where(outside, np.nan_to_num(arr[ry, rx].astype(np.float64), nan=-np.inf), -np.inf)
+        bright = vals >= wing_min[owner[rc]]
+        ring_cnt = np.bincount(rc[bright], minlength=nc)
+    area_defect = small & (ring_cnt < 3)   # a PSF's saturated core has wings all round
+    # the core pixel: the widest row of the area (its middle column); the centre pixel for small areas
+    core_y = np.round(my_).astype(np.int64)
+    core_x = np.round(mx_).astype(np.int64)
+    for c, (py, px) in big.items():
         rows, counts = np.unique(py, return_counts=True)
         widest = rows[counts == counts.max()]
         r0 = int(widest[len(widest) // 2])
-        cy[k] = r0 + y0
-        cx[k] = int(round(float(np.mean(px[py == r0])))) + x0
-        centroid[k] = (float(np.mean(px)) + x0, float(np.mean(py)) + y0, float(P.sum()))
+        core_y[c], core_x[c] = r0, int(round(float(np.mean(px[py == r0]))))
+    for t, k in enumerate(todo):
+        c = cand_comp[t]
+        if c < 0:
+            continue
+        region[k] = owner[c]
+        defect[k] = area_defect[c]
+        cy[k], cx[k] = core_y[c], core_x[c]
+        centroid[k] = (mx_[c], my_[c], n_px[c])
     return defect, region, cy, cx, centroid
 
 
@@ -617,34 +695,32 @@ def _sharp_pixels(arr, g: _Grid, ys, xs, r: int, sigma: float, gain: float, k_si
     none = np.zeros(0, np.int64)
     if ys.size == 0:
         return none, none
-    h = r + 2
-    w = _windows(arr, ys, xs, h)
-    bkg = _bkg_at(g, ys, xs)[:, None, None]
-    rms = _cell_rms(g, ys, xs)[:, None, None]
-    e = np.nan_to_num(w - bkg, nan=-np.inf)
     q = 0.8 * (1.0 - float(K.gaussian_sharpness(sigma)))
-    # brightest of the 8 neighbours of every inner pixel
-    nb = np.full((ys.size, 2 * h - 1, 2 * h - 1), -np.inf)
-    for dj in (-1, 0, 1):
-        for di in (-1, 0, 1):
-            if dj or di:
-                nb = np.maximum(nb, e[:, 1 + dj: 2 * h + dj, 1 + di: 2 * h + di])
-    c = e[:, 1:-1, 1:-1]
-    nb0 = np.maximum(nb, 0.0)
-    noise_nb = np.sqrt(rms**2 + (nb0 / gain if gain > 0 else 0.0))
-    hot = (c > k_sigma * rms) & (q * c - nb0 > 4.0 * noise_nb)
-    k, jj, ii = np.nonzero(hot)
-    if k.size == 0:
+    my, mx = K.sharp_pixels(arr, g.level, g.ycent, g.xcent, g.rms, g.cell, np.asarray(ys, np.int64),
+                            np.asarray(xs, np.int64), int(r + 1), q, float(k_sigma), 1.0 / gain if gain > 0 else 0.0)
+    if my.size == 0:
         return none, none
-    yx = np.unique(np.column_stack([ys[k] + jj - (h - 1), xs[k] + ii - (h - 1)]).astype(np.int64), axis=0)
+    yx = np.unique(np.column_stack([my, mx]), axis=0)
     return yx[:, 0].copy(), yx[:, 1].copy()
+
+
+_TREES: dict = {}
+
+
+def _mask_tree(masks) -> cKDTree:
+    """k-d tree of the masked pixels (the last one built is kept: two callers per frame)."""
+    my, mx = masks
+    key = (id(my), id(mx), my.size)
+    hit = _TREES.get("last")
+    if hit is None or hit[0] != key or hit[1] is not my:
+        _TREES["last"] = hit = (key, my, cKDTree(np.column_stack([my, mx]).astype(float)))
+    return hit[2]
 
 
 def _only_defect(arr, g: _Grid, ys, xs, S, r: int, masks, threshold_sigma: float) -> np.ndarray:
     """Candidates whose box sum falls below the detection threshold without the masked pixels."""
     my, mx = masks
-    lists = cKDTree(np.column_stack([my, mx]).astype(float)).query_ball_point(
-        np.column_stack([ys, xs]).astype(float), r=r * math.sqrt(2.0) + 0.01)
+    lists = _mask_tree(masks).query_ball_point(np.column_stack([ys, xs]).astype(float), r=r * math.sqrt(2.0) + 0.01)
     counts = np.fromiter((len(li) for li in lists), np.int64, len(lists))
     out = np.zeros(ys.size, bool)
     if counts.sum() == 0:
@@ -665,8 +741,7 @@ def _masks_near(ys, xs, masks, h: int):
     if masks is None or masks[0].size == 0 or ys.size == 0:
         return None
     my, mx = masks
-    lists = cKDTree(np.column_stack([my, mx]).astype(float)).query_ball_point(
-        np.column_stack([ys, xs]).astype(float), r=(h + 1) * math.sqrt(2.0) + 1.0)
+    lists = _mask_tree(masks).query_ball_point(np.column_stack([ys, xs]).astype(float), r=(h + 1) * math.sqrt(2.0) + 1.0)
     counts = np.fromiter((len(li) for li in lists), np.int64, len(lists))
     if counts.sum() == 0:
         return None
@@ -686,17 +761,16 @@ def _settle_saturated(arr, g: _Grid, res, ys, xs, S, group, sat, gain, sigma, h)
     defect, region, cy, cx, centroid = _saturated_objects(arr, g, ys[so], xs[so], sat)
     defect_out[so[defect]] = True
     live = np.flatnonzero(~defect)
-    redo = []
-    for reg in np.unique(region[live]):
-        members = live[region[live] == reg]
-        best = members[np.argmax(S[so[members]])]
-        for m in members:
-            if m != best:
-                res[so[m], 9] = 3
-        if members.size > 1 or cy[best] != ys[so[best]] or cx[best] != xs[so[best]]:
-            redo.append(best)
-    if redo:
-        redo = np.asarray(redo)
+    # per area the brightest maximum stays (sorted by area, then by box sum, brightest first)
+    o = live[np.lexsort((-S[so[live]], region[live]))]
+    first = np.ones(o.size, bool)
+    first[1:] = region[o[1:]] != region[o[:-1]]
+    res[so[o[~first]], 9] = 3
+    best = o[first]
+    n_members = np.diff(np.flatnonzero(np.r_[first, True]))
+    moved = (n_members > 1) | (cy[best] != ys[so[best]]) | (cx[best] != xs[so[best]])
+    redo = best[moved & ~(centroid[best, 2] >= _PLATEAU_MIN_PX)]   # (a large area's centre is set below)
+    if redo.size:
         res[so[redo]] = _measure(arr, g, cy[redo], cx[redo], np.full(redo.size, -1), sat, gain, sigma, h)
         group[so[redo]] = -1
     # a clipped area of >= 5 pixels leaves too little of the PSF for a fit: the star is at the
