@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import math
 import os
-import time
 
 import numpy as np
 import pytest
@@ -128,8 +127,7 @@ def test_regional_fields_any_rotation_both_parities(cat, region_index, nx, scale
                        parity=(1, -1)[k % 2])
         res = blind_identify(f["xy"], f["flux"], scale_rad_per_px=f["scale"], center_px=f["cpx"],
                              shape=f["shape"], catalog=cat, index=region_index)
-        check_truth(res, f)
-        assert res.time_s < 2.0
+        check_truth(res, f)   # (the time per frame is a benchmark figure: benchmarks/bench_blind.py)
         assert abs(res.ra_deg - math.degrees(math.atan2(res.center_dir_icrs[1], res.center_dir_icrs[0])) % 360) < 1e-9
 
 
@@ -224,20 +222,18 @@ def test_index_is_deterministic(cat):
 def test_cache_reused_and_corrupt_file_rebuilt(cat, tmp_path, monkeypatch):
     monkeypatch.setenv("DZC_CACHE_DIR", str(tmp_path))
     region = (200.0, -30.0, 6.0)
-    t = time.perf_counter()
     a = BlindIndex.open(cat, radius_deg=1.6818, region=region)
-    t_build = time.perf_counter() - t
     path = a.path
     assert path.parent == tmp_path and path.name.startswith("dzc-blind-") and path.name.endswith(".npz")
     assert a.catalog_digest in path.name and "-r1682-" in path.name
     assert [p.name for p in tmp_path.iterdir() if p.name.endswith(".tmp")] == []
-    # a fresh process: nothing loaded yet
+    # a fresh process: nothing loaded yet; the file is read, not built again (not timed: the
+    # machine's load decides timings)
     blind._LOADED.clear()
-    t = time.perf_counter()
+    mtime = path.stat().st_mtime_ns
     b = BlindIndex.open(cat, radius_deg=1.6818, region=region)
-    t_load = time.perf_counter() - t
+    assert path.stat().st_mtime_ns == mtime
     assert np.array_equal(a.patterns, b.patterns) and b.n_patterns == a.n_patterns
-    assert t_load < max(0.5, 0.5 * t_build)
     assert BlindIndex.open(cat, radius_deg=1.6818, region=region) is b  # in-process reuse
     # corrupt it: garbage, then truncated
     for damage in (lambda p: p.write_bytes(b"not an index"), lambda p: p.write_bytes(p.read_bytes()[:-5000]),

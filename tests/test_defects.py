@@ -223,3 +223,115 @@ def test_independent_session_with_defects_matches_its_clean_twin():
     trails = {f["file"]: f["extraction"]["masked_lines"] for f in d["frames"]}
     assert any(abs(abs(ln["dy"] / ln["dx"]) - 800 / 1023) < 0.05 for ln in trails["frame_05.fits"] if ln["dx"])
     assert c["defects"]["n_pixels"] < 20 and not c["defects"]["columns"]
+
+
+# ---------------------------------------------------------------------------- sessions
+@pytest.fixture(scope="module")
+def harsh_twins(tmp_path_factory):
+    """One small-preset session rendered with the harsh defect preset and its optical twin (no
+    detector defect; the same vignetting, glow and bias offsets, so the same noise)."""
+    from dzc.simulate import SimConfig, simulate_session
+
+    base = dict(seed=21, lat_deg=47.4, lon_deg=8.5)
+    cfg = SimConfig.preset("small", defects="harsh", **base)
+    optics = {k: cfg.defect_params()[k] for k in ("defect_vignetting", "defect_glow_e_per_s", "defect_bias_jitter_adu")}
+    d1, d0 = tmp_path_factory.mktemp("harsh"), tmp_path_factory.mktemp("optics")
+    truth = simulate_session(d1, cfg)
+    simulate_session(d0, SimConfig.preset("small", **base, **optics))
+    return d1, d0, truth
+
+
+@pytest.mark.slow
+def test_harsh_session_every_frame_identified_no_artefact_matched(harsh_twins):
+    from dzc.solve import solve_session
+
+    d1, d0, truth = harsh_twins
+    sr = solve_session(d1, defects="session", plate_model="affine+radial")
+    r = sr.to_dict()
+    assert all(f["status"] == "ok" for f in r["frames"]), [f["status"] for f in r["frames"]]
+    assert r["defects"]["n_hot_pixels"] >= 1500 and len(r["defects"]["columns"]) >= 3
+    # an identified detection more than 1 px from its catalogue star's true place (a star hit by a
+    # cosmic-ray track, a bleed's uneven centre) is rare, and the plate solution either rejects it
+    # or it carries a sigma that covers the offset (a bleeding star's centre: 0.25 px x sqrt(area))
+    n = off = 0
+    for w, fp, tf in zip(sr.works, sr.plates, truth["frames"]):
+        ts = tf["stars"]
+        true = {c: (x, y) for c, x, y in zip(ts["catalog_id"], ts["x_px"], ts["y_px"]) if c is not None}
+        for j, (i, cid) in enumerate(zip(w.img_idx, w.cat["catalog_id"])):
+            s = w.stars[i]
+            d = math.hypot(s["x_px"] - true[int(cid)][0], s["y_px"] - true[int(cid)][1])
+            n += 1
+            if d > 1.0:
+                off += 1
+                sig = math.hypot(s["sigma_x_px"], s["sigma_y_px"]) / math.sqrt(2.0)
+                assert not fp.plate.inliers[j] or d < 3.0 * sig, (tf["file"], int(cid), d, s)
+    assert n > 1000 and off <= 0.005 * n
+    twin = solve_session(d0, defects="session", plate_model="affine+radial").to_dict()
+    e1, e0 = _err_arcsec(r, truth), _err_arcsec(twin, truth)
+    assert abs(e1[0] - e0[0]) < 0.015 and abs(e1[1] - e0[1]) < 0.015
+    assert abs(e1[0]) < 3 * r["sigma_latitude_arcsec"] and abs(e1[1]) < 3 * r["sigma_longitude_arcsec"]
+
+
+@pytest.mark.slow
+def test_header_position_far_off_is_solved_blindly_with_the_warning(harsh_twins, tmp_path):
+    """A session whose SITELAT/SITELONG are 12 deg off: every frame identified blindly, the same
+    Phi, Lambda as with the right header, xi/eta null with a warning naming the offset."""
+    import shutil
+
+    from astropy.io import fits
+
+    from dzc.solve import solve_session
+
+    _, d0, truth = harsh_twins
+    off = tmp_path / "off"
+    shutil.copytree(d0, off)
+    for p in sorted(off.glob("frame_*.fits")):
+        with fits.open(p, mode="update") as h:
+            h[0].header["SITELAT"] = h[0].header["SITELAT"] - 12.0
+    r = solve_session(off, defects="session").to_dict()
+    right = solve_session(d0, defects="session").to_dict()
+    assert abs(r["astronomical_latitude_deg"] - right["astronomical_latitude_deg"]) * 3600 < 0.002
+    assert abs(r["astronomical_longitude_deg"] - right["astronomical_longitude_deg"]) * 3600 < 0.002
+    assert r["xi_arcsec"] is None and r["eta_arcsec"] is None
+    assert any("12.0° from the astronomical position" in w for w in r["warnings"]), r["warnings"]
+    assert any("identified without a prior" in w for w in r["warnings"])
+    assert all((f["identification"].get("blind") or {}).get("ok") for f in r["frames"])
+    # without blind identification the same session is refused in one line
+    from dzc.errors import SolveError
+    with pytest.raises(SolveError, match="no opposite pair could be solved"):
+        solve_session(off, defects="session", blind=False)
+
+
+def test_solve_with_calibration_files_and_a_wrong_size_one(harsh_twins, tmp_path):
+    """--dark/--flat/--bad-pixels reach the solver: the result names them; a calibration of
+    another size is refused in one line before any work."""
+    from astropy.io import fits
+
+    from dzc.cli import main
+    from dzc.errors import SolveError
+    from dzc.solve import solve_session
+
+    _, d0, truth = harsh_twins
+    frames = [sorted(d0.glob("frame_*.fits"))[k] for k in (0, 4, 1, 5)]   # two opposite pairs
+    shape = fits.getdata(frames[0]).shape
+    dark = tmp_path / "dark.fits"
+    h = fits.Header()
+    h["EXPTIME"] = float(fits.getheader(frames[0])["EXPTIME"])
+    fits.PrimaryHDU(np.zeros(shape, np.float32), header=h).writeto(dark)
+    flat = tmp_path / "flat.fits"
+    fits.PrimaryHDU(np.ones(shape, np.float32)).writeto(flat)
+    mask = np.zeros(shape, np.uint8)
+    mask[100:103, 200:203] = 1
+    bad = tmp_path / "bad.fits"
+    fits.PrimaryHDU(mask).writeto(bad)
+    r = solve_session(frames, dark=dark, flat=flat, bad_pixels=bad).to_dict()
+    assert r["calibration"]["files"]["dark"] == str(dark) and r["calibration"]["bad_pixel_count"] == 9
+    plain = solve_session(frames).to_dict()
+    assert abs(r["astronomical_latitude_deg"] - plain["astronomical_latitude_deg"]) * 3600 < 0.01
+    small = tmp_path / "small.fits"
+    fits.PrimaryHDU(np.zeros((10, 10), np.uint8)).writeto(small)
+    with pytest.raises(SolveError, match=r"calibration is 10 x 10 px but the frames are"):
+        solve_session(frames, bad_pixels=small)
+    out = tmp_path / "r.json"
+    assert main(["solve", *map(str, frames), "-o", str(out), "--bad-pixels", str(tmp_path / "none.fits"), "-q"]) == 2
+    assert not out.exists()

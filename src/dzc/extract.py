@@ -775,14 +775,16 @@ def _settle_saturated(arr, g: _Grid, res, ys, xs, S, group, sat, gain, sigma, h)
         group[so[redo]] = -1
     # a clipped area of >= 5 pixels leaves too little of the PSF for a fit: the star is at the
     # centre of the area (clipping is symmetric about the star; so is bleeding up and down the
-    # column); its uncertainty is a good part of a pixel (the solver down-weights it further)
+    # column); its uncertainty is 0.25 px x sqrt(area) (the solver down-weights it further)
     big = np.flatnonzero(~defect & (res[so, 9] != 3) & (centroid[:, 2] >= _PLATEAU_MIN_PX))
     if big.size:
         rows_ = so[big]
         res[rows_, 0] = centroid[big, 0]
         res[rows_, 1] = centroid[big, 1]
-        res[rows_, 2] = np.maximum(np.nan_to_num(res[rows_, 2], nan=0.0), 0.3)
-        res[rows_, 3] = np.maximum(np.nan_to_num(res[rows_, 3], nan=0.0), 0.3)
+        # the larger the area, the less certain its centre (a bleed rarely spills evenly)
+        sig_area = np.maximum(0.3, 0.25 * np.sqrt(centroid[big, 2]))
+        res[rows_, 2] = np.maximum(np.nan_to_num(res[rows_, 2], nan=0.0), sig_area)
+        res[rows_, 3] = np.maximum(np.nan_to_num(res[rows_, 3], nan=0.0), sig_area)
         res[rows_, 9] = 2
         bad_flux = ~(res[rows_, 4] > 0)
         res[rows_[bad_flux], 4] = 1.0
