@@ -51,7 +51,7 @@ from scipy.spatial import cKDTree
 
 from .catalog import Catalog, _cache_dir, position_at_epoch
 from .errors import CatalogError, SolveError
-from .identify import Identification, RoughTransform, _log10_binom_sf, _similarity_from_points, identify
+from .identify import Identification, MatchFigures, RoughTransform, _log10_binom_sf, _similarity_from_points, identify
 from .plate import RAD2ARCSEC, angle_between_rad, dir_to_radec, gnomonic, gnomonic_inverse, radec_to_dir
 
 log = logging.getLogger(__name__)
@@ -610,7 +610,7 @@ def _combos_brightest_first(n: int) -> np.ndarray:
 # --------------------------------------------------------------------------- result
 
 @dataclass
-class BlindResult:
+class BlindResult(MatchFigures):
     """Result of :func:`blind_identify`.
 
     ``ok`` is True only when a match was found and verified; ``reason`` says why not (one line).
@@ -656,14 +656,6 @@ class BlindResult:
     n_candidates: int = 0
     n_verified: int = 0
     epoch_jyear: float | None = None
-
-    @property
-    def n_matched(self) -> int:
-        return int(len(self.img_idx))
-
-    @property
-    def false_match_probability(self) -> float:
-        return float(10.0 ** min(self.log10_false_match_probability, 0.0))
 
     def summary(self) -> dict:
         """JSON-ready summary."""
@@ -755,7 +747,7 @@ def blind_identify(
     centroid_error_px: float = 1.0,
     max_verify: int = 40,
     circle_shift: float = 0.3,
-    time_limit_s: float = 3.0,
+    time_limit_s: float = 20.0,
     cache_dir=None,
 ) -> BlindResult:
     """Identify a frame's stars without an approximate position.
@@ -798,7 +790,8 @@ def blind_identify(
         After the circle about the frame centre, 8 circles shifted by this × R are tried
         (0 = only the central one).
     time_limit_s : float
-        Give up (``ok=False``) after about this much time.
+        Give up (``ok=False``) after about this much search time (the index's build or load does
+        not count; solved frames take 0.02-0.3 s, so the limit only bounds hopeless frames).
     cache_dir : path, optional
         Where the index is cached (default ``$DZC_CACHE_DIR`` or ``~/.cache/dzc``).
 
@@ -830,6 +823,7 @@ def blind_identify(
     if index is None:
         radius = index_radius_for_field_deg(short_deg if fov_deg is None else fov_deg)
         index = BlindIndex.open(cat, radius_deg=radius, cache_dir=cache_dir)
+    t_search = time.perf_counter()   # the time limit is the search's (not the index's build or load)
     R = math.radians(index.radius_deg)
     if index.radius_deg > 0.5 * short_deg * 1.001:
         raise SolveError(f"blind_identify: the index radius {index.radius_deg}° does not fit the "
@@ -881,7 +875,7 @@ def blind_identify(
         if hits is None or not len(hits):
             continue
         for h in range(len(hits)):
-            if time.perf_counter() - t_start > time_limit_s:
+            if time.perf_counter() - t_search > time_limit_s:
                 last_reason = f"time limit of {time_limit_s:g} s reached"
                 timed_out = True
                 break

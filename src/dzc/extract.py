@@ -913,28 +913,21 @@ def _level_lines(arr, det_arr, g: _Grid, lines):
 
 
 def _line_mask_rows(line, shape):
-    """Per row or column the pixel span of a line's band: yields (ys, xs) index arrays."""
+    """The pixels of a line's band: ``(rows, columns)`` index arrays, one span across the line
+    per step along it (along the axis the line runs closest to)."""
     H, W = shape
     x0, y0, dx, dy, hw = line
-    if abs(dy) >= abs(dx):   # steep: a span of columns per row
-        yy = np.arange(H)
-        xc = x0 + (yy - y0) * dx / dy
-        half = hw / abs(dy)
-        lo = np.clip(np.floor(xc - half).astype(np.int64), 0, W)
-        hi = np.clip(np.ceil(xc + half).astype(np.int64) + 1, 0, W)
-        cnt = np.maximum(hi - lo, 0)
-        rows = np.repeat(yy, cnt)
-        cols = np.repeat(lo, cnt) + (np.arange(cnt.sum()) - np.repeat(np.cumsum(cnt) - cnt, cnt))
-        return rows, cols
-    xx = np.arange(W)
-    yc = y0 + (xx - x0) * dy / dx
-    half = hw / abs(dx)
-    lo = np.clip(np.floor(yc - half).astype(np.int64), 0, H)
-    hi = np.clip(np.ceil(yc + half).astype(np.int64) + 1, 0, H)
+    steep = abs(dy) >= abs(dx)
+    n_along, n_across, a0, b0, da, db = (H, W, y0, x0, dy, dx) if steep else (W, H, x0, y0, dx, dy)
+    a = np.arange(n_along)
+    centre = b0 + (a - a0) * db / da
+    half = hw / abs(da)
+    lo = np.clip(np.floor(centre - half).astype(np.int64), 0, n_across)
+    hi = np.clip(np.ceil(centre + half).astype(np.int64) + 1, 0, n_across)
     cnt = np.maximum(hi - lo, 0)
-    cols = np.repeat(xx, cnt)
-    rows = np.repeat(lo, cnt) + (np.arange(cnt.sum()) - np.repeat(np.cumsum(cnt) - cnt, cnt))
-    return rows, cols
+    along = np.repeat(a, cnt)
+    across = np.repeat(lo, cnt) + (np.arange(cnt.sum()) - np.repeat(np.cumsum(cnt) - cnt, cnt))
+    return (along, across) if steep else (across, along)
 
 
 def _on_lines(ys, xs, lines) -> np.ndarray:

@@ -98,8 +98,21 @@ class RoughTransform(LinearOrientation):
         return self.pixel_to_dir(self.center_px[None, :])[0]
 
 
+class MatchFigures:
+    """``n_matched`` and ``false_match_probability`` of a result with ``img_idx`` and
+    ``log10_false_match_probability`` (the local and the blind identification)."""
+
+    @property
+    def n_matched(self) -> int:
+        return int(len(self.img_idx))
+
+    @property
+    def false_match_probability(self) -> float:
+        return float(10.0 ** min(self.log10_false_match_probability, 0.0))
+
+
 @dataclass
-class Identification:
+class Identification(MatchFigures):
     """Result of :func:`identify`.
 
     ``img_idx[k]`` ⇄ ``ref_idx[k]`` are the matched pairs (indices into the caller's arrays).
@@ -124,14 +137,6 @@ class Identification:
     n_hypotheses: int = 0
     random_match_probability: float = float("nan")
     attempts: list = field(default_factory=list)
-
-    @property
-    def n_matched(self) -> int:
-        return int(len(self.img_idx))
-
-    @property
-    def false_match_probability(self) -> float:
-        return float(10.0 ** min(self.log10_false_match_probability, 0.0))
 
     def summary(self) -> dict:
         """JSON-ready summary (the ``identification`` block of result.json)."""
