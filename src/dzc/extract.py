@@ -641,14 +641,9 @@ def _saturated_objects(arr, g: _Grid, ys, xs, sat: float):
         widest = rows[counts == counts.max()]
         r0 = int(widest[len(widest) // 2])
         core_y[c], core_x[c] = r0, int(round(float(np.mean(px[py == r0]))))
-    for t, k in enumerate(todo):
-        c = cand_comp[t]
-        if c < 0:
-            continue
-        region[k] = owner[c]
-        defect[k] = area_defect[c]
-        cy[k], cx[k] = core_y[c], core_x[c]
-        centroid[k] = (mx_[c], my_[c], n_px[c])
+    k, c = todo[has], cand_comp[has]
+    region[k], defect[k], cy[k], cx[k] = owner[c], area_defect[c], core_y[c], core_x[c]
+    centroid[k] = np.column_stack([mx_[c], my_[c], n_px[c]])
     return defect, region, cy, cx, centroid
 
 
