@@ -335,3 +335,20 @@ def test_solve_with_calibration_files_and_a_wrong_size_one(harsh_twins, tmp_path
     out = tmp_path / "r.json"
     assert main(["solve", *map(str, frames), "-o", str(out), "--bad-pixels", str(tmp_path / "none.fits"), "-q"]) == 2
     assert not out.exists()
+
+
+def test_platesolve_without_a_hint_identifies_blindly(harsh_twins, capsys):
+    from dzc.cli import main
+
+    _, d0, truth = harsh_twins
+    f = sorted(d0.glob("frame_*.fits"))[3]
+    assert main(["platesolve", str(f), "--json", "-q"]) == 0
+    r = json.loads(capsys.readouterr().out)
+    assert r["blind"]["ok"] and r["stars_matched"] > 50
+    tf = truth["frames"][3]
+    # the frame centre's ICRS direction is within a few arcmin of the simulated zenith's
+    # (the optical axis is off the rotation axis by a few arcmin)
+    dra = (r["ra_deg"] - tf["zenith_ra_deg"] + 180) % 360 - 180
+    assert math.hypot(dra * math.cos(math.radians(r["dec_deg"])), r["dec_deg"] - tf["zenith_dec_deg"]) < 0.2
+    assert main(["platesolve", str(f), "--ra", "10"]) == 2
+    assert "give both --ra and --dec" in capsys.readouterr().err

@@ -1,4 +1,5 @@
-"""``dzc platesolve``: star identification and plate solution of any frame from a pointing hint.
+"""``dzc platesolve``: star identification and plate solution of any frame from a pointing hint
+(or none: blind identification).
 
 No site is needed: the catalogue stars (ICRS, at the frame's epoch by linear space motion) are
 identified around the hint (``--ra``, ``--dec``) with :func:`dzc.identify.identify` and the plate
@@ -38,8 +39,9 @@ def register(sub) -> None:
         "scale, rotation (position angle of the image +y axis, north through east) and parity "
         "(+1 = not mirrored); --write-wcs writes the frame with a standard TAN / TAN-SIP WCS.")
     p.add_argument("frame", metavar="FRAME", help="FITS frame")
-    p.add_argument("--ra", type=float, required=True, metavar="DEG", help="approximate RA of the frame centre (deg, ICRS)")
-    p.add_argument("--dec", type=float, required=True, metavar="DEG", help="approximate Dec of the frame centre (deg)")
+    p.add_argument("--ra", type=float, metavar="DEG", help="approximate RA of the frame centre (deg, ICRS); "
+                   "without --ra/--dec the frame is identified blindly (whole-sky index, built once and cached)")
+    p.add_argument("--dec", type=float, metavar="DEG", help="approximate Dec of the frame centre (deg)")
     p.add_argument("--fov-deg", type=float, metavar="D",
                    help="field of view across the long side (deg); default from FOCALLEN and XPIXSZ")
     p.add_argument("--max-offset-deg", type=float, metavar="D",
@@ -119,9 +121,11 @@ def plate_scale_rad_per_px(header, shape, path, fov_deg=None) -> tuple[float, st
     return math.atan(pix * 1e-3 / focal), "FOCALLEN/XPIXSZ"
 
 
-def platesolve(path, ra_deg: float, dec_deg: float, *, fov_deg=None, max_offset_deg=None, catalog=None,
+def platesolve(path, ra_deg: float | None, dec_deg: float | None, *, fov_deg=None, max_offset_deg=None, catalog=None,
                plate_model: str = "auto", epoch_jyear=None, data=None):
-    """Identify and plate-solve one frame from an approximate pointing.
+    """Identify and plate-solve one frame from an approximate pointing (``ra_deg``, ``dec_deg``),
+    or without one (both None: blind identification against the whole-sky index, dzc.blind;
+    the result then has a ``blind`` block).
 
     Returns ``(result, plate, header, data)``: ``result`` is the JSON-ready dict printed by
     ``dzc platesolve --json`` (keys ``ra_deg``, ``dec_deg``, ``scale_arcsec_per_px``,
@@ -139,8 +143,10 @@ def platesolve(path, ra_deg: float, dec_deg: float, *, fov_deg=None, max_offset_
 
     t0 = time.perf_counter()
     path = Path(path)
+    if (ra_deg is None) != (dec_deg is None):
+        raise SolveError("give both --ra and --dec, or neither (blind identification)")
     for name, v, lo, hi in (("--ra", ra_deg, -360.0, 360.0), ("--dec", dec_deg, -90.0, 90.0)):
-        if not (math.isfinite(v) and lo <= v <= hi):
+        if v is not None and not (math.isfinite(v) and lo <= v <= hi):
             raise SolveError(f"{name} {v} is outside [{lo:g}, {hi:g}] degrees")
     if plate_model not in PLATE_MODELS:
         raise SolveError(f"unknown plate model {plate_model!r} (choose from {', '.join(PLATE_MODELS)})")
@@ -165,6 +171,17 @@ def platesolve(path, ra_deg: float, dec_deg: float, *, fov_deg=None, max_offset_
     if len(stars) < 4:
         raise SolveError(f"only {len(stars)} stars detected (need at least 4): no stars, or clouds?", path)
     cat = catalog if isinstance(catalog, Catalog) else Catalog.open(catalog)
+    blind = None
+    if ra_deg is None:
+        from ..blind import blind_identify
+
+        br = blind_identify(np.column_stack([stars["x_px"], stars["y_px"]]), stars["flux"], scale_rad_per_px=scale,
+                            center_px=np.array([(nx - 1) / 2.0, (ny - 1) / 2.0]), shape=data.shape, catalog=cat,
+                            epoch_jyear=epoch_jyear)
+        if not br.ok:
+            raise SolveError(f"blind identification failed: {br.reason}", path)
+        ra_deg, dec_deg, blind = br.ra_deg, br.dec_deg, br.summary()
+        max_offset_deg = min(max_offset_deg, 1.0)   # the blind centre is good to arcseconds
     half_diag_deg = math.degrees(math.atan(scale * 0.5 * math.hypot(nx, ny)))
     radius = min(max_offset_deg + 1.1 * half_diag_deg, 89.0)
     refs = cat.query_cone(ra_deg % 360.0, dec_deg, radius)
@@ -220,6 +237,7 @@ def platesolve(path, ra_deg: float, dec_deg: float, *, fov_deg=None, max_offset_
         "rms_arcsec": plate.rms_arcsec,
         "rms_px": plate.rms_arcsec / plate.scale_arcsec_per_px,
         "identification": ident.summary(),
+        "blind": blind,                       # the blind identification (no --ra/--dec), else null
         "offset_from_hint_deg": offset,
         "hint": {"ra_deg": float(ra_deg), "dec_deg": float(dec_deg), "max_offset_deg": float(max_offset_deg),
                  "scale_source": scale_src, "scale_arcsec_per_px": scale_arcsec},
