@@ -352,3 +352,23 @@ def test_platesolve_without_a_hint_identifies_blindly(harsh_twins, capsys):
     assert math.hypot(dra * math.cos(math.radians(r["dec_deg"])), r["dec_deg"] - tf["zenith_dec_deg"]) < 0.2
     assert main(["platesolve", str(f), "--ra", "10"]) == 2
     assert "give both --ra and --dec" in capsys.readouterr().err
+
+
+def test_flat_cosmic_tracks_do_not_set_the_saturation_level():
+    """Cosmic-ray tracks of equal pixel values are flat too, but have sky beside them: no
+    saturation level comes from them, and the faint stars they touch are kept (a track of
+    constant value once set the level to 3,700 ADU and 20 % of such stars were lost)."""
+    rng = np.random.default_rng(1)
+    truth = [(20 + 30 * i + rng.uniform(-2, 2), 20 + 30 * j + rng.uniform(-2, 2), rng.uniform(1500, 3000))
+             for i in range(6) for j in range(5)]
+    img = sky_frame(truth, shape=(170, 200), sky=800.0, seed=3)
+    for x, y, _ in truth:
+        ang, length = rng.uniform(0, np.pi), rng.uniform(3, 8)
+        d, a = rng.uniform(2.5, 5.0), rng.uniform(0, 2 * np.pi)
+        hx, hy = x + d * math.cos(a), y + d * math.sin(a)
+        for t in np.linspace(0, length, int(length * 2)):
+            img[int(round(hy + t * math.sin(ang))) % 170, int(round(hx + t * math.cos(ang))) % 200] += 6000.0
+    s, info = extract(np.round(img).astype(np.uint16), return_info=True)
+    assert info.saturation_adu == 65535.0
+    found = sum(1 for x, y, f in truth if np.min(np.hypot(s["x_px"] - x, s["y_px"] - y)) < 1.0)
+    assert found >= len(truth) - 2

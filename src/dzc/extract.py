@@ -474,7 +474,18 @@ def _plateau_saturation(arr, g: _Grid, ys, xs, S, gain: float, threshold_sigma: 
             dil |= core[:, dj:dj + 5, di:di + 5]
     grown = near & dil
     n_near = grown.reshape(idx.size, -1).sum(axis=1)
-    plateau = (n_near >= _PLATEAU_MIN_PX) & (top > 50.0 * rms)
+    # a clipped star has PSF wings round its plateau; a cosmic-ray track or a warm cluster of
+    # equal values has sky beside it: >= 3 of the pixels touching the plateau above 20 % of it
+    pad = np.zeros((idx.size, 7, 7), bool)
+    pad[:, 1:6, 1:6] = grown
+    touch = np.zeros_like(grown)
+    for dj in range(3):
+        for di in range(3):
+            touch |= pad[:, dj:dj + 5, di:di + 5]
+    wing = touch & ~grown & (np.nan_to_num(win - bkg[:, None, None], nan=0.0) > 0.2 * top[:, None, None])
+    n_wing = wing.reshape(idx.size, -1).sum(axis=1)
+    # (a clipped area larger than the 5 x 5 has its wings outside it; a track is too thin to fill it)
+    plateau = (n_near >= _PLATEAU_MIN_PX) & ((n_wing >= 3) | (n_near >= 13)) & (top > 50.0 * rms)
     if not plateau.any():
         return None
     # star-like: at least 4 of the 8 neighbours hold a good part of the peak (a PSF of FWHM
