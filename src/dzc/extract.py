@@ -669,14 +669,14 @@ def _saturated_defects(arr, g: _Grid, ys, xs, sat: float, r: int):
     if ys.size == 0:
         return lone, none, none
     h = r + 2
-    w = _windows(arr, ys, xs, h)
+    box = _windows(arr, ys, xs, r)
+    on = np.flatnonzero((np.nan_to_num(box, nan=-np.inf) >= sat).reshape(ys.size, -1).any(axis=1))
+    if on.size == 0:
+        return lone, none, none
+    w = _windows(arr, ys[on], xs[on], h)
     satw = w >= sat
     inner = np.zeros((2 * h + 1, 2 * h + 1), bool)
     inner[2:-2, 2:-2] = True
-    on = np.flatnonzero(satw[:, inner].any(axis=1))
-    if on.size == 0:
-        return lone, none, none
-    w, satw = w[on], satw[on]
     n_in = satw[:, inner].sum(axis=1)
     outer_sat = satw[:, ~inner].any(axis=1)
     bkg = _bkg_at(g, ys[on], xs[on])
@@ -686,9 +686,10 @@ def _saturated_defects(arr, g: _Grid, ys, xs, sat: float, r: int):
     d = (n_in <= 9) & ~outer_sat & (n_wing < 3)
     lone[on[d]] = True
     k, jj, ii = np.nonzero(satw[d])
-    yx = np.column_stack([ys[on[d]][k] + jj - h, xs[on[d]][k] + ii - h]).astype(np.int64)
-    yx = np.unique(yx, axis=0) if yx.size else np.zeros((0, 2), np.int64)
-    return lone, yx[:, 0].copy(), yx[:, 1].copy()
+    W = arr.shape[1]
+    lin = np.unique((ys[on[d]][k] + jj - h).astype(np.int64) * W + (xs[on[d]][k] + ii - h))
+    my, mx = np.divmod(lin, W)
+    return lone, my, mx
 
 
 def _sharp_pixels(arr, g: _Grid, ys, xs, r: int, sigma: float, gain: float, k_sigma: float = 8.0):
@@ -706,8 +707,7 @@ def _sharp_pixels(arr, g: _Grid, ys, xs, r: int, sigma: float, gain: float, k_si
                             np.asarray(xs, np.int64), int(r + 1), q, float(k_sigma), 1.0 / gain if gain > 0 else 0.0)
     if my.size == 0:
         return none, none
-    yx = np.unique(np.column_stack([my, mx]), axis=0)
-    return yx[:, 0].copy(), yx[:, 1].copy()
+    return np.divmod(np.unique(my * arr.shape[1] + mx), arr.shape[1])
 
 
 _TREES: dict = {}
