@@ -984,15 +984,19 @@ def extract(data, *, gain_e_per_adu=None, saturation_adu=None, threshold_sigma: 
     fwhm0 = float(fwhm_px) if fwhm_px is not None else _DEFAULT_FWHM_PX
     r = _box_radius(fwhm0)
     det_arr = arr
-    ys, xs, S, z, vmax, nmax, nnan = _detect(det_arr, g, r, threshold_sigma)
-    if nnan:  # NaN pixels: detect on a copy with the NaNs replaced by the background
-        bad = np.isnan(arr)
-        if bad.all():
+    if arr.dtype.kind == "f":
+        # NaN pixels (masked defects, a calibration's bad pixels): detect on a copy with the NaNs
+        # replaced by the background there (NaN would poison the running sums)
+        bad = np.flatnonzero(np.isnan(arr).reshape(-1))
+        if bad.size == arr.size:
             raise FrameError("the frame has no valid pixel (all NaN or masked)")
-        det_arr = arr.copy()
-        det_arr[bad] = K.background_map(arr.shape, g.level, g.ycent, g.xcent)[bad]
+        if bad.size:
+            det_arr = arr.copy()
+            by, bx = np.divmod(bad, W)
+            det_arr.reshape(-1)[bad] = _bkg_at(g, by, bx)
+            del by, bx
         del bad
-        ys, xs, S, z, vmax, nmax, _ = _detect(det_arr, g, r, threshold_sigma)
+    ys, xs, S, z, vmax, nmax, nnan = _detect(det_arr, g, r, threshold_sigma)
     sat = _saturation_level(det_arr, g, ys, xs, S, gain, threshold_sigma, saturation_adu)
     # trails and hot columns (found with the assumed FWHM first, so that their maxima cannot set
     # the PSF's width): their maxima are dropped, their band is masked (NaN) below
