@@ -821,9 +821,10 @@ def _find_lines(ys, xs, fwhm: float, shape, saturated=None):
     graph = coo_matrix((np.ones(pairs.shape[0], np.int8), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
     _, lab = connected_components(graph, directed=False)
     counts = np.bincount(lab)
-    segs = []
-    for c in np.flatnonzero(counts >= 6):
-        idx = np.flatnonzero(lab == c)
+    thin = max(1.0, 0.8 * fwhm)
+
+    def segment(idx):
+        """[centre, direction, idx] when the maxima ``idx`` lie on a thin straight segment."""
         p = pts[idx]
         mu = p.mean(axis=0)
         q = p - mu
@@ -832,15 +833,46 @@ def _find_lines(ys, xs, fwhm: float, shape, saturated=None):
         t = q @ d
         length = float(t.max() - t.min())
         minor = math.sqrt(max(float(evals[0]), 0.0))
-        if length < 10.0 * fwhm or minor > max(1.0, 0.8 * fwhm) or length < 10.0 * max(minor, 0.3):
-            continue
+        if length < 10.0 * fwhm or minor > thin or length < 10.0 * max(minor, 0.3):
+            return None, length
         if saturated is not None and saturated[idx].mean() > 0.25 and abs(d[0]) < 0.02:
-            continue  # a bleeding star: its maxima lie on its saturated column
-        segs.append([mu, d, idx])
+            return None, length   # a bleeding star: its maxima lie on its saturated column
+        return [mu, d, idx], length
+
+    segs = []
+    rng = np.random.default_rng(0)   # (deterministic: the same frame gives the same lines)
+    for c in np.flatnonzero(counts >= 6):
+        idx = np.flatnonzero(lab == c)
+        sg, length = segment(idx)
+        if sg is not None:
+            segs.append(sg)
+        elif length >= 10.0 * fwhm and idx.size >= 12:
+            # crossing trails (or a trail through a cluster of stars): lines one by one (RANSAC)
+            rest = idx
+            for _ in range(4):
+                if rest.size < 8:
+                    break
+                p = pts[rest]
+                best = None
+                for _ in range(64):
+                    i, j = rng.choice(rest.size, 2, replace=False)
+                    dv = p[j] - p[i]
+                    L = math.hypot(dv[0], dv[1])
+                    if L < 3.0 * fwhm:
+                        continue
+                    inl = np.abs((p - p[i]) @ np.array([-dv[1], dv[0]]) / L) <= thin
+                    if best is None or inl.sum() > best.sum():
+                        best = inl
+                if best is None or best.sum() < 8:
+                    break
+                sg, _ = segment(rest[best])
+                if sg is None:
+                    break
+                segs.append(sg)
+                rest = rest[~best]
     if not segs:
         return []
     # join the segments of one line: the union must stay thin and keep the direction
-    thin = max(1.0, 0.8 * fwhm)
     lines: list = []
     for mu, d, idx in sorted(segs, key=lambda sg: -sg[2].size):
         for ln in lines:
