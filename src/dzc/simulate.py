@@ -1424,18 +1424,32 @@ def frame_name(i: int) -> str:
     return f"frame_{i:03d}.fits"
 
 
+def _old_outputs(outdir: Path, overwrite: bool) -> list[Path]:
+    """The frames and truth files in ``outdir`` (refused unless ``overwrite``); nothing is changed."""
+    outdir = Path(outdir)
+    if outdir.exists() and not outdir.is_dir():
+        raise SessionError("exists and is not a folder", outdir)
+    if not outdir.is_dir():
+        return []
+    old = sorted(p for p in outdir.iterdir() if p.is_file() and (
+        p.name.lower().endswith((".fits", ".fit", ".fts", ".fz")) or p.name in ("truth.json", SYNTHETIC_STORE)))
+    if old and not overwrite:
+        raise SessionError(f"holds {len(old)} frame/truth file(s) already (e.g. {old[0].name}); "
+                           f"use --overwrite or another folder", outdir)
+    return old
+
+
+def check_outdir(outdir, *, overwrite: bool) -> None:
+    """Refuse an output folder that cannot be used, before any work (nothing is created)."""
+    _old_outputs(Path(outdir), overwrite)
+
+
 def prepare_outdir(outdir: Path, *, overwrite: bool) -> None:
     """Create ``outdir``; refuse one that holds frames or a truth.json unless ``overwrite``
     (then the old frame_*.fits and truth.json are removed)."""
     outdir = Path(outdir)
-    if outdir.exists() and not outdir.is_dir():
-        raise SessionError("exists and is not a folder", outdir)
+    old = _old_outputs(outdir, overwrite)
     if outdir.is_dir():
-        old = sorted(p for p in outdir.iterdir() if p.is_file() and (
-            p.name.lower().endswith((".fits", ".fit", ".fts", ".fz")) or p.name in ("truth.json", SYNTHETIC_STORE)))
-        if old and not overwrite:
-            raise SessionError(f"holds {len(old)} frame/truth file(s) already (e.g. {old[0].name}); "
-                               f"use --overwrite or another folder", outdir)
         for p in old:
             if p.name in ("truth.json", SYNTHETIC_STORE) or (p.name.startswith("frame_") and p.name.endswith(".fits")):
                 p.unlink()

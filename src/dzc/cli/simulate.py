@@ -150,9 +150,10 @@ def config_from_args(args):
 
 def run(args) -> int:
     from ..progress import terminal_progress
-    from ..simulate import SessionSimulator
+    from ..simulate import SessionSimulator, check_outdir
 
     cfg = config_from_args(args)
+    check_outdir(args.outdir, overwrite=args.overwrite)   # before the catalogue is opened (or built)
     t0 = time.perf_counter()
     sim = SessionSimulator(cfg)
     bar = terminal_progress("simulating")
