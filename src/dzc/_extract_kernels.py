@@ -1186,20 +1186,62 @@ def column_offsets(data, grid, ycent, xcent, row_step):
     """Per column the median over every ``row_step``-th row of ``data - background`` (NaN skipped)."""
     H, W = data.shape
     nr = (H + row_step - 1) // row_step
-    vals = np.empty((W, nr), np.float64)
-    cnt = np.zeros(W, np.int64)
+    vals = np.empty((nr, W), np.float64)      # row-major: the rows are filled in order
     row = np.empty(W + grid.shape[1], np.float64)
+    k = 0
     for y in range(0, H, row_step):
         _bkg_row(grid, ycent, xcent, y, W, row)
         for x in range(W):
-            v = np.float64(data[y, x])
-            if v == v:
-                vals[x, cnt[x]] = v - row[x]
-                cnt[x] += 1
+            vals[k, x] = np.float64(data[y, x]) - row[x]
+        k += 1
     out = np.full(W, np.nan)
+    buf = np.empty(nr, np.float64)
     for x in range(W):
-        if cnt[x] > 0:
-            out[x] = _median(vals[x], cnt[x])
+        n = 0
+        for j in range(nr):
+            v = vals[j, x]
+            if v == v:
+                buf[n] = v
+                n += 1
+        if n > 0:
+            out[x] = _median(buf, n)
+    return out
+
+
+@njit(cache=True, nogil=True)
+def row_offsets(data, grid, ycent, xcent, col_step):
+    """Per row the median over every ``col_step``-th column of ``data - background`` (NaN skipped)."""
+    H, W = data.shape
+    nc = (W + col_step - 1) // col_step
+    out = np.full(H, np.nan)
+    buf = np.empty(nc, np.float64)
+    # the background at the sampled columns only: their cell index and weight once (= bkg_at)
+    ny, nx = grid.shape
+    ii = np.zeros(nc, np.int64)
+    uu = np.zeros(nc)
+    for k in range(nc):
+        if nx > 1:
+            ii[k], uu[k] = _row_weights(np.float64(k * col_step), xcent)
+    for y in range(H):
+        j, t = _row_weights(np.float64(y), ycent)
+        n = 0
+        for k in range(nc):
+            x = k * col_step
+            i = ii[k]
+            u = uu[k]
+            if ny == 1:
+                b = grid[0, 0] if nx == 1 else grid[0, i] * (1.0 - u) + grid[0, i + 1] * u
+            elif nx == 1:
+                b = grid[j, 0] * (1.0 - t) + grid[j + 1, 0] * t
+            else:
+                b = (grid[j, i] * (1.0 - u) + grid[j, i + 1] * u) * (1.0 - t) + \
+                    (grid[j + 1, i] * (1.0 - u) + grid[j + 1, i + 1] * u) * t
+            v = np.float64(data[y, x]) - b
+            if v == v:
+                buf[n] = v
+                n += 1
+        if n > 0:
+            out[y] = _median(buf, n)
     return out
 
 

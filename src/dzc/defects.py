@@ -42,8 +42,8 @@ MIN_FRAMES = 5
 PIXEL_K_SIGMA = 5.0
 #: a defect is an outlier in at least this fraction of the session's frames
 FRACTION = 0.5
-#: every this many rows (columns) enter a column (row) median
-_LINE_STEP = 8
+#: every this many rows (columns) enter a column (row) median (256 samples for 4096 px)
+_LINE_STEP = 16
 #: a column/row is offset when its session median is beyond this many robust sigmas of all columns'
 _LINE_K_SIGMA = 6.0
 #: at most this many outlier pixels are kept per frame (a frame beyond it is mostly bright: clouds lit by the Moon)
@@ -65,7 +65,7 @@ class FrameOutliers:
 
 def frame_outliers(data, *, k_sigma: float = PIXEL_K_SIGMA) -> FrameOutliers:
     """The outlier pixels (beyond ``k_sigma`` times the local rms of the background) and the
-    column and row offsets (medians of ``data - background`` over every 8th row / column) of
+    column and row offsets (medians of ``data - background`` over every 16th row / column) of
     one frame."""
     from . import _extract_kernels as K
     from .extract import _background, _prepare
@@ -78,7 +78,7 @@ def frame_outliers(data, *, k_sigma: float = PIXEL_K_SIGMA) -> FrameOutliers:
     yy, xx = np.divmod(idx, W)
     excess = np.nan_to_num(v - K.bkg_at_points(g.level, g.ycent, g.xcent, yy, xx), nan=-np.inf).astype(np.float32)
     cols = K.column_offsets(arr, g.level, g.ycent, g.xcent, _LINE_STEP)
-    rows = K.column_offsets(arr.T, g.level.T.copy(), g.xcent, g.ycent, _LINE_STEP)
+    rows = K.row_offsets(arr, g.level, g.ycent, g.xcent, _LINE_STEP)
     return FrameOutliers(shape=(H, W), index=idx, excess_adu=excess, column_offset_adu=cols, row_offset_adu=rows,
                          noise_adu=float(g.noise), truncated=bool(n > _CAP))
 
