@@ -180,6 +180,7 @@ def test_defect_map_needs_frames_and_one_shape():
 
 
 def test_defect_map_cache_roundtrip(tmp_path, monkeypatch):
+    monkeypatch.delenv("DZC_DEFECTS_DIR", raising=False)
     monkeypatch.setenv("DZC_CACHE_DIR", str(tmp_path))
     frames, _, hot = _session_frames(n=6)
     dm = build_defect_map([frame_outliers(f) for f in frames], instrument="cam-A_300x300")

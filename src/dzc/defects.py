@@ -291,10 +291,15 @@ def instrument_key(info) -> str:
 
 
 def cache_path(instrument: str) -> Path:
+    """Where the instrument's map is kept: ``$DZC_DEFECTS_DIR``, else ``$DZC_CACHE_DIR/defects``
+    (default ``~/.cache/dzc/defects``)."""
+    import os
+
     from .catalog import _cache_dir
 
     h = hashlib.sha1(instrument.encode()).hexdigest()[:8]
-    return _cache_dir() / "defects" / f"{instrument}-{h}.json"
+    base = os.environ.get("DZC_DEFECTS_DIR")
+    return (Path(base) if base else _cache_dir() / "defects") / f"{instrument}-{h}.json"
 
 
 def load_cached(instrument: str, shape) -> DefectMap | None:

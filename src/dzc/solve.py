@@ -440,6 +440,7 @@ class SessionResult:
     data: dict
     works: list = field(default_factory=list, repr=False)
     plates: list = field(default_factory=list, repr=False)
+    defect_map: object = field(default=None, repr=False)     # the dzc.defects.DefectMap used (or None)
 
     def to_dict(self) -> dict:
         return self.data
@@ -527,7 +528,7 @@ def write_identified_csv(result: SessionResult, outdir) -> list[Path]:
 # --------------------------------------------------------------------------- orchestration
 
 def _stage1(session: Session, settings: SolveSettings, *, executor: Executor | None, workers: int | None,
-            cache: dict | None, progress: Callable | None) -> tuple[list[FrameWork], object]:
+            cache: dict | None, progress: Callable | None, defect_map=None) -> tuple[list[FrameWork], object]:
     """The per-frame work: (phase A) every frame's defect candidates and the session's defect
     map, (phase B) extraction and identification of every frame with that map applied.
     Returns ``(works, defect_map)``."""
@@ -538,7 +539,7 @@ def _stage1(session: Session, settings: SolveSettings, *, executor: Executor | N
     if executor is None and workers > 1 and n >= 3:
         own = executor = ProcessPoolExecutor(max_workers=workers, mp_context=_mp_context())
     try:
-        defects = _session_defects(session, settings, executor, cache)
+        defects = defect_map if defect_map is not None else _session_defects(session, settings, executor, cache)
         dkey = defects.digest() if defects is not None else None
         out: list[FrameWork | None] = [None] * n
         todo = []
@@ -722,7 +723,7 @@ def solve_session(source, *, catalog: str | None = None, plate_model: str = "aff
                   workers: int | None = None, eop_file: str | None = None, allow_eop_extrapolation: bool = False,
                   approx_lat_deg: float | None = None, approx_lon_deg: float | None = None,
                   blind: bool = True, defects: str = "auto", dark=None, flat=None, bias=None, bad_pixels=None,
-                  settings: SolveSettings | None = None) -> SessionResult:
+                  defect_map=None, settings: SolveSettings | None = None) -> SessionResult:
     """Solve a session (a folder of frames, or a list of files) for the plumb line.
 
     Returns a :class:`SessionResult` whose ``to_dict()`` is the JSON of docs/result.md.  Raises a
@@ -731,7 +732,8 @@ def solve_session(source, *, catalog: str | None = None, plate_model: str = "aff
     calls; ``executor`` runs the per-frame work (default: a process pool over ``workers`` cores).
     ``defects``: the defect map (``auto``: from the session's frames, else the instrument's
     cached one; ``session``, ``cache``, ``off``); ``dark``, ``flat``, ``bias``, ``bad_pixels``:
-    the user's calibration files (docs/calib.md).
+    the user's calibration files (docs/calib.md); ``defect_map``: a :class:`dzc.defects.DefectMap`
+    to use as it is (``dzc watch`` keeps the one of its first solution), instead of ``defects``.
     """
     t_start = time.perf_counter()
     if settings is None:
@@ -761,7 +763,8 @@ def solve_session(source, *, catalog: str | None = None, plate_model: str = "aff
     # refuse early (one clear line) when the epochs are beyond the EOP table
     eop_info = eop.at(session.frames[0].t_mid)
     eop.at(session.frames[-1].t_mid)
-    works, defects = _stage1(session, settings, executor=executor, workers=workers, cache=cache, progress=progress)
+    works, defects = _stage1(session, settings, executor=executor, workers=workers, cache=cache, progress=progress,
+                             defect_map=defect_map)
     t_stage1 = time.perf_counter()
 
     # the first vertical: the frames' approximate zeniths (the header's, or a blind solution's)
@@ -916,7 +919,7 @@ def solve_session(source, *, catalog: str | None = None, plate_model: str = "aff
         "timing_s": {"total": time.perf_counter() - t_start, "frames": t_stage1 - t_start, "solution": t_stage2 - t_stage1,
                      "per_frame": {k: float(np.sum([w.timing_s.get(k, 0.0) for w in works])) for k in ("read", "extract", "catalog", "identify", "plate")}},
     }
-    return SessionResult(data=data, works=works, plates=plates)
+    return SessionResult(data=data, works=works, plates=plates, defect_map=defects)
 
 
 def _frame_dict(w: FrameWork, fp: FramePlate | None) -> dict:

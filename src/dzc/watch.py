@@ -304,6 +304,7 @@ def watch(directory: str | os.PathLike, *, out: str | os.PathLike | None = None,
     summary = WatchSummary(reason="stopped", out=out_path)
     infos = []
     cache: dict = {}
+    live_map = None
     known_pairs: set[tuple[str, str]] = set()
     t0 = time.monotonic()
     last_new = t0
@@ -339,9 +340,14 @@ def watch(directory: str | os.PathLike, *, out: str | os.PathLike | None = None,
                 if fresh:
                     t1 = time.monotonic()
                     try:
-                        res = _result_dict(solve([f.path for f in infos], catalog=catalog,
-                                                 plate_model=plate_model, fill=fill, cache=cache,
-                                                 **{"defects": "cache", **(solve_kwargs or {})}))
+                        kw = {"defects": "cache", **(solve_kwargs or {})}
+                        if live_map is not None:
+                            kw["defect_map"] = live_map   # one map all night: the per-frame work stays cached
+                        out_ = solve([f.path for f in infos], catalog=catalog, plate_model=plate_model, fill=fill,
+                                     cache=cache, **kw)
+                        if live_map is None:
+                            live_map = getattr(out_, "defect_map", None)
+                        res = _result_dict(out_)
                     except DzcError as exc:
                         log.warning("solution not updated after %s: %s", " + ".join(fresh[-1]), exc)
                         res = None
