@@ -464,7 +464,10 @@ def test_real_solver_worker_killed_mid_session(tmp_path, client, survey):
     with StationDB(db) as s:
         victim = next(r for r in s.sessions() if r["station"] == killed[0][0])
         assert not victim["worker"].endswith(f":{killed[0][1]}")
-    client.wait_for_workers(2, timeout=180)
+    # the nanny restarts the killed worker; on a fresh clone the other test process may be
+    # compiling the numba kernels and building the blind index on both cores meanwhile (a clean-
+    # clone run once took over 180 s for the restart), so wait patiently: the later tests need it
+    client.wait_for_workers(2, timeout=600)
 
 
 def test_real_solver_frames_in_parallel_same_result(tmp_path, client, survey):
