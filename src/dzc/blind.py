@@ -51,7 +51,8 @@ from scipy.spatial import cKDTree
 
 from .catalog import Catalog, _cache_dir, position_at_epoch
 from .errors import CatalogError, SolveError
-from .identify import Identification, MatchFigures, RoughTransform, _log10_binom_sf, _similarity_from_points, identify
+from .identify import (Identification, MatchFigures, RoughTransform, _log10_binom_sf, _similarity_from_points,
+                       check_image_stars, identify)
 from .plate import RAD2ARCSEC, angle_between_rad, dir_to_radec, gnomonic, gnomonic_inverse, radec_to_dir
 
 log = logging.getLogger(__name__)
@@ -690,14 +691,7 @@ def _catalog_rows(cat: Catalog, catalog_id: np.ndarray) -> np.ndarray:
 
 
 def _check_input(xy_px, flux, scale_rad_per_px, center_px, shape):
-    xy = np.asarray(xy_px, dtype=float)
-    if xy.ndim != 2 or xy.shape[1] != 2:
-        raise SolveError(f"blind_identify: image star positions must have shape (N, 2), got {xy.shape}")
-    fl = np.asarray(flux, dtype=float).reshape(-1)
-    if fl.shape != (len(xy),):
-        raise SolveError(f"blind_identify: flux must have shape ({len(xy)},), got {fl.shape}")
-    if not np.all(np.isfinite(xy)):
-        raise SolveError("blind_identify: image star positions contain NaN/inf")
+    xy, fl = check_image_stars(xy_px, flux, "blind_identify")
     if not (np.isfinite(scale_rad_per_px) and scale_rad_per_px > 0):
         raise SolveError(f"blind_identify: scale_rad_per_px must be > 0, got {scale_rad_per_px}")
     cp = np.asarray(center_px, dtype=float).reshape(-1)

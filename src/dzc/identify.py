@@ -317,21 +317,28 @@ def _log10_binom_sf(n: int, N: int, p: float) -> float:
 
 # --------------------------------------------------------------------------- main entry
 
-def _check(xy_px, flux, ref_dirs, ref_mag, center_dir, scale_rad_per_px, center_px, max_offset_rad):
+def check_image_stars(xy_px, flux, who: str, flux_name: str = "flux"):
+    """``(xy, flux)`` as float arrays, or a one-line :class:`SolveError` naming ``who``: positions
+    of shape (N, 2), all finite; one flux per star (the local and the blind identification)."""
     xy = np.asarray(xy_px, dtype=float)
     if xy.ndim != 2 or xy.shape[1] != 2:
-        raise SolveError(f"identify: image star positions must have shape (N, 2), got {xy.shape}")
+        raise SolveError(f"{who}: image star positions must have shape (N, 2), got {xy.shape}")
     flux = np.asarray(flux, dtype=float).reshape(-1)
     if flux.shape != (len(xy),):
-        raise SolveError(f"identify: weights_or_flux must have shape ({len(xy)},), got {flux.shape}")
+        raise SolveError(f"{who}: {flux_name} must have shape ({len(xy)},), got {flux.shape}")
+    if not np.all(np.isfinite(xy)):
+        raise SolveError(f"{who}: image star positions contain NaN/inf")
+    return xy, flux
+
+
+def _check(xy_px, flux, ref_dirs, ref_mag, center_dir, scale_rad_per_px, center_px, max_offset_rad):
+    xy, flux = check_image_stars(xy_px, flux, "identify", "weights_or_flux")
     ref = np.asarray(ref_dirs, dtype=float)
     if ref.ndim != 2 or ref.shape[1] != 3:
         raise SolveError(f"identify: reference directions must have shape (M, 3), got {ref.shape}")
     mag = np.asarray(ref_mag, dtype=float).reshape(-1)
     if mag.shape != (len(ref),):
         raise SolveError(f"identify: ref_mag must have shape ({len(ref)},), got {mag.shape}")
-    if not np.all(np.isfinite(xy)):
-        raise SolveError("identify: image star positions contain NaN/inf")
     if not np.all(np.isfinite(ref)):
         raise SolveError("identify: reference directions contain NaN/inf")
     c = np.asarray(center_dir, dtype=float).reshape(-1)
