@@ -435,6 +435,11 @@ def test_refuses_existing_frames(session, tmp_path):
     (dict(defect_hot_columns=1.5), "defect_hot_columns"), (dict(defect_trail_fraction=2.0), "defect_trail_fraction"),
     (dict(defects="harsh", noise_free=True), "defects"), (dict(defect_vignetting=1.0), "defect_vignetting"),
     (dict(defect_fixed_level_max_adu=70000.0), "defect_fixed_level"),
+    (dict(timing_jitter_s=-0.1), "timing_jitter_s"), (dict(timing_jitter_s=10.5), "timing_jitter_s"),
+    (dict(timing_jitter_s=float("nan")), "timing_jitter_s"), (dict(timing_jitter_s=float("inf")), "timing_jitter_s"),
+    (dict(image_motion_east_arcsec=-1.0), "image_motion_east_arcsec"),
+    (dict(image_motion_north_arcsec=float("inf")), "image_motion_north_arcsec"),
+    (dict(image_motion_east_arcsec=float("nan")), "image_motion_east_arcsec"),
 ])
 def test_bad_options_one_line_error(kw, word):
     with pytest.raises(DzcError, match=word) as exc:
@@ -768,3 +773,171 @@ def test_cli_defects(tmp_path, capsys):
         rc = main(["simulate", str(tmp_path / "t"), "--preset", "small", *argv])
         err = capsys.readouterr().err
         assert rc == 2 and err.startswith("dzc: error:") and word in err and err.count("\n") == 1
+
+
+# --------------------------------------------------------------------------- clock errors, sky image motion
+
+def _positions(tr) -> dict:
+    st = tr["stars"]
+    return {c: (x, y) for c, x, y in zip(st["catalog_id"], st["x_px"], st["y_px"]) if c is not None}
+
+
+def _shift(a, b):
+    """Per-star (dx, dy) of truth records b − a over their common catalogue stars."""
+    pa, pb = _positions(a), _positions(b)
+    common = sorted(set(pa) & set(pb))
+    assert len(common) > 20
+    return (np.array([pb[c][0] - pa[c][0] for c in common]), np.array([pb[c][1] - pa[c][1] for c in common]),
+            common)
+
+
+def test_timing_jitter_zero_header_is_the_true_start():
+    from astropy.time import Time
+
+    cfg = small(faint_mag_max=10.0, seed=2)
+    assert cfg.timing_jitter_s == 0.0
+    sim = SessionSimulator(cfg)
+    _, tr = sim.render(0)
+    h = sim.header(0, tr)
+    assert h["DATE-OBS"] == tr["t_start_utc"] == tr["t_start_header_utc"] == "2025-10-15T14:00:00.000"
+    assert tr["timing_error_s"] == 0.0
+    for i in range(sim.n):
+        assert sim.header(i)["DATE-OBS"] == sim.t_start[i].isot
+        assert Time(sim.header(i)["DATE-OBS"], scale="utc") == sim.t_start[i] and sim.timing_error_s[i] == 0.0
+
+
+def test_timing_jitter_only_the_header_lies():
+    """jitter > 0: DATE-OBS = true start + the recorded error (ms); pixels and stars are those of
+    the true epoch (identical to the session without jitter); a session started at the header's
+    epoch would put the stars elsewhere (they drift ~1 px/s on the small preset)."""
+    from astropy.time import Time
+
+    kw = dict(**IDEAL, noise_free=True, dtype="float32", exptime_s=0.5, seed=4, azimuth_zero_deg=0.0)
+    cfg0 = small(**kw, scheme="list", rotation_angles_deg=(0.0, 90.0, 180.0, 270.0))
+    sim0 = SessionSimulator(cfg0)
+    stars = sim0.catalog_stars  # the same stars for every session below (a synthetic cone follows the epoch)
+    sim = SessionSimulator(cfg0.replace(timing_jitter_s=1.0), catalog=stars)
+    errs = []
+    for i in range(sim.n):
+        ft = {"t_start_utc": sim.t_start[i].isot, "t_start_header_utc": sim.t_start_header[i].isot,
+              "timing_error_s": float(sim.timing_error_s[i])}
+        h = sim.header(i, sim.frame_geometry(i))
+        assert h["DATE-OBS"] == ft["t_start_header_utc"] and len(h["DATE-OBS"].split(".")[1]) == 3
+        assert sim.t_start[i] == sim0.t_start[i]
+        dt = (Time(h["DATE-OBS"], scale="utc") - Time(ft["t_start_utc"], scale="utc")).to_value("s")
+        assert dt == pytest.approx(ft["timing_error_s"], abs=1e-6)
+        assert abs(dt - sim.timing_error_drawn_s[i]) <= 0.0005 + 1e-9  # the draw, rounded to ms
+        errs.append(dt)
+    assert np.std(errs) > 0.1 and max(map(abs, errs)) > 0.3
+    assert np.array_equal(sim.timing_error_drawn_s, np.random.default_rng(
+        [4, sum((k + 1) * ord(ch) for k, ch in enumerate("timing")), 0]).normal(0, 1.0, sim.n))
+    d0, t0 = sim0.render(0)
+    d1, t1 = sim.render(0)
+    assert np.array_equal(d0, d1) and t0["stars"] == t1["stars"]
+    assert t1["t_start_utc"] == t0["t_start_utc"] and t1["t_mid_utc"] == t0["t_mid_utc"]
+    assert t1["timing_error_s"] == pytest.approx(errs[0], abs=1e-9) and t0["timing_error_s"] == 0.0
+    assert {k: v for k, v in t1.items() if k not in ("t_start_header_utc", "timing_error_s")} == \
+        {k: v for k, v in t0.items() if k not in ("t_start_header_utc", "timing_error_s")}
+    assert sim.header(0, t1)["DATE-OBS"] != sim0.header(0, t0)["DATE-OBS"] or errs[0] == 0.0
+    # the header's epoch would be wrong: a session really started then has the stars shifted
+    hdr = small(**kw, scheme="list", rotation_angles_deg=(0.0, 90.0, 180.0, 270.0),
+                start_utc=sim.t_start_header[0].isot)
+    _, th = SessionSimulator(hdr, catalog=stars).render(0)
+    dx, dy, _ = _shift(t1, th)
+    drift = 15.041 * math.cos(math.radians(hdr.plumb_line_deg[0])) * errs[0] / sim.scale_x_arcsec  # westwards = +x
+    assert abs(drift) > 0.2
+    assert np.median(dx) == pytest.approx(drift, rel=0.03) and abs(np.median(dy)) < 0.05 * abs(drift) + 1e-3
+
+
+def test_image_motion_on_the_sky_sign():
+    """A star displaced towards east has its direction moved towards +E: with +y = north,
+    +x = west (parity +1, θ = 0) east motion lowers x; at θ = 90° (+y = east) it raises y;
+    north motion raises y at θ = 0.  Truth positions, pose.project of directions moved east and
+    the rendered centroids agree."""
+    kw = dict(**IDEAL, azimuth_zero_deg=0.0, exptime_s=1.0, noise_free=True, dtype="float32",
+              scheme="list", rotation_angles_deg=(0.0, 90.0), seed=3, sky_gradient=0.0)
+    sim0 = SessionSimulator(small(**kw))
+    assert not sim0.image_motion_on_sky and np.all(sim0.motion_px == 0.0)
+    sim = SessionSimulator(small(**kw, image_motion_east_arcsec=20.0, image_motion_north_arcsec=0.0))
+    assert sim.image_motion_on_sky
+    scale = sim.scale_x_arcsec
+    # the seeing stream's normals, scaled per sky axis
+    z = np.random.default_rng([3, sum((k + 1) * ord(ch) for k, ch in enumerate("seeing")), 0]).normal(0, 1, (2, 2))
+    assert np.allclose(sim.motion_en_arcsec, z * [20.0, 0.0], rtol=0, atol=1e-12)
+    for i, (ax, sgn) in enumerate(((0, -1.0), (1, +1.0))):
+        d0, a = sim0.render(i)
+        d1, b = sim.render(i)
+        e = b["image_motion_east_arcsec"]
+        assert abs(e) > 2.0 and b["image_motion_north_arcsec"] == 0.0
+        dx, dy, common = _shift(a, b)
+        want = np.zeros(2)
+        want[ax] = sgn * e / scale
+        assert np.allclose(dx, want[0], atol=1e-3 + 2e-3 * abs(e) / scale)
+        assert np.allclose(dy, want[1], atol=1e-3 + 2e-3 * abs(e) / scale)
+        assert (b["image_motion_x_px"], b["image_motion_y_px"]) == pytest.approx(tuple(want), abs=1e-4)
+        assert b["image_motion_x_arcsec"] == pytest.approx(b["image_motion_x_px"] * scale, rel=1e-9)
+        # independently: pose.project of the star directions moved towards +E by e
+        pose = sim.poses[i]
+        s = sim.star_directions(i, fractions=(0.0,))[0]
+        x0, y0 = pose.project(s)
+        central = np.hypot(x0 - 511.5, y0 - 511.5) < 150
+        s_e = s + e * ARCSEC * sim.E
+        x1, y1 = pose.project(s_e / np.linalg.norm(s_e, axis=1, keepdims=True))
+        assert central.sum() > 3
+        assert np.allclose(x1[central] - x0[central], b["image_motion_x_px"], atol=0.01)
+        assert np.allclose(y1[central] - y0[central], b["image_motion_y_px"], atol=0.01)
+        # the rendered pixels moved too: centroid of the brightest isolated star
+        good, x, y, f = _isolated(a, sim.fwhm_px, 1024, 30)
+        j = max(good, key=lambda k: f[k])
+        cx, cy, h = int(round(x[j])), int(round(y[j])), int(math.ceil(4 * sim.fwhm_px + abs(e) / scale))
+        cent = []
+        cfg = sim.cfg
+        for d in (d0, d1):
+            w = (d[cy - h:cy + h + 1, cx - h:cx + h + 1].astype(float) - cfg.bias_adu) * cfg.gain_e_per_adu \
+                - sim.sky_plane[0]
+            gy, gx = np.mgrid[cy - h:cy + h + 1, cx - h:cx + h + 1]
+            cent.append(((w * gx).sum() / w.sum(), (w * gy).sum() / w.sum()))
+        assert cent[1][0] - cent[0][0] == pytest.approx(want[0], abs=0.05)
+        assert cent[1][1] - cent[0][1] == pytest.approx(want[1], abs=0.05)
+    # north at θ = 0: +y
+    simn = SessionSimulator(small(**kw, image_motion_east_arcsec=0.0, image_motion_north_arcsec=20.0))
+    n = simn.motion_en_arcsec[0, 1]
+    assert simn.motion_px[0] == pytest.approx((0.0, n / scale), abs=1e-4)
+
+
+def test_image_motion_other_component_defaults_and_truth_in_both_modes():
+    kw = dict(faint_mag_max=10.0, seed=8, image_motion_arcsec=0.4, exptime_s=0.5)
+    old = SessionSimulator(small(**kw))
+    assert np.array_equal(old.motion_arcsec, np.random.default_rng(
+        [8, sum((k + 1) * ord(ch) for k, ch in enumerate("seeing")), 0]).normal(0, 0.4, (old.n, 2)))
+    new = SessionSimulator(small(**kw, image_motion_east_arcsec=1.2))  # north: image_motion_arcsec
+    assert np.allclose(new.motion_en_arcsec, old.motion_arcsec * [3.0, 1.0], rtol=1e-12)
+    for sim in (old, new):
+        for i in range(sim.n):
+            J = sim.sky_motion_jacobian(i)
+            assert J @ sim.motion_en_arcsec[i] == pytest.approx(sim.motion_px[i], abs=1e-6)
+        _, tr = sim.render(2)
+        for k in ("image_motion_x_px", "image_motion_y_px", "image_motion_x_arcsec", "image_motion_y_arcsec",
+                  "image_motion_east_arcsec", "image_motion_north_arcsec"):
+            assert isinstance(tr[k], float)
+        assert math.hypot(tr["image_motion_east_arcsec"], tr["image_motion_north_arcsec"]) == pytest.approx(
+            math.hypot(tr["image_motion_x_arcsec"], tr["image_motion_y_arcsec"]), rel=1e-3)
+    assert old.truth_header()["derived"]["image_motion_mode"].startswith("image")
+    assert new.truth_header()["derived"]["image_motion_mode"].startswith("sky")
+
+
+def test_cli_timing_and_sky_motion(tmp_path):
+    from astropy.io import fits
+    from dzc.cli import main
+
+    out = tmp_path / "s"
+    rc = main(["-q", "simulate", str(out), "--preset", "small", "--catalog", "synthetic", "--frames", "1",
+               "--scheme", "0", "--noise-free", "--set", "faint_mag_max=9", "--timing-jitter", "0.25",
+               "--image-motion-east", "0.6", "--image-motion-north", "0.1", "--seed", "5"])
+    assert rc == 0
+    truth = json.loads((out / "truth.json").read_text())
+    c, ft = truth["config"], truth["frames"][0]
+    assert (c["timing_jitter_s"], c["image_motion_east_arcsec"], c["image_motion_north_arcsec"]) == (0.25, 0.6, 0.1)
+    assert fits.getheader(out / "frame_000.fits")["DATE-OBS"] == ft["t_start_header_utc"]
+    assert ft["timing_error_s"] != 0.0 and ft["t_start_utc"] == "2025-10-15T14:00:00.000"
+    assert {"image_motion_east_arcsec", "image_motion_north_arcsec"} <= set(ft)

@@ -32,8 +32,12 @@ The forward model is written independently of the solver (the solver is its inve
    sky for the session, counts scaled from the catalogue's own density), trailed (sub-steps),
    pixel-integrated Gaussian or Moffat PSF with optional defocus, exact photon/read noise, bias,
    gain, full-well/ADC clipping (no blooming), sky with a gradient, hot pixels fixed on the
-   sensor, cosmic rays, seeing-induced whole-frame image motion, cloud masks, tiltmeter and
-   meteo keywords (see :mod:`dzc.simulate_render` for the pixel kernels).
+   sensor, cosmic rays, seeing-induced whole-frame image motion (random per image axis, or —
+   ``image_motion_east/north_arcsec`` — drawn on the sky along local east/north and projected
+   through the frame's pose), cloud masks, tiltmeter and meteo keywords (see
+   :mod:`dzc.simulate_render` for the pixel kernels).  ``timing_jitter_s``: the written
+   DATE-OBS is the true start plus a random clock error (own stream); stars are rendered at the
+   true epochs.
 
 5. **Detector defects** (``defects``: none | typical | harsh, and the ``defect_*`` fields):
    extra hot pixels, pixels stuck at a fixed level or at the ADC maximum, warm clusters, hot
@@ -176,6 +180,13 @@ class SimConfig:
     humidity_pct: float = 50.0
     wavelength_um: float = 0.6
     image_motion_arcsec: float = 0.25  # rms per image axis, random per frame
+    # wind-driven image motion fixed on the sky: rms of the whole-frame displacement along local
+    # east / north (arcsec); when either is set (the other: image_motion_arcsec) the motion is
+    # drawn on the sky and converted to pixels through each frame's pose (None, None: per image axis)
+    image_motion_east_arcsec: float | None = None
+    image_motion_north_arcsec: float | None = None
+    # --- clock
+    timing_jitter_s: float = 0.0  # rms error of each frame's recorded DATE-OBS (stars: the true epoch)
     # --- PSF
     psf: str = "gaussian"  # gaussian | moffat
     psf_fwhm_arcsec: float = 8.0
@@ -381,6 +392,13 @@ class SimConfig:
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 bad(name, "must be a non-negative number")
+        for name in ("image_motion_east_arcsec", "image_motion_north_arcsec"):
+            v = getattr(self, name)
+            if v is not None and not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                bad(name, "must be a non-negative number (arcsec) or None")
+        if not (isinstance(self.timing_jitter_s, (int, float)) and math.isfinite(self.timing_jitter_s)
+                and 0.0 <= self.timing_jitter_s <= 10.0):
+            bad("timing_jitter_s", "the rms timing error must be within [0, 10] s")
         if self.humidity_pct > 100:
             bad("humidity_pct", "must be within [0, 100] %")
         if not 0.0 <= self.obstruction < 1.0:
@@ -676,15 +694,25 @@ class SessionSimulator:
         self._u = u
         self.phi_deg, self.lam_deg = cfg.plumb_line_deg
         self.E, self.N, self.U = local_frame(self.phi_deg, self.lam_deg)
-        # --- epochs (DATE-OBS has ms precision: the epochs used are the ones written)
+        # --- epochs (DATE-OBS has ms precision: the true epochs are whole ms; without timing
+        # jitter the written epochs are exactly the true ones)
         nominal = cfg.angles_deg()
         self.n = len(nominal)
+        #: drawn clock error of each frame (s), its own stream ("timing"): DATE-OBS = true start + it
+        self.timing_error_drawn_s = self._rng("timing").normal(0.0, cfg.timing_jitter_s, self.n)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # erfa "dubious year" beyond the leap-second table
             t0 = Time(cfg.start_utc, scale="utc")
             starts = t0 + np.arange(self.n) * cfg.interval_s * u.s
-            self.t_start = Time(list(starts.utc.isot), scale="utc")
+            self.t_start = Time(list(starts.utc.isot), scale="utc")  # true starts (stars are rendered at these)
             self.t_mid = self.t_start + 0.5 * cfg.exptime_s * u.s
+            if cfg.timing_jitter_s > 0:
+                hdr = self.t_start + self.timing_error_drawn_s * u.s
+                self.t_start_header = Time(list(hdr.utc.isot), scale="utc")  # DATE-OBS, rounded to ms
+            else:
+                self.t_start_header = self.t_start
+            #: DATE-OBS − true start (s): the drawn error rounded to the header's ms
+            self.timing_error_s = np.round((self.t_start_header - self.t_start).to_value(u.s), 6)
             self._check_eop(iers)
         # --- random parameters of the session (independent streams, reproducible per seed)
         rng = self._rng("instrument")
@@ -692,12 +720,12 @@ class SessionSimulator:
         self.rotatang_deg = self.theta_deg + rng.normal(0, cfg.encoder_noise_arcsec, self.n) / 3600.0
         self.wobble_rad = rng.normal(0, cfg.axis_wobble_arcsec, (self.n, 2)) * ARCSEC
         self.tilt_noise_arcsec = rng.normal(0, cfg.tilt_noise_arcsec, (self.n, 2))
-        self.motion_arcsec = self._rng("seeing").normal(0, cfg.image_motion_arcsec, (self.n, 2))
         self.poses, self.A0 = camera_poses(cfg, self.E, self.N, self.U, self.theta_deg, self.wobble_rad)
-        self.clouds = {int(i): self._cloud(int(i)) for i in cfg.clouds}
-        # --- geometry of the field
         self.scale_x_arcsec = cfg.pixel_scale_x_arcsec
         self.scale_y_arcsec = cfg.pixel_scale_y_arcsec
+        self._image_motion()
+        self.clouds = {int(i): self._cloud(int(i)) for i in cfg.clouds}
+        # --- geometry of the field
         self.fwhm_px = cfg.fwhm_px
         half_diag = math.atan(math.hypot(cfg.nx * cfg.pixel_size_x_um, cfg.ny * cfg.pixel_size_y_um) / 2e3 / cfg.focal_length_mm)
         pp_off = math.hypot(cfg.principal_offset_x_px * cfg.pixel_size_x_um, cfg.principal_offset_y_px * cfg.pixel_size_y_um) / 1e3 / cfg.focal_length_mm
@@ -725,6 +753,49 @@ class SessionSimulator:
     def _rng(self, purpose: str, i: int = 0) -> np.random.Generator:
         code = sum((k + 1) * ord(ch) for k, ch in enumerate(purpose))
         return np.random.default_rng([int(self.cfg.seed) & 0xFFFFFFFF, code, int(i)])
+
+    @property
+    def image_motion_on_sky(self) -> bool:
+        """Whether the image motion is drawn on the sky (east, north) rather than per image axis."""
+        return self.cfg.image_motion_east_arcsec is not None or self.cfg.image_motion_north_arcsec is not None
+
+    def sky_motion_jacobian(self, i: int, h_arcsec: float = 1.0) -> np.ndarray:
+        """d(pixel x, y) / d(east, north displacement in arcsec) of frame ``i`` at the plumb line
+        (2 × 2, central differences of :meth:`CameraPose.project`)."""
+        p, U, E, N = self.poses[i], self.U, self.E, self.N
+        cols = []
+        for d in (E, N):
+            xp, yp = p.project(_unit(U + h_arcsec * ARCSEC * d))
+            xm, ym = p.project(_unit(U - h_arcsec * ARCSEC * d))
+            cols.append([(xp - xm) / (2 * h_arcsec), (yp - ym) / (2 * h_arcsec)])
+        return np.array(cols, float).T
+
+    def _image_motion(self) -> None:
+        """Per frame whole-frame image motion: ``motion_px`` (n, 2) sensor offsets, ``motion_arcsec``
+        (n, 2) the same in arcsec along the image axes, ``motion_en_arcsec`` (n, 2) the displacement
+        on the sky along local east and north (a star moved towards +E has x, y of its direction
+        moved towards E).  Both modes draw (n, 2) normals from the "seeing" stream."""
+        cfg = self.cfg
+        scale = np.array([self.scale_x_arcsec, self.scale_y_arcsec])
+        rng = self._rng("seeing")
+        if not self.image_motion_on_sky:
+            self.motion_arcsec = rng.normal(0, cfg.image_motion_arcsec, (self.n, 2))
+            self.motion_px = np.stack([self.motion_arcsec[:, 0] / self.scale_x_arcsec,
+                                       self.motion_arcsec[:, 1] / self.scale_y_arcsec], axis=1)
+            self.motion_en_arcsec = np.array([np.linalg.solve(self.sky_motion_jacobian(i), self.motion_px[i])
+                                              for i in range(self.n)]).reshape(self.n, 2)
+            return
+        se = cfg.image_motion_arcsec if cfg.image_motion_east_arcsec is None else cfg.image_motion_east_arcsec
+        sn = cfg.image_motion_arcsec if cfg.image_motion_north_arcsec is None else cfg.image_motion_north_arcsec
+        self.motion_en_arcsec = rng.normal(0, 1.0, (self.n, 2)) * np.array([se, sn], float)
+        px = np.zeros((self.n, 2))
+        for i, (e, nn) in enumerate(self.motion_en_arcsec):
+            p = self.poses[i]
+            x0, y0 = p.project(self.U)
+            x1, y1 = p.project(_unit(self.U + e * ARCSEC * self.E + nn * ARCSEC * self.N))
+            px[i] = (x1 - x0, y1 - y0)
+        self.motion_px = px
+        self.motion_arcsec = px * scale
 
     def _check_eop(self, iers):
         try:
@@ -937,7 +1008,7 @@ class SessionSimulator:
             tx, ty = px.T @ L, py.T @ L  # (n, m)
         else:
             tx, ty = px.T, py.T
-        mx, my = self.motion_arcsec[i, 0] / self.scale_x_arcsec, self.motion_arcsec[i, 1] / self.scale_y_arcsec
+        mx, my = self.motion_px[i, 0], self.motion_px[i, 1]
         tx, ty = tx + mx, ty + my
         mean_x, mean_y = tx.mean(axis=1), ty.mean(axis=1)
         disk = sr.disk_offsets(cfg.defocus_arcsec / self.scale_x_arcsec, sigma_px)
@@ -992,11 +1063,15 @@ class SessionSimulator:
                  "transmission": np.round(trans[keep], 6).tolist()}
         truth = {"file": frame_name(i), "index": i,
                  "t_start_utc": self.t_start[i].isot, "t_mid_utc": self.t_mid[i].utc.isot,
+                 "t_start_header_utc": self.t_start_header[i].utc.isot,
+                 "timing_error_s": float(self.timing_error_s[i]),
                  "rotation_deg": float(self.theta_deg[i]), "rotatang_deg": float(self.rotatang_deg[i]),
                  **geo,
                  "image_motion_x_px": float(mx), "image_motion_y_px": float(my),
                  "image_motion_x_arcsec": float(self.motion_arcsec[i, 0]),
                  "image_motion_y_arcsec": float(self.motion_arcsec[i, 1]),
+                 "image_motion_east_arcsec": float(self.motion_en_arcsec[i, 0]),
+                 "image_motion_north_arcsec": float(self.motion_en_arcsec[i, 1]),
                  "trail_substeps": int(tx.shape[1]), "cosmic_rays": n_cosmic, "cloud": cloud,
                  "zenith_ra_deg": float(self.zenith_ra_deg[i]), "zenith_dec_deg": float(self.zenith_dec_deg[i]),
                  "n_stars": len(keep), "n_catalog_stars": int(self.star_in_cat[gi].sum()),
@@ -1313,7 +1388,7 @@ class SessionSimulator:
         geo = truth if truth is not None else self.frame_geometry(i)
         rot = float(self.rotatang_deg[i]) % 360.0
         return make_header(
-            date_obs=self.t_start[i], exptime_s=cfg.exptime_s, focal_length_mm=cfg.focal_length_mm,
+            date_obs=self.t_start_header[i], exptime_s=cfg.exptime_s, focal_length_mm=cfg.focal_length_mm,
             pixel_size_x_um=cfg.pixel_size_x_um, pixel_size_y_um=cfg.pixel_size_y_um,
             site_lat_deg=cfg.lat_deg, site_lon_deg=_lon180(cfg.lon_deg),
             site_height_m=cfg.height_m, rotation_deg=rot,
@@ -1348,7 +1423,10 @@ class SessionSimulator:
             "pixel_origin": 0,
             "conventions": "pixels origin 0 (centre of the first pixel), x = column, y = row; "
                            "longitudes east-positive; star x_px, y_px = mean position during the exposure "
-                           "including the frame's image motion (subtract image_motion_*_px for the geometric one)",
+                           "including the frame's image motion (subtract image_motion_*_px for the geometric one); "
+                           "t_start_utc, t_mid_utc = the true epochs (stars rendered at them), t_start_header_utc = "
+                           "the written DATE-OBS = true start + timing_error_s; image_motion_east/north_arcsec = the "
+                           "frame's whole-frame displacement on the sky towards local east/north",
             "config": cfg.to_dict(),
             "astronomical_latitude_deg": self.phi_deg, "astronomical_longitude_deg": self.lam_deg,
             "geodetic_latitude_deg": cfg.lat_deg, "geodetic_longitude_deg": cfg.lon_deg,
@@ -1357,6 +1435,7 @@ class SessionSimulator:
                 "pixel_scale_x_arcsec": self.scale_x_arcsec, "pixel_scale_y_arcsec": self.scale_y_arcsec,
                 "psf_fwhm_px": self.fwhm_px, "k1": cfg.k1, "pressure_hpa": cfg.pressure_used_hpa,
                 "sky_e_per_px": self.sky_e, "collecting_area_m2": cfg.collecting_area_m2,
+                "image_motion_mode": "sky (east, north)" if self.image_motion_on_sky else "image axes (x, y)",
                 "rotation_axis_itrs": self.A0.tolist(), "plumb_line_itrs": self.U.tolist(),
                 "catalog": self.catalog_name, "catalog_limit_mag": self.catalog_limit_mag,
                 "catalog_stars_in_session_cone": self.n_catalog_stars,

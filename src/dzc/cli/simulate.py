@@ -32,6 +32,12 @@ OPTIONS = [
     ("--seed", "seed", int, "random seed (same seed, same session)"),
     ("--parity", "parity", int, "+1: sky as seen from below, -1: mirrored"),
     ("--image-motion-arcsec", "image_motion_arcsec", float, "seeing-induced whole-frame image motion, rms per axis (arcsec)"),
+    ("--image-motion-east", "image_motion_east_arcsec", float, "wind-driven image motion fixed on the sky: rms "
+     "whole-frame displacement towards local east (arcsec); with it or --image-motion-north the motion is drawn on "
+     "the sky (the other component: --image-motion-arcsec)"),
+    ("--image-motion-north", "image_motion_north_arcsec", float, "... rms towards local north (arcsec)"),
+    ("--timing-jitter", "timing_jitter_s", float, "rms error of each frame's recorded DATE-OBS (s, 0 ... 10; "
+     "stars are rendered at the true epoch, truth.json has both)"),
     ("--tilt-east-arcsec", "axis_tilt_east_arcsec", float, "rotation-axis tilt from the plumb line towards east (arcsec)"),
     ("--tilt-north-arcsec", "axis_tilt_north_arcsec", float, "rotation-axis tilt towards north (arcsec)"),
     ("--distortion-px", "distortion_corner_px", float, "radial distortion at the sensor corner (px)"),
@@ -42,6 +48,8 @@ OPTIONS = [
     ("--defects", "defects", str, "detector defects: none (default: the ideal detector), typical (a normal camera "
      "night) or harsh (stress test); fine-tune with --set defect_...=VALUE (docs/simulate.md)"),
 ]
+#: metavars of options whose value is better named by its unit
+METAVARS = {"--image-motion-east": "ARCSEC", "--image-motion-north": "ARCSEC", "--timing-jitter": "SECONDS"}
 
 
 def register(sub) -> None:
@@ -56,7 +64,8 @@ def register(sub) -> None:
     p.add_argument("--scheme", help="rotation scheme: cycle16 (default: 0..315 clockwise in 45 deg steps, then back), "
                    "cycle8, pairs (0, 180, ...), or a comma-separated list of angles in deg")
     for flag, _name, typ, helptext in OPTIONS:
-        p.add_argument(flag, type=typ, help=helptext, dest=flag.lstrip("-").replace("-", "_"))
+        p.add_argument(flag, type=typ, help=helptext, dest=flag.lstrip("-").replace("-", "_"),
+                       metavar=METAVARS.get(flag))
     p.add_argument("--clouds", help="0-based indices of cloudy frames, e.g. 3,7")
     p.add_argument("--noise-free", action="store_true", help="no noise, hot pixels, cosmic rays nor defects (expected values)")
     p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
