@@ -89,10 +89,14 @@ def _restore_dzc_logger():
     lg.handlers[:], lg.level, lg.propagate = saved[0], saved[1], saved[2]
 
 @pytest.fixture(scope="module")
-def cluster():
+def cluster(tmp_path_factory):
     from distributed import LocalCluster
+    # the workers' own defect-map folder, the same for a worker restarted by its nanny after a
+    # kill (it would otherwise inherit the then-current test's DZC_DEFECTS_DIR of conftest.py and
+    # see other cached maps than its peer: different results for the same session)
+    env = {"DZC_DEFECTS_DIR": str(tmp_path_factory.mktemp("worker-defect-maps"))}
     with LocalCluster(n_workers=2, processes=True, threads_per_worker=1, dashboard_address=":0",
-                      silence_logs=int(os.environ.get("DZC_TEST_DASK_LOGLEVEL", "50"))) as c:
+                      silence_logs=int(os.environ.get("DZC_TEST_DASK_LOGLEVEL", "50")), env=env) as c:
         yield c
 
 

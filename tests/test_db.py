@@ -255,3 +255,199 @@ def test_cli_show_and_export(tmp_path, capsys):
     assert "output folder does not exist" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main(["db", "export", "--db", str(f), "--format", "kml"])
+
+
+# --------------------------------------------------------------------------------------------
+# schema 2: what a session's σ rests on (pairs, dropped frames, warnings; issue 13)
+# --------------------------------------------------------------------------------------------
+WARNINGS = ["only one opposite pair: σ is the formal σ of its plate solutions, not a scatter",
+            "frames dropped: f05.fits: too few stars; f06.fits: no plate solution",
+            "pairs rejected as outliers: f02.fits+f04.fits"]
+
+
+def weak_result():
+    """One pair used of two, three warnings, two of six frames dropped, ξ/η null."""
+    r = result(frames=[f"f0{i}.fits" for i in range(1, 7)])
+    r["pairs_used"] = 1
+    r["sigma_arcsec"] = 0.013
+    r["warnings"] = list(WARNINGS)
+    r["frames"][4]["status"] = "dropped: too few stars"
+    r["frames"][5]["status"] = "dropped: no plate solution"
+    r["xi_arcsec"] = None
+    r["eta_arcsec"] = None
+    return r
+
+
+def test_quality_columns_roundtrip(tmp_path):
+    f = _db_with(tmp_path / "st.sqlite", rec(path="/s/weak", station="W", res=weak_result()),
+                 rec(path="/s/good", station="G"),
+                 rec(path="/s/f", station="F", status="failed", error="/s/f: no opposite pair"))
+    with StationDB(f, create=False) as db:
+        rows = {r["path"]: r for r in db.sessions()}
+        w, g, fl = rows["/s/weak"], rows["/s/good"], rows["/s/f"]
+        assert (w["pairs_used"], w["pairs_total"], w["frames_total"], w["frames_dropped"]) == (1, 2, 6, 2)
+        assert w["warnings"] == WARNINGS and w["n_warnings"] == 3
+        assert w["sigma_arcsec"] == 0.013 and w["sigma_latitude_arcsec"] == 0.04
+        assert w["xi_arcsec"] is None and w["eta_arcsec"] is None
+        # no "pairs_used" key: counted from the pairs marked used; no pooled σ; no warnings key
+        assert (g["pairs_used"], g["pairs_total"], g["frames_total"], g["frames_dropped"]) == (1, 2, 4, 0)
+        assert g["sigma_arcsec"] is None and g["warnings"] is None and g["n_warnings"] is None
+        assert all(fl[k] is None for k in ("pairs_used", "pairs_total", "frames_total", "frames_dropped",
+                                           "warnings", "n_warnings", "sigma_arcsec"))
+        raw = db.conn.execute("SELECT warnings, xi_arcsec, eta_arcsec FROM sessions WHERE path='/s/weak'").fetchone()
+        assert json.loads(raw["warnings"]) == WARNINGS and raw["xi_arcsec"] is None and raw["eta_arcsec"] is None
+    with StationDB(_db_with(tmp_path / "e.sqlite", rec(res={**weak_result(), "warnings": []}))) as db:
+        assert db.sessions()[0]["warnings"] == [] and db.sessions()[0]["n_warnings"] == 0
+
+
+def test_quality_columns_cli(tmp_path, capsys):
+    f = _db_with(tmp_path / "st.sqlite", rec(path="/s/weak", station="W", res=weak_result()),
+                 rec(path="/s/good", station="G"),
+                 rec(path="/s/f", station="F", status="failed", error="/s/f: no opposite pair"))
+    assert main(["db", "export", "--db", str(f), "--format", "csv"]) == 0
+    rows = list(csv.DictReader(io.StringIO(capsys.readouterr().out)))
+    assert list(rows[0]) == EXPORT_COLUMNS
+    by = {r["path"]: r for r in rows}
+    w = by["/s/weak"]
+    assert (w["pairs_used"], w["pairs_total"], w["frames_total"], w["frames_dropped"], w["n_warnings"]) \
+        == ("1", "2", "6", "2", "3")
+    assert w["warnings"] == " | ".join(WARNINGS) and w["sigma_arcsec"] == "0.013"
+    assert w["xi_arcsec"] == "" and w["eta_arcsec"] == ""
+    assert by["/s/f"]["warnings"] == "" and by["/s/f"]["pairs_used"] == ""
+
+    assert main(["db", "show", "--db", str(f)]) == 0
+    out = capsys.readouterr().out
+    header, *lines = out.splitlines()
+    assert header.split()[:16] == ["id", "station", "status", "epoch_utc", "Phi_deg", "Lambda_deg", 'sPhi"',
+                                   'sLam"', 'sigma"', 'xi"', 'eta"', "pairs", "dropped", "warn", "plate", "path"]
+    weak = next(ln for ln in lines if ln.endswith("/s/weak")).split()
+    assert weak[8:14] == ["0.013", "-", "-", "1/2", "2/6", "3"]  # σ, ξ, η (null), pairs, frames, warnings
+    good = next(ln for ln in lines if ln.endswith("/s/good")).split()
+    assert good[8:14] == ["-", "3.600", "-", "1/2", "0/4", "-"]
+    assert "3 session row(s) shown (1 with warnings (--warnings lists them), 2 with σ from few pairs (< 3 pairs used))" in out
+    assert WARNINGS[0] not in out
+
+    assert main(["db", "show", "--db", str(f), "--warnings"]) == 0
+    out = capsys.readouterr().out
+    part = out.split("\nwarnings:\n", 1)[1]
+    assert "/s/weak  (3 warning(s); 1/2 pairs used, 2/6 frames dropped)" in part
+    for w in WARNINGS:
+        assert f"  - {w}\n" in part
+    assert "/s/good" not in part
+    assert main(["db", "show", "--db", str(f), "--warnings", "--failed"]) == 0
+    assert "no warnings in the sessions shown" in capsys.readouterr().out
+
+    o = tmp_path / "x.geojson"
+    assert main(["db", "export", "--db", str(f), "--format", "geojson", "-o", str(o)]) == 0
+    props = {ft["properties"]["path"]: ft["properties"] for ft in json.loads(o.read_text())["features"]}
+    assert props["/s/weak"]["warnings"] == WARNINGS and props["/s/weak"]["xi_arcsec"] is None
+    assert props["/s/weak"]["pairs_used"] == 1 and props["/s/weak"]["frames_dropped"] == 2
+
+
+#: the schema of dzc's first station databases (schema version 1), verbatim
+SCHEMA_V1 = """
+CREATE TABLE schema_version (version INTEGER NOT NULL);
+CREATE TABLE stations (id INTEGER PRIMARY KEY, name TEXT NOT NULL UNIQUE, geodetic_latitude_deg REAL,
+    geodetic_longitude_deg REAL, geodetic_height_m REAL, updated_utc TEXT);
+CREATE TABLE sessions (
+    id INTEGER PRIMARY KEY, path TEXT NOT NULL, station_id INTEGER REFERENCES stations(id),
+    epoch_utc TEXT, status TEXT NOT NULL CHECK (status IN ('ok', 'failed')), error TEXT,
+    astronomical_latitude_deg REAL, astronomical_longitude_deg REAL, sigma_latitude_arcsec REAL,
+    sigma_longitude_arcsec REAL, geodetic_latitude_deg REAL, geodetic_longitude_deg REAL,
+    geodetic_height_m REAL, xi_arcsec REAL, eta_arcsec REAL, n_frames INTEGER, n_pairs_used INTEGER,
+    software_version TEXT, catalog TEXT, plate_model TEXT, inputs_checksum TEXT NOT NULL,
+    checksum_method TEXT NOT NULL, settings_hash TEXT NOT NULL, settings_json TEXT NOT NULL,
+    started_utc TEXT, finished_utc TEXT, duration_s REAL, worker TEXT, result_json TEXT,
+    UNIQUE (path, settings_hash));
+CREATE INDEX sessions_station ON sessions(station_id);
+CREATE TABLE pairs (id INTEGER PRIMARY KEY, session_id INTEGER NOT NULL REFERENCES sessions(id) ON DELETE CASCADE,
+    idx INTEGER NOT NULL, frame_a TEXT, frame_b TEXT, astronomical_latitude_deg REAL,
+    astronomical_longitude_deg REAL, axis_x_px REAL, axis_y_px REAL, tilt_correction_lat_arcsec REAL,
+    tilt_correction_lon_arcsec REAL, used INTEGER);
+CREATE INDEX pairs_session ON pairs(session_id);
+CREATE TABLE frames (id INTEGER PRIMARY KEY, session_id INTEGER NOT NULL REFERENCES sessions(id) ON DELETE CASCADE,
+    file TEXT NOT NULL, t_mid_utc TEXT, rotation_deg REAL, stars_detected INTEGER, stars_identified INTEGER,
+    stars_filled INTEGER, rms_arcsec REAL, status TEXT, tilt_x_arcsec REAL, tilt_y_arcsec REAL);
+CREATE INDEX frames_session ON frames(session_id);
+INSERT INTO schema_version (version) VALUES (1);
+INSERT INTO stations (id, name) VALUES (1, 'W'), (2, 'F'), (3, 'G');
+"""
+
+
+def _v1_db(path):
+    con = sqlite3.connect(path)
+    con.executescript(SCHEMA_V1)
+    ins = ("INSERT INTO sessions (path, station_id, status, error, astronomical_latitude_deg, xi_arcsec, "
+           "eta_arcsec, n_frames, n_pairs_used, inputs_checksum, checksum_method, settings_hash, settings_json, "
+           "finished_utc, result_json) VALUES (?,?,?,?,?,?,?,?,?,'stat:1','stat','h1','{}',?,?)")
+    weak = weak_result()
+    weak["eta_arcsec"] = None
+    con.execute(ins, ("/s/weak", 1, "ok", None, 34.3, None, None, 6, 1, "2026-03-02T00:00:00Z", json.dumps(weak)))
+    con.execute(ins, ("/s/f", 2, "failed", "/s/f: no opposite pair", None, None, None, 2, None,
+                      "2026-03-02T00:00:00Z", None))
+    con.execute(ins, ("/s/bad", 3, "ok", None, 34.3, 1.0, 2.0, 4, 2, "2026-03-02T00:00:00Z", "{not json"))
+    con.commit()
+    con.close()
+    return path
+
+
+def test_migrate_schema_1_in_place(tmp_path, capsys):
+    f = _v1_db(tmp_path / "old.sqlite")
+    with StationDB(f, create=False) as db:
+        assert db.schema_version == SCHEMA_VERSION == 2
+        assert [tuple(r) for r in db.conn.execute("SELECT version FROM schema_version")] == [(2,)]
+        cols = {r[1] for r in db.conn.execute("PRAGMA table_info(sessions)")}
+        assert {"pairs_used", "pairs_total", "frames_total", "frames_dropped", "warnings", "n_warnings",
+                "sigma_arcsec"} <= cols
+        rows = {r["path"]: r for r in db.sessions()}
+        w = rows["/s/weak"]
+        assert (w["pairs_used"], w["pairs_total"], w["frames_total"], w["frames_dropped"], w["n_warnings"]) \
+            == (1, 2, 6, 2, 3)
+        assert w["warnings"] == WARNINGS and w["sigma_arcsec"] == 0.013 and w["xi_arcsec"] is None
+        for p in ("/s/f", "/s/bad"):  # no result JSON / an unreadable one: the new columns are NULL
+            assert rows[p]["pairs_used"] is None and rows[p]["warnings"] is None
+        assert rows["/s/bad"]["xi_arcsec"] == 1.0 and rows["/s/f"]["n_frames"] == 2  # old columns kept
+        db.record_session(rec(path="/s/new", res=weak_result()))  # writes with the new schema
+        assert db.conn.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
+    with StationDB(f, create=False) as db:  # opening again changes nothing
+        assert db.schema_version == 2 and len(db.sessions()) == 4
+        assert {r["path"]: r["n_warnings"] for r in db.sessions()}["/s/new"] == 3
+    assert main(["db", "show", "--db", str(_v1_db(tmp_path / "old2.sqlite")), "--warnings"]) == 0
+    out = capsys.readouterr().out
+    assert "/s/weak  (3 warning(s); 1/2 pairs used, 2/6 frames dropped)" in out and "[no opposite pair]" in out
+
+
+def test_migration_failure_is_a_dzc_error(tmp_path):
+    f = _v1_db(tmp_path / "old.sqlite")
+    con = sqlite3.connect(f)  # filling the new columns fails after they were added
+    con.execute("CREATE TRIGGER no_updates BEFORE UPDATE ON sessions BEGIN SELECT RAISE(ABORT, 'read only'); END")
+    con.commit()
+    con.close()
+    with pytest.raises(DzcError, match=r"old.sqlite: cannot upgrade the station database from schema version 1 to 2 \(read only\)"):
+        StationDB(f, create=False)
+    con = sqlite3.connect(f)  # rolled back: still schema 1, no half-added columns
+    assert con.execute("SELECT version FROM schema_version").fetchone()[0] == 1
+    assert "pairs_used" not in {r[1] for r in con.execute("PRAGMA table_info(sessions)")}
+    con.close()
+
+
+def test_batch_summary_names_weak_sessions(tmp_path, monkeypatch, capsys):
+    from dzc import batch
+    s = batch.BatchSummary(total=3)
+    s.add_solved("/s/weak", weak_result(), 1.0)
+    good = result()
+    good["pairs_used"], good["warnings"] = 4, []
+    s.add_solved("/s/good", good, 1.0)
+    assert (s.ok, s.warned, s.few_pairs) == (2, ["/s/weak"], [{"path": "/s/weak", "pairs_used": 1, "pairs_total": 2}])
+    assert s.sessions[0]["n_warnings"] == 3 and s.sessions[1]["pairs_used"] == 4
+    assert s.quality_lines("db.sqlite") == [
+        "1 of 2 solved session(s) with warnings (dzc db show --db db.sqlite --warnings lists them)",
+        "σ from few pairs (< 3 pairs used) in 1 session(s): /s/weak (1 of 2)"]
+    assert batch.BatchSummary(total=1, ok=1).quality_lines() == []
+
+    monkeypatch.setattr(batch, "run_batch", lambda *a, **k: s)  # the CLI's end-of-batch summary
+    assert main(["batch", str(tmp_path), "--db", str(tmp_path / "db.sqlite"), "--workers", "1"]) == 0
+    err = capsys.readouterr().err
+    assert "batch: 2 ok, 0 failed, 0 skipped of 3 session(s)" in err
+    assert "batch: 1 of 2 solved session(s) with warnings" in err
+    assert "batch: σ from few pairs (< 3 pairs used) in 1 session(s): /s/weak (1 of 2)" in err

@@ -10,15 +10,21 @@ Tables (schema version :data:`SCHEMA_VERSION`, see ``docs/batch.md``):
 ``sessions``
     one row per (session folder, settings hash): status ``ok`` or ``failed`` (with the error
     line), the station's astronomical Φ, Λ (degrees), σ's (arcsec; σ of longitude is of Λ·cos Φ,
-    i.e. an arc), ξ, η (arcsec), software version, catalogue, plate model, the inputs' checksum,
-    the settings hash, started/finished times (UTC ISO 8601) and the full ``result.json``
-    (docs/result.md) as text.
+    i.e. an arc), ξ, η (arcsec; NULL when the result has none), software version, catalogue,
+    plate model, the inputs' checksum, the settings hash, started/finished times (UTC ISO 8601),
+    the full ``result.json`` (docs/result.md) as text, and (since schema version 2) what the
+    result's σ rests on: ``sigma_arcsec`` (pooled σ, if the result has one), ``pairs_used``,
+    ``pairs_total``, ``frames_total``, ``frames_dropped``, ``n_warnings`` and ``warnings``
+    (the result's warnings as a JSON list of strings); see :func:`result_quality`.
 ``pairs``, ``frames``
     the per-pair and per-frame lines of the result, referring to their session (deleted with it).
 
 Writing happens only in :meth:`StationDB.record_session`, one transaction per session, from
 one process (the batch client); readers never see a half-written session.  The file is in WAL
 mode so that ``dzc db show`` can read while a batch writes.
+
+A file of an older schema version is upgraded in place when opened (``ALTER TABLE ... ADD
+COLUMN``, the new columns filled from the stored ``result_json``), in one transaction.
 """
 from __future__ import annotations
 
@@ -35,7 +41,17 @@ from typing import Any, Iterable
 from .errors import DzcError
 
 #: version of the schema written by this module; a file with a newer version is refused
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
+
+#: a session whose σ rests on fewer used pairs than this is flagged ("σ from few pairs")
+FEW_PAIRS = 3
+
+#: columns of ``sessions`` added by schema version 2 (name, SQL type), from :func:`result_quality`
+_V2_COLUMNS = [
+    ("sigma_arcsec", "REAL"), ("pairs_used", "INTEGER"), ("pairs_total", "INTEGER"),
+    ("frames_total", "INTEGER"), ("frames_dropped", "INTEGER"), ("n_warnings", "INTEGER"),
+    ("warnings", "TEXT"),
+]
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS schema_version (
@@ -79,6 +95,13 @@ CREATE TABLE IF NOT EXISTS sessions (
     duration_s REAL,
     worker TEXT,
     result_json TEXT,
+    sigma_arcsec REAL,
+    pairs_used INTEGER,
+    pairs_total INTEGER,
+    frames_total INTEGER,
+    frames_dropped INTEGER,
+    n_warnings INTEGER,
+    warnings TEXT,
     UNIQUE (path, settings_hash)
 );
 CREATE INDEX IF NOT EXISTS sessions_station ON sessions(station_id);
@@ -114,7 +137,8 @@ CREATE TABLE IF NOT EXISTS frames (
 CREATE INDEX IF NOT EXISTS frames_session ON frames(session_id);
 """
 
-#: columns of ``dzc db export --format csv`` and of :meth:`StationDB.sessions` rows
+#: columns of ``dzc db export --format csv`` and of :meth:`StationDB.sessions` rows (the
+#: columns of schema version 2 are at the end, so the older columns keep their positions)
 EXPORT_COLUMNS = [
     "session_id", "station", "path", "status", "epoch_utc",
     "astronomical_latitude_deg", "astronomical_longitude_deg",
@@ -123,7 +147,13 @@ EXPORT_COLUMNS = [
     "xi_arcsec", "eta_arcsec", "n_frames", "n_pairs_used",
     "software_version", "catalog", "plate_model", "inputs_checksum", "checksum_method",
     "settings_hash", "started_utc", "finished_utc", "duration_s", "worker", "error",
+    "sigma_arcsec", "pairs_used", "pairs_total", "frames_total", "frames_dropped",
+    "n_warnings", "warnings",
 ]
+
+#: separator of the warnings in one CSV cell
+CSV_WARNING_SEPARATOR = " | "
+
 
 
 @dataclass
@@ -160,6 +190,65 @@ def _num(value) -> float | None:
     except (TypeError, ValueError):
         return None
     return v if math.isfinite(v) else None
+
+
+def _int(value) -> int | None:
+    """An integer or None (bools, non-integral and non-finite numbers are None)."""
+    if value is None or isinstance(value, bool):
+        return None
+    if isinstance(value, int):
+        return value
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        return None
+    return int(v) if math.isfinite(v) and v == int(v) else None
+
+
+def result_quality(result: dict | None) -> dict:
+    """What a result's σ rests on: the schema-2 columns of its session row.
+
+    ``pairs_used`` (the result's ``"pairs_used"``, else the pairs marked used),
+    ``pairs_total`` (``len(result["pairs"])``), ``frames_total`` (``len(result["frames"])``),
+    ``frames_dropped`` (frames whose ``status`` is not ``"ok"``), ``warnings`` (list of
+    strings), ``n_warnings``, ``sigma_arcsec`` (the pooled σ, if the result has one).
+    A value the result does not give is None; everything is None for ``result=None``.
+    """
+    out: dict[str, Any] = {name: None for name, _ in _V2_COLUMNS}
+    if not isinstance(result, dict):
+        return out
+    pairs = result.get("pairs")
+    frames = result.get("frames")
+    pairs = pairs if isinstance(pairs, list) else None
+    frames = frames if isinstance(frames, list) else None
+    used = _int(result.get("pairs_used"))
+    if used is None and pairs is not None:
+        used = sum(1 for p in pairs if isinstance(p, dict) and p.get("used", True))
+    warnings = result.get("warnings")
+    if isinstance(warnings, str):
+        warnings = [warnings]
+    elif isinstance(warnings, (list, tuple)):
+        warnings = [str(w) for w in warnings]
+    else:
+        warnings = None
+    out.update(
+        sigma_arcsec=_num(result.get("sigma_arcsec")),
+        pairs_used=used,
+        pairs_total=None if pairs is None else len(pairs),
+        frames_total=None if frames is None else len(frames),
+        frames_dropped=None if frames is None else sum(
+            1 for f in frames if not isinstance(f, dict) or f.get("status") != "ok"),
+        n_warnings=None if warnings is None else len(warnings),
+        warnings=warnings,
+    )
+    return out
+
+
+def _quality_params(result: dict | None) -> tuple:
+    """:func:`result_quality` as SQL parameters in the order of :data:`_V2_COLUMNS`."""
+    q = result_quality(result)
+    return tuple(json.dumps(q[name]) if name == "warnings" and q[name] is not None else q[name]
+                 for name, _ in _V2_COLUMNS)
 
 
 def _catalog_name(result: dict | None, settings: dict) -> str | None:
@@ -212,6 +301,8 @@ class StationDB:
                     f"station database has schema version {row[0]}, this dzc reads up to "
                     f"{SCHEMA_VERSION}: upgrade dzc", path=self.path)
             self.schema_version = int(row[0])
+            if "sessions" not in tables:
+                raise DzcError("not a dzc station database (no sessions table)", path=self.path)
         elif tables:
             raise DzcError("not a dzc station database (no schema_version table)", path=self.path)
         elif not create:
@@ -236,6 +327,44 @@ class StationDB:
                 if c.in_transaction:
                     c.execute("ROLLBACK")
                 raise
+        elif self.schema_version < SCHEMA_VERSION:
+            self._migrate()
+
+    def _migrate(self) -> None:
+        """Upgrade an older schema in place, in one transaction (another process may be doing
+        the same: the version is read again under the write lock)."""
+        c = self.conn
+        old = self.schema_version
+        try:
+            c.execute("BEGIN IMMEDIATE")
+            try:
+                version = int(c.execute("SELECT version FROM schema_version").fetchone()[0])
+                if version < 2:
+                    have = {r[1] for r in c.execute("PRAGMA table_info(sessions)")}
+                    for name, sql_type in _V2_COLUMNS:
+                        if name not in have:
+                            c.execute(f"ALTER TABLE sessions ADD COLUMN {name} {sql_type}")
+                    ids = [r[0] for r in c.execute(
+                        "SELECT id FROM sessions WHERE result_json IS NOT NULL ORDER BY id")]
+                    sets = ", ".join(f"{name} = ?" for name, _ in _V2_COLUMNS)
+                    for sid in ids:  # one at a time: a result JSON can be a megabyte
+                        text = c.execute("SELECT result_json FROM sessions WHERE id = ?", (sid,)).fetchone()[0]
+                        try:
+                            res = json.loads(text)
+                        except (TypeError, ValueError):
+                            continue  # unreadable: the new columns stay NULL
+                        c.execute(f"UPDATE sessions SET {sets} WHERE id = ?", (*_quality_params(res), sid))
+                if version < SCHEMA_VERSION:
+                    c.execute("UPDATE schema_version SET version = ?", (SCHEMA_VERSION,))
+                c.execute("COMMIT")
+            except BaseException:
+                if c.in_transaction:
+                    c.execute("ROLLBACK")
+                raise
+        except sqlite3.Error as exc:
+            raise DzcError(f"cannot upgrade the station database from schema version {old} to "
+                           f"{SCHEMA_VERSION} ({exc})", path=self.path) from None
+        self.schema_version = SCHEMA_VERSION
 
     def close(self) -> None:
         self.conn.close()
@@ -261,6 +390,9 @@ class StationDB:
     def sessions(self, *, latest: bool = False, status: str | None = None) -> list[dict]:
         """Session rows as dicts with the keys :data:`EXPORT_COLUMNS`, ordered by station, path.
 
+        Unknown values are None; ``warnings`` is a list of strings (None if unknown, e.g. a
+        failed session).
+
         ``latest=True`` keeps, for each session folder, only the most recently finished row
         (a survey reprocessed with other settings keeps the older rows too).
         ``status`` = ``"ok"`` or ``"failed"`` filters.
@@ -283,6 +415,13 @@ class StationDB:
         for r in self.conn.execute(sql, args):
             d = {k: r[k] for k in r.keys()}
             d["session_id"] = d.pop("id")
+            w = d.get("warnings")
+            if w is not None:
+                try:
+                    w = json.loads(w)
+                except (TypeError, ValueError):
+                    w = [str(w)]
+                d["warnings"] = [str(x) for x in w] if isinstance(w, list) else [str(w)]
             out.append({k: d.get(k) for k in EXPORT_COLUMNS})
         return out
 
@@ -348,7 +487,8 @@ class StationDB:
             "sigma_longitude_arcsec, geodetic_latitude_deg, geodetic_longitude_deg, geodetic_height_m, "
             "xi_arcsec, eta_arcsec, n_frames, n_pairs_used, software_version, catalog, plate_model, "
             "inputs_checksum, checksum_method, settings_hash, settings_json, started_utc, finished_utc, "
-            "duration_s, worker, result_json) VALUES (" + ",".join("?" * 28) + ")",
+            "duration_s, worker, result_json, " + ", ".join(name for name, _ in _V2_COLUMNS)
+            + ") VALUES (" + ",".join("?" * (28 + len(_V2_COLUMNS))) + ")",
             (
                 rec.path, station_id, r.get("epoch_utc"), rec.status, rec.error,
                 _num(r.get("astronomical_latitude_deg")), _num(r.get("astronomical_longitude_deg")),
@@ -364,6 +504,7 @@ class StationDB:
                 json.dumps(settings, sort_keys=True),
                 rec.started_utc, rec.finished_utc, _num(rec.duration_s), rec.worker,
                 None if res is None else json.dumps(_finite(res), allow_nan=False, default=_json_default),
+                *_quality_params(res),
             ),
         )
         sid = cur.lastrowid
@@ -396,12 +537,13 @@ class StationDB:
 
     # -- export -------------------------------------------------------------------------------
     def export_csv(self, *, latest: bool = True, status: str | None = None) -> str:
-        """The sessions as CSV text (columns :data:`EXPORT_COLUMNS`; empty cell = unknown)."""
+        """The sessions as CSV text (columns :data:`EXPORT_COLUMNS`; empty cell = unknown;
+        the warnings of a session in one cell, joined with :data:`CSV_WARNING_SEPARATOR`)."""
         buf = io.StringIO()
         w = csv.writer(buf, lineterminator="\n")
         w.writerow(EXPORT_COLUMNS)
         for row in self.sessions(latest=latest, status=status):
-            w.writerow(["" if row[k] is None else row[k] for k in EXPORT_COLUMNS])
+            w.writerow([_csv_cell(row[k]) for k in EXPORT_COLUMNS])
         return buf.getvalue()
 
     def export_geojson(self, *, latest: bool = True) -> dict:
@@ -432,6 +574,14 @@ class StationDB:
             ys = [f["geometry"]["coordinates"][1] for f in feats]
             fc["bbox"] = [min(xs), min(ys), max(xs), max(ys)]
         return fc
+
+
+def _csv_cell(v):
+    if v is None:
+        return ""
+    if isinstance(v, list):
+        return CSV_WARNING_SEPARATOR.join(" ".join(str(x).split()) for x in v)
+    return v
 
 
 def _finite(o):
@@ -487,29 +637,71 @@ def export(db_path: str | os.PathLike, fmt: str, out: str | os.PathLike | None =
     return text
 
 
+def _ratio(a, b) -> str:
+    if a is None and b is None:
+        return "-"
+    return f"{'?' if a is None else a}/{'?' if b is None else b}"
+
+
+def few_pairs(row: dict) -> bool:
+    """True for a solved session row whose σ rests on fewer than :data:`FEW_PAIRS` used pairs."""
+    return row.get("status") == "ok" and row.get("pairs_used") is not None and row["pairs_used"] < FEW_PAIRS
+
+
 def format_table(rows: Iterable[dict]) -> str:
-    """A plain-text table of session rows (for ``dzc db show``)."""
+    """A plain-text table of session rows (for ``dzc db show``); unknown values are ``-``.
+
+    ``pairs`` is used/total pairs, ``dropped`` dropped/total frames, ``warn`` the number of
+    warnings, ``sigma"`` the pooled σ (if the result has one).
+    """
     cols = [("id", "session_id", "{}"), ("station", "station", "{}"), ("status", "status", "{}"),
             ("epoch_utc", "epoch_utc", "{:.19}"), ("Phi_deg", "astronomical_latitude_deg", "{:.7f}"),
             ("Lambda_deg", "astronomical_longitude_deg", "{:.7f}"),
             ("sPhi\"", "sigma_latitude_arcsec", "{:.3f}"), ("sLam\"", "sigma_longitude_arcsec", "{:.3f}"),
+            ("sigma\"", "sigma_arcsec", "{:.3f}"),
             ("xi\"", "xi_arcsec", "{:.3f}"), ("eta\"", "eta_arcsec", "{:.3f}"),
+            ("pairs", ("pairs_used", "pairs_total"), None), ("dropped", ("frames_dropped", "frames_total"), None),
+            ("warn", "n_warnings", "{}"),
             ("plate", "plate_model", "{}"), ("path / error", None, "{}")]
     table = [[c[0] for c in cols]]
     for r in rows:
         line = []
         for _, key, fmt in cols:
             if key is None:
-                err = str(r["error"] or "")
+                err = str(r.get("error") or "")
                 if err.startswith(f"{r['path']}: "):
                     err = err[len(r["path"]) + 2:]  # the error line names the session already
                 v = r["path"] if r["status"] == "ok" else f"{r['path']}  [{err}]"
                 line.append(v)
                 continue
-            v = r[key]
-            line.append("-" if v is None else fmt.format(v))
+            if isinstance(key, tuple):
+                line.append(_ratio(r.get(key[0]), r.get(key[1])))
+                continue
+            v = r.get(key)
+            try:
+                line.append("-" if v is None else fmt.format(v))
+            except (TypeError, ValueError):
+                line.append(str(v))
         table.append(line)
     widths = [max(len(str(t[i])) for t in table) for i in range(len(cols) - 1)]
     return "\n".join(
         "  ".join(str(v).ljust(w) for v, w in zip(t[:-1], widths)) + "  " + str(t[-1]) for t in table
     ) + "\n"
+
+
+def format_warnings(rows: Iterable[dict]) -> str:
+    """The warnings of each session row that has any (for ``dzc db show --warnings``)::
+
+        3  A  /survey/A/night1  (2 warnings; 1/1 pairs used, 2/6 frames dropped)
+          - only one opposite pair: ...
+    """
+    out = []
+    for r in rows:
+        ws = r.get("warnings") or []
+        if not ws:
+            continue
+        out.append(f"{r['session_id']}  {r.get('station')}  {r['path']}  ({len(ws)} warning(s); "
+                   f"{_ratio(r.get('pairs_used'), r.get('pairs_total'))} pairs used, "
+                   f"{_ratio(r.get('frames_dropped'), r.get('frames_total'))} frames dropped)")
+        out.extend(f"  - {' '.join(str(w).split())}" for w in ws)
+    return "".join(line + "\n" for line in out)

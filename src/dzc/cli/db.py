@@ -15,6 +15,8 @@ def register(sub) -> None:
     show.add_argument("--all", action="store_true",
                       help="every row (default: the latest row of each session folder)")
     show.add_argument("--failed", action="store_true", help="only failed sessions")
+    show.add_argument("--warnings", action="store_true",
+                      help="after the table, list the warnings of each shown session that has any")
     show.set_defaults(func=run_show)
     ex = dsub.add_parser("export", help="export the sessions as CSV or GeoJSON (RFC 7946)")
     ex.add_argument("--db", required=True, metavar="FILE", help="station database")
@@ -33,13 +35,22 @@ def _no_action(parser) -> int:
 
 
 def run_show(args) -> int:
-    from ..db import StationDB, format_table
+    from ..db import FEW_PAIRS, StationDB, few_pairs, format_table, format_warnings
 
     with StationDB(args.db, create=False) as db:
         rows = db.sessions(latest=not args.all, status="failed" if args.failed else None)
         counts = db.counts()
     sys.stdout.write(format_table(rows))
-    print(f"{len(rows)} session row(s) shown; database: {counts['stations']} station(s), "
+    if args.warnings:
+        text = format_warnings(rows)
+        sys.stdout.write("\nwarnings:\n" + text if text else "\nno warnings in the sessions shown\n")
+    warned = sum(1 for r in rows if r.get("n_warnings"))
+    few = sum(1 for r in rows if few_pairs(r))
+    notes = ""
+    if warned or few:
+        notes = (f" ({warned} with warnings{'' if args.warnings or not warned else ' (--warnings lists them)'}, "
+                 f"{few} with σ from few pairs (< {FEW_PAIRS} pairs used))")
+    print(f"{len(rows)} session row(s) shown{notes}; database: {counts['stations']} station(s), "
           f"{counts['ok']} ok, {counts['failed']} failed session row(s)")
     return 0
 
