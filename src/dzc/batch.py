@@ -122,14 +122,15 @@ def _package_version(name: str) -> str | None:
 
 
 def batch_settings(*, catalog: str | os.PathLike | None = None, plate_model: str = "affine",
-                   fill: bool = True, calibration: dict | None = None) -> dict:
+                   fill: bool = True, calibration: dict | None = None, options: dict | None = None) -> dict:
     """The settings that decide a session's result (their hash decides a re-run).
 
     The catalogue is identified by its resolved path, size and mtime (``catalog`` given) or as
     the default store with the versions of the packages it is built from; so are the user's
     calibration files (``calibration``: the solver's ``dark``, ``flat``, ``bias``,
-    ``bad_pixels`` paths and ``defects`` mode).  The software version is included: a new dzc
-    reprocesses.
+    ``bad_pixels`` paths and ``defects`` mode), and the solver's ``options`` (numbers such as
+    ``assume_level_arcsec``, ``max_gap_s``, ``max_deflection_arcsec``).  The software version is
+    included: a new dzc reprocesses.
     """
     from . import __version__
     if catalog is None:
@@ -157,6 +158,8 @@ def batch_settings(*, catalog: str | os.PathLike | None = None, plate_model: str
                 raise DzcError(f"cannot read the calibration file ({exc.strerror or exc})", path=p) from None
             cal[k] = {"path": str(p.resolve()), "size": st.st_size, "mtime_ns": st.st_mtime_ns}
         out["calibration"] = cal
+    if options:
+        out["options"] = {k: options[k] for k in sorted(options)}
     return out
 
 
@@ -237,6 +240,7 @@ def process_session(session_path: str, settings: dict, *, solve: Callable | None
                   "fill": settings.get("fill", True)}
         for k, v in (settings.get("calibration") or {}).items():
             kwargs[k] = v if k == "defects" else v["path"]
+        kwargs.update(settings.get("options") or {})
         if frame_parallel and _accepts(fn, "executor"):
             from distributed import worker_client
             # secede from the worker's thread pool while the frames run as tasks on the cluster
@@ -271,7 +275,12 @@ def _catalog_arg(settings: dict):
 # --------------------------------------------------------------------------------------------
 @dataclass
 class BatchSummary:
-    """What a batch did: counts, wall-clock time and one line per session."""
+    """What a batch did: counts, wall-clock time and one line per session.
+
+    Of the sessions solved in this run (``ok``): ``warned`` lists the paths of those whose
+    result has warnings, ``few_pairs`` those whose σ rests on fewer than
+    :data:`dzc.db.FEW_PAIRS` used pairs (``{path, pairs_used, pairs_total}``).
+    """
 
     total: int = 0
     ok: int = 0
@@ -279,11 +288,42 @@ class BatchSummary:
     skipped: int = 0
     elapsed_s: float = 0.0
     workers: int = 0
-    sessions: list[dict] = field(default_factory=list)  # {path, status, error, duration_s}
+    sessions: list[dict] = field(default_factory=list)  # {path, status, error, duration_s, ...}
+    warned: list[str] = field(default_factory=list)
+    few_pairs: list[dict] = field(default_factory=list)
 
     @property
     def remaining(self) -> int:
         return self.total - self.ok - self.failed - self.skipped
+
+    def add_solved(self, path: str, result: dict, duration_s: float | None = None) -> dict:
+        """Count one session solved in this run; returns its :func:`dzc.db.result_quality`."""
+        from .db import FEW_PAIRS, result_quality
+        q = result_quality(result)
+        self.ok += 1
+        if q["n_warnings"]:
+            self.warned.append(str(path))
+        if q["pairs_used"] is not None and q["pairs_used"] < FEW_PAIRS:
+            self.few_pairs.append({"path": str(path), "pairs_used": q["pairs_used"],
+                                   "pairs_total": q["pairs_total"]})
+        self.sessions.append({"path": str(path), "status": "ok", "error": None, "duration_s": duration_s,
+                              "pairs_used": q["pairs_used"], "pairs_total": q["pairs_total"],
+                              "frames_dropped": q["frames_dropped"], "n_warnings": q["n_warnings"]})
+        return q
+
+    def quality_lines(self, db: str | os.PathLike | None = None) -> list[str]:
+        """Lines for the end of a batch about the sessions solved in this run: how many have
+        warnings, and which have a σ from fewer than :data:`dzc.db.FEW_PAIRS` used pairs."""
+        from .db import FEW_PAIRS
+        out = []
+        if self.warned:
+            out.append(f"{len(self.warned)} of {self.ok} solved session(s) with warnings "
+                       f"(dzc db show{'' if db is None else f' --db {db}'} --warnings lists them)")
+        if self.few_pairs:
+            names = ", ".join(f"{d['path']} ({d['pairs_used']} of {'?' if d['pairs_total'] is None else d['pairs_total']})"
+                              for d in self.few_pairs)
+            out.append(f"σ from few pairs (< {FEW_PAIRS} pairs used) in {len(self.few_pairs)} session(s): {names}")
+        return out
 
 
 class _Progress:
@@ -362,7 +402,7 @@ def run_batch(root: str | os.PathLike, db: str | os.PathLike, *, client=None, wo
               plate_model: str = "affine", fill: bool = True, force: bool = False,
               solve: Callable | None = None, retries: int = 2, checksum: str = "stat",
               frame_parallel: bool | str = "auto", progress: Callable | None = None,
-              calibration: dict | None = None) -> BatchSummary:
+              calibration: dict | None = None, options: dict | None = None) -> BatchSummary:
     """Solve every session under ``root`` in parallel and record each in the database ``db``.
 
     Parameters
@@ -383,6 +423,9 @@ def run_batch(root: str | os.PathLike, db: str | os.PathLike, *, client=None, wo
     checksum : ``"stat"`` or ``"content"`` (see the module docstring).
     calibration : the solver's ``dark``, ``flat``, ``bias``, ``bad_pixels`` (paths) and ``defects``
         (mode) for every session; part of the settings hash.
+    options : further solver keyword arguments (``assume_level_arcsec``, ``max_gap_s``,
+        ``max_deflection_arcsec``); part of the settings hash.  A folder whose frames form
+        several sessions (set-ups) is recorded as failed, saying so: put each in its own folder.
     frame_parallel : ``True``/``False``/``"auto"`` (parallel frames when fewer sessions than
         worker threads).
     progress : optional ``progress(done, total, label)`` callback (:mod:`dzc.progress`),
@@ -412,7 +455,8 @@ def run_batch(root: str | os.PathLike, db: str | os.PathLike, *, client=None, wo
     sessions = find_sessions(root)
     if not sessions:
         raise DzcError("no sessions (folders with *.fits, *.fit or *.fts frames) under this folder", path=root)
-    settings = batch_settings(catalog=catalog, plate_model=plate_model, fill=fill, calibration=calibration)
+    settings = batch_settings(catalog=catalog, plate_model=plate_model, fill=fill, calibration=calibration,
+                              options=options)
     sh = settings_hash(settings)
     summary = BatchSummary(total=len(sessions))
     prog = _Progress(len(sessions), progress)
@@ -477,17 +521,21 @@ def run_batch(root: str | os.PathLike, db: str | os.PathLike, *, client=None, wo
                     fut.release()
                     sdb.record_session(_record_from(out, root, settings, sh, checksum, ck))
                     if out["status"] == "ok":
-                        summary.ok += 1
                         r = out["result"]
+                        q = summary.add_solved(str(s), r, out.get("duration_s"))
+                        pairs = f"{'?' if q['pairs_used'] is None else q['pairs_used']}/" \
+                                f"{'?' if q['pairs_total'] is None else q['pairs_total']}"
                         line = (f"ok {s}  Phi={_fmt(r.get('astronomical_latitude_deg'), '.7f')} deg  "
                                 f"Lambda={_fmt(r.get('astronomical_longitude_deg'), '.7f')} deg  "
                                 f"xi={_fmt(r.get('xi_arcsec'), '.3f')}\"  eta={_fmt(r.get('eta_arcsec'), '.3f')}\"  "
-                                f"({out.get('duration_s') or 0:.1f} s)")
+                                f"pairs {pairs}"
+                                + (f", {q['n_warnings']} warning(s)" if q["n_warnings"] else "")
+                                + f"  ({out.get('duration_s') or 0:.1f} s)")
                     else:
                         summary.failed += 1
                         line = f"FAILED {out['error']}"
-                    summary.sessions.append({"path": str(s), "status": out["status"],
-                                             "error": out.get("error"), "duration_s": out.get("duration_s")})
+                        summary.sessions.append({"path": str(s), "status": out["status"],
+                                                 "error": out.get("error"), "duration_s": out.get("duration_s")})
                     prog.update(summary, line, failed=out["status"] != "ok")
             finally:
                 for f in list(futures):

@@ -38,16 +38,17 @@ def register(sub) -> None:
                    help="inputs' checksum: file names+sizes+mtimes (stat, default) or contents")
     p.add_argument("--frame-parallel", choices=("auto", "yes", "no"), default="auto",
                    help="process the frames of a session in parallel (auto: when fewer sessions than workers)")
-    from .solve import add_calibration_options
+    from .solve import add_calibration_options, add_session_options
 
     add_calibration_options(p)
+    add_session_options(p)
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
     from ..batch import run_batch
     from ..progress import ProgressBar, terminal_progress
-    from .solve import calibration_kwargs
+    from .solve import calibration_kwargs, session_kwargs
 
     if args.workers is not None and args.workers < 1:
         raise DzcError(f"--workers must be at least 1, not {args.workers}")
@@ -60,7 +61,8 @@ def run(args) -> int:
         s = run_batch(args.root, args.db, workers=args.workers, scheduler=args.scheduler,
                       catalog=args.catalog, plate_model=args.plate_model, fill=not args.no_fill,
                       force=args.force, retries=args.retries, checksum=args.checksum,
-                      frame_parallel=fp, progress=progress, calibration=calibration_kwargs(args) or None)
+                      frame_parallel=fp, progress=progress, calibration=calibration_kwargs(args) or None,
+                      options=session_kwargs(args) or None)
     finally:
         if progress is not None:
             progress.close()
@@ -68,4 +70,6 @@ def run(args) -> int:
     rate = f", {60.0 * solved / s.elapsed_s:.1f} sessions/min" if solved and s.elapsed_s > 0 else ""
     log.info(f"batch: {s.ok} ok, {s.failed} failed, {s.skipped} skipped of {s.total} session(s) "
              f"in {s.elapsed_s:.1f} s{rate} -> {args.db}")
+    for line in s.quality_lines(args.db):  # "no confident wrong answer": say what the σ's rest on
+        log.warning(f"batch: {line}")
     return EXIT_SOME_FAILED if s.failed else 0
