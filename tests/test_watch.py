@@ -48,7 +48,7 @@ class StandInSolver:
         s = 0.3 / math.sqrt(n_pairs)
         return {"astronomical_latitude_deg": 34.3 + 1e-6 * len(paths), "astronomical_longitude_deg": 109.1,
                 "sigma_latitude_arcsec": s, "sigma_longitude_arcsec": s, "xi_arcsec": 1.0, "eta_arcsec": -0.5,
-                "frames": [{"file": Path(p).name} for p in paths]}
+                "pairs_used": n_pairs, "frames": [{"file": Path(p).name} for p in paths]}
 
 
 def _copy_one_by_one(src: list[Path], dst: Path, pause_s: float, wait_after=None):
@@ -185,7 +185,9 @@ def test_cli_watch_idle(tmp_path, capsys, monkeypatch):
     assert main(["watch", str(live), "--idle", "0.5", "--poll", "0.05", "--target-sigma", "0.3",
                  "--report", str(tmp_path / "r.html")]) == 0
     out = capsys.readouterr().out
-    assert "pairs  2" in out and "Φ 34.300" in out and "converged" in out and "stopped (no new frame" in out
+    # σ = 0.21" ≤ 0.3" but from 2 pairs: not converged (a watch needs 3 pairs)
+    assert "pairs  2" in out and "Φ 34.300" in out and "converged:" not in out and "stopped (no new frame" in out
+    assert "not reached" in out
     assert (live / "result.json").exists() and (tmp_path / "r.html").exists()
     assert main(["watch", str(live), "--idle", "-1"]) == 2
 

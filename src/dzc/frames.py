@@ -33,6 +33,10 @@ OPPOSITE_TOLERANCE_DEG = 2.0
 
 #: frames of one session may disagree on the site by at most this (m)
 SITE_TOLERANCE_M = 1000.0
+#: a session is split where the header site moves by more than this (a new set-up: 1" of latitude is 31 m)
+SITE_SPLIT_M = 20.0
+#: ... or where the frames are further apart in time than this (seconds; ``--max-gap``)
+MAX_GAP_S = 1800.0
 
 _EARTH_RADIUS_M = 6_371_000.0
 
@@ -510,8 +514,8 @@ def list_frame_files(source) -> list[Path]:
     return paths
 
 
-def check_consistent(frames: Sequence[FrameInfo]) -> None:
-    """Raise :class:`SessionError` when frames disagree on the sensor or the site (> 1 km)."""
+def check_consistent(frames: Sequence[FrameInfo], *, site: bool = True) -> None:
+    """Raise :class:`SessionError` when frames disagree on the sensor or (``site``) the site (> 1 km)."""
     ref = frames[0]
     for f in frames[1:]:
         if (f.naxis1, f.naxis2) != (ref.naxis1, ref.naxis2):
@@ -520,21 +524,70 @@ def check_consistent(frames: Sequence[FrameInfo]) -> None:
             a, b = getattr(f, attr), getattr(ref, attr)
             if abs(a - b) > 1e-3 * abs(b):
                 raise SessionError(f"{key} = {a:g} but {ref.name} has {b:g}: not one session", f.path)
-        d = _site_distance_m(ref, f)
+        d = _site_distance_m(ref, f) if site else 0.0
         if d > SITE_TOLERANCE_M:
             raise SessionError(f"site is {d / 1000:.1f} km from that of {ref.name} (more than 1 km): not one station", f.path)
 
 
-def read_session(source, *, require_pairs: bool = False) -> Session:
+def _fmt_gap(sec: float) -> str:
+    return f"{sec / 3600:.1f} h" if sec >= 5400 else f"{sec / 60:.0f} min"
+
+
+def split_frames(frames: Sequence[FrameInfo], *, max_gap_s: float = MAX_GAP_S,
+                 site_tol_m: float = SITE_SPLIT_M) -> list[tuple[list[int], str | None]]:
+    """Split time-sorted frames into the sessions of their set-ups: a new one begins after a gap
+    longer than ``max_gap_s`` or where the header site moves by more than ``site_tol_m`` from the
+    first frame of the current one.  Returns ``[(frame indices, why this part begins or None)]``."""
+    parts: list[tuple[list[int], str | None]] = []
+    cur: list[int] = []
+    why: str | None = None
+    for k, f in enumerate(frames):
+        if cur:
+            prev, first = frames[cur[-1]], frames[cur[0]]
+            gap = (f.t_mid - prev.t_mid).sec
+            moved = _site_distance_m(first, f)
+            reason = None
+            if gap > max_gap_s:
+                reason = f"a gap of {_fmt_gap(gap)} between {prev.name} and {f.name} (--max-gap {max_gap_s / 60:g} min)"
+            elif moved > site_tol_m:
+                reason = f"the site moves by {moved:.0f} m at {f.name} (SITELAT/SITELONG; a new set-up)"
+            if reason:
+                parts.append((cur, why))
+                cur, why = [], reason
+        cur.append(k)
+    parts.append((cur, why))
+    return parts
+
+
+def sessions_of(session: Session, *, max_gap_s: float = MAX_GAP_S, site_tol_m: float = SITE_SPLIT_M) -> list[tuple[Session, str | None]]:
+    """The set-ups of a read session (:func:`split_frames`), each with its own opposite pairs:
+    ``[(Session, why it begins)]``; one element when the frames are one session."""
+    groups = split_frames(session.frames, max_gap_s=max_gap_s, site_tol_m=site_tol_m)
+    if len(groups) == 1:
+        return [(session, None)]
+    out = []
+    for idx, why in groups:
+        frames = [session.frames[k] for k in idx]
+        t0 = frames[0].t_mid
+        pairs = find_opposite_pairs([f.rotation_deg for f in frames], [(f.t_mid - t0).sec for f in frames])
+        names = {f.name for f in frames}
+        notes = [w for w in session.warnings if w.split(":", 1)[0] in names or ":" not in w]
+        out.append((Session(frames=frames, pairs=pairs, warnings=notes), why))
+    return out
+
+
+def read_session(source, *, require_pairs: bool = False, split: bool = False) -> Session:
     """Read and check the headers of a session: a folder of frames, or a list of files.
 
     Frames are sorted by mid-exposure epoch.  Two frames with the same epoch are an error (a
     copied file).  With ``require_pairs`` a session without an opposite pair is an error.
+    ``split``: the frames may be of several set-ups (split them with :func:`sessions_of`), so
+    a site that moves is no error here.
     """
     paths = list_frame_files(source)
     frames = [read_frame_info(p) for p in paths]
     frames.sort(key=lambda f: (f.t_mid.jd1, f.t_mid.jd2, f.name))
-    check_consistent(frames)
+    check_consistent(frames, site=not split)
     for a, b in zip(frames, frames[1:]):
         if abs((b.t_mid - a.t_mid).sec) < 1e-3:
             raise SessionError(f"has the same epoch as {a.name}: duplicate frame?", b.path)

@@ -29,8 +29,9 @@ from . import __version__
 from .errors import DzcError, SolveError
 from .frames import FrameInfo, Session, read_frame_data, read_session
 from .zenith import (
-    ARCSEC_PER_RAD, axis_covariance, axis_point, deflection_arcsec, joint_adjustment, local_en, lonlat_deg,
-    pair_tilt_vector, plumb_line, session_mean, sky_axes, vector_from_lonlat_deg,
+    ARCSEC_PER_RAD, axis_covariance, axis_point, check_tilt_readings, deflection_arcsec, honest_sigma,
+    joint_adjustment, local_en, lonlat_deg, pair_tilt_half_sum, pair_tilt_vector, plumb_line, session_mean, sky_axes,
+    tangent_coords, tilt_gain, vector_from_lonlat_deg, within_pair_residuals,
 )
 
 log = logging.getLogger("dzc.solve")
@@ -46,6 +47,11 @@ MIN_STARS = 8
 #: a header (geodetic) position further than this from the solved astronomical one is wrong:
 #: ξ, η are not reported (the largest deflections of the vertical on Earth are about 1')
 MAX_HEADER_OFFSET_ARCSEC = 120.0
+#: pairs per cycle of the papers' 16-frame scheme (the per-cycle time series of a long occupation)
+CYCLE_PAIRS = 8
+#: the axis pixel jumps (the camera was re-mounted or moved in its mount) when consecutive pairs'
+#: axis pixels differ by more than this and 10 times their scatter: the frames are split there
+AXIS_JUMP_PX = 2.0
 
 
 @dataclass(frozen=True)
@@ -67,6 +73,10 @@ class SolveSettings:
     flat: str | None = None
     bias: str | None = None
     bad_pixels: str | None = None
+    assume_level_arcsec: float | None = None     # no (or doubtful) tilt readings: the axis is level to this σ
+    max_gap_s: float = 1800.0                     # split the frames at longer gaps (new set-up)
+    max_deflection_arcsec: float = MAX_HEADER_OFFSET_ARCSEC   # |ξ| or |η| beyond: the header position is wrong
+    prior_pair_sigma_arcsec: float = 0.25         # a-priori σ of one pair per axis (docs/method.md, "Uncertainty")
 
     def to_dict(self) -> dict:
         return {k: getattr(self, k) for k in self.__dataclass_fields__}
@@ -402,7 +412,9 @@ def _fit(work: FrameWork, zenith: np.ndarray, plate_model: str, extra=None) -> F
     return FramePlate(plate, xy, dirs, w, ids, filled, "ok")
 
 
-def _pair_solution(fi: FrameWork, fj: FrameWork, pi: FramePlate, pj: FramePlate) -> dict:
+def _pair_solution(fi: FrameWork, fj: FrameWork, pi: FramePlate, pj: FramePlate, use_tilt: bool = True) -> dict:
+    """One opposite pair: its axis point, tilt correction and plumb line.  Keys starting with
+    ``_`` are for the session's uncertainty and tilt check (docs/method.md) and are not written."""
     ap = axis_point(pi.plate.pixel_to_dir, pj.plate.pixel_to_dir, fi.info.center_px)
     e, n = local_en(ap.direction)
     B = np.stack([e, n])
@@ -410,11 +422,19 @@ def _pair_solution(fi: FrameWork, fj: FrameWork, pi: FramePlate, pj: FramePlate)
     cj = B @ pj.plate.pixel_to_dir_cov(ap.pixel[None])[0] @ B.T
     cov = axis_covariance(ap, ci, cj)
     tilt = np.zeros(3)
-    tilt_ok = fi.info.has_tilt and fj.info.has_tilt
-    if tilt_ok:
+    half_sum = np.zeros(3)
+    has_tilt = fi.info.has_tilt and fj.info.has_tilt
+    tilt_ok = has_tilt and use_tilt
+    if has_tilt:
         ex, ey = sky_axes(pi.plate.pixel_to_dir, ap.pixel)
-        tilt = pair_tilt_vector((fi.info.tilt_x_arcsec, fi.info.tilt_y_arcsec),
-                                (fj.info.tilt_x_arcsec, fj.info.tilt_y_arcsec), ex, ey)
+        ti = (fi.info.tilt_x_arcsec, fi.info.tilt_y_arcsec)
+        tj = (fj.info.tilt_x_arcsec, fj.info.tilt_y_arcsec)
+        meas = pair_tilt_vector(ti, tj, ex, ey)
+        half_sum = pair_tilt_half_sum(ti, tj, ex, ey)
+        if tilt_ok:
+            tilt = meas
+    else:
+        meas = None
     u = plumb_line(ap.direction, tilt)
     lon, lat = lonlat_deg(u)
     dt = -tilt * ARCSEC_PER_RAD
@@ -429,7 +449,9 @@ def _pair_solution(fi: FrameWork, fj: FrameWork, pi: FramePlate, pj: FramePlate)
         "formal_sigma_longitude_arcsec": float(math.sqrt(cov[0, 0]) * ARCSEC_PER_RAD),
         "stars_used": [pi.plate.n_inliers, pj.plate.n_inliers],
         "rms_arcsec": [pi.plate.rms_arcsec, pj.plate.rms_arcsec],
-        "_u": u,
+        "epoch_utc": (fi.info.t_mid + 0.5 * (fj.info.t_mid - fi.info.t_mid)).isot,
+        "_u": u, "_a": ap.direction, "_p": ap.pixel, "_M": 0.5 * (ap.jac_i - ap.jac_j),
+        "_t": meas, "_v": half_sum if has_tilt else None, "_t_used": tilt_ok,
     }
 
 
@@ -717,68 +739,195 @@ def _fill_extras(works: list[FrameWork], plates: list[FramePlate], session: Sess
     return extras
 
 
-def solve_session(source, *, catalog: str | None = None, plate_model: str = "affine", fill: bool = True,
-                  fill_method: str = "rigorous",
-                  progress: Callable | None = None, cache: dict | None = None, executor: Executor | None = None,
-                  workers: int | None = None, eop_file: str | None = None, allow_eop_extrapolation: bool = False,
-                  approx_lat_deg: float | None = None, approx_lon_deg: float | None = None,
-                  blind: bool = True, defects: str = "auto", dark=None, flat=None, bias=None, bad_pixels=None,
-                  defect_map=None, settings: SolveSettings | None = None) -> SessionResult:
-    """Solve a session (a folder of frames, or a list of files) for the plumb line.
+def _settings(settings: SolveSettings | None, **kw) -> SolveSettings:
+    if settings is not None:
+        return settings
+    for k in ("catalog", "eop_file", "dark", "flat", "bias", "bad_pixels"):
+        if kw.get(k) is not None:
+            kw[k] = str(kw[k])
+    return SolveSettings(**kw)
 
-    Returns a :class:`SessionResult` whose ``to_dict()`` is the JSON of docs/result.md.  Raises a
-    :class:`~dzc.errors.DzcError` (one line: file and cause) when no position can be determined.
-    ``cache`` (a dict kept by the caller, e.g. ``dzc watch``) keeps the per-frame work between
-    calls; ``executor`` runs the per-frame work (default: a process pool over ``workers`` cores).
-    ``defects``: the defect map (``auto``: from the session's frames, else the instrument's
-    cached one; ``session``, ``cache``, ``off``); ``dark``, ``flat``, ``bias``, ``bad_pixels``:
-    the user's calibration files (docs/calib.md); ``defect_map``: a :class:`dzc.defects.DefectMap`
-    to use as it is (``dzc watch`` keeps the one of its first solution), instead of ``defects``.
-    """
-    t_start = time.perf_counter()
-    if settings is None:
-        settings = SolveSettings(catalog=None if catalog is None else str(catalog), plate_model=plate_model, fill=fill,
-                                 fill_method=fill_method,
-                                 eop_file=None if eop_file is None else str(eop_file),
-                                 allow_eop_extrapolation=allow_eop_extrapolation,
-                                 approx_lat_deg=approx_lat_deg, approx_lon_deg=approx_lon_deg, blind=blind, defects=defects,
-                                 dark=None if dark is None else str(dark), flat=None if flat is None else str(flat),
-                                 bias=None if bias is None else str(bias),
-                                 bad_pixels=None if bad_pixels is None else str(bad_pixels))
+
+def _check_settings(settings: SolveSettings) -> None:
     from .plate import MODELS
 
     if settings.fill_method not in ("paper", "rigorous"):
         raise SolveError(f"unknown filling method {settings.fill_method!r} (choose paper or rigorous)")
     if settings.plate_model not in MODELS:
         raise SolveError(f"unknown plate model {settings.plate_model!r} (choose from {', '.join(MODELS)})")
-    session = read_session(source, require_pairs=True)
-    warnings = list(session.warnings)
+    a = settings.assume_level_arcsec
+    if a is not None and not (math.isfinite(a) and 0 < a <= 600):
+        raise SolveError(f"--assume-level must be a σ in (0, 600] arcsec, not {a:g}")
+    if not (settings.max_gap_s > 0):
+        raise SolveError(f"--max-gap must be positive, not {settings.max_gap_s:g} s")
+    if not (settings.max_deflection_arcsec > 0):
+        raise SolveError(f"--max-deflection must be positive, not {settings.max_deflection_arcsec:g}\"")
+    if not (settings.prior_pair_sigma_arcsec > 0):
+        raise SolveError(f"the a-priori pair σ must be positive, not {settings.prior_pair_sigma_arcsec:g}\"")
+
+
+_SOLVE_DOC = """
+    ``cache`` (a dict kept by the caller, e.g. ``dzc watch``) keeps the per-frame work between
+    calls; ``executor`` runs the per-frame work (default: a process pool over ``workers`` cores).
+    ``defects``: the defect map (``auto``: from the session's frames, else the instrument's
+    cached one; ``session``, ``cache``, ``off``); ``dark``, ``flat``, ``bias``, ``bad_pixels``:
+    the user's calibration files (docs/calib.md); ``defect_map``: a :class:`dzc.defects.DefectMap`
+    to use as it is (``dzc watch`` keeps the one of its first solution), instead of ``defects``.
+    ``assume_level_arcsec``: solve frames without (trustworthy) TILTX/TILTY, the axis' unknown
+    tilt counted in σ with this standard uncertainty per axis (otherwise such frames are refused);
+    ``max_gap_s``: frames further apart belong to different set-ups (sessions);
+    ``max_deflection_arcsec``: |ξ| or |η| beyond it means a wrong header position (ξ, η null).
+"""
+
+
+def solve_sessions(source, *, catalog: str | None = None, plate_model: str = "affine", fill: bool = True,
+                   fill_method: str = "rigorous",
+                   progress: Callable | None = None, cache: dict | None = None, executor: Executor | None = None,
+                   workers: int | None = None, eop_file: str | None = None, allow_eop_extrapolation: bool = False,
+                   approx_lat_deg: float | None = None, approx_lon_deg: float | None = None,
+                   blind: bool = True, defects: str = "auto", dark=None, flat=None, bias=None, bad_pixels=None,
+                   assume_level_arcsec: float | None = None, max_gap_s: float = 1800.0,
+                   max_deflection_arcsec: float = MAX_HEADER_OFFSET_ARCSEC,
+                   defect_map=None, settings: SolveSettings | None = None) -> list[SessionResult]:
+    """Solve the frames of a folder (or a list of files) that may be of several set-ups.
+
+    The frames are split where they are more than ``max_gap_s`` apart, where the header site moves
+    (:func:`dzc.frames.split_frames`) or where the rotation axis' pixel jumps; pairs never join two
+    parts.  Returns one :class:`SessionResult` per part that could be solved, in time order (each
+    says which part it is in ``result["part"]``); raises :class:`~dzc.errors.SolveError` when no
+    part can be solved.
+    """
+    t_start = time.perf_counter()
+    settings = _settings(settings, catalog=catalog, plate_model=plate_model, fill=fill, fill_method=fill_method,
+                         eop_file=eop_file, allow_eop_extrapolation=allow_eop_extrapolation,
+                         approx_lat_deg=approx_lat_deg, approx_lon_deg=approx_lon_deg, blind=blind, defects=defects,
+                         dark=dark, flat=flat, bias=bias, bad_pixels=bad_pixels,
+                         assume_level_arcsec=assume_level_arcsec, max_gap_s=max_gap_s,
+                         max_deflection_arcsec=max_deflection_arcsec)
+    _check_settings(settings)
+    from .frames import sessions_of
+
+    full = read_session(source, require_pairs=True, split=True)
     calib = _calibration(settings)
-    if calib is not None and calib.shape is not None and tuple(calib.shape) != session.frames[0].shape:
+    if calib is not None and calib.shape is not None and tuple(calib.shape) != full.frames[0].shape:
         name = next(iter(calib.paths.values()), None)
         raise SolveError(f"calibration is {calib.shape[1]} x {calib.shape[0]} px but the frames are "
-                         f"{session.frames[0].naxis1} x {session.frames[0].naxis2} px", name)
+                         f"{full.frames[0].naxis1} x {full.frames[0].naxis2} px", name)
     cat = _catalog(settings)
     eop = _eop(settings)
     # refuse early (one clear line) when the epochs are beyond the EOP table
-    eop_info = eop.at(session.frames[0].t_mid)
-    eop.at(session.frames[-1].t_mid)
-    works, defects = _stage1(session, settings, executor=executor, workers=workers, cache=cache, progress=progress,
-                             defect_map=defect_map)
+    eop.at(full.frames[0].t_mid)
+    eop.at(full.frames[-1].t_mid)
+    works_all, dmap = _stage1(full, settings, executor=executor, workers=workers, cache=cache, progress=progress,
+                              defect_map=defect_map)
     t_stage1 = time.perf_counter()
+    index = {id(f): k for k, f in enumerate(full.frames)}
+    todo = [(sess, why) for sess, why in sessions_of(full, max_gap_s=settings.max_gap_s)]
+    done: list[tuple[Session, str | None, SessionResult | DzcError]] = []
+    while todo:
+        sess, why = todo.pop(0)
+        works = [works_all[index[id(f)]] for f in sess.frames]
+        if not sess.pairs:
+            done.append((sess, why, SolveError(f"{len(sess.frames)} frame(s) from {sess.frames[0].name} without an "
+                                               "opposite pair", sess.frames[0].path)))
+            continue
+        try:
+            res, jump = _solve_part(source, sess, works, settings, dmap, cat, eop, t_start, t_stage1)
+        except SolveError as exc:
+            done.append((sess, why, exc))
+            continue
+        if jump is not None:
+            k, reason = jump
+            a = [f for f in sess.frames if f.t_mid < k.t_mid]
+            b = [f for f in sess.frames if f.t_mid >= k.t_mid]
+            todo[:0] = [(_sub_session(sess, a), why), (_sub_session(sess, b), reason)]
+            continue
+        done.append((sess, why, res))
+    done.sort(key=lambda d: d[0].frames[0].t_mid.jd)
+    results = [d[2] for d in done if isinstance(d[2], SessionResult)]
+    if not results:
+        raise done[0][2] if len(done) == 1 else SolveError(
+            f"none of the {len(done)} sessions in these frames could be solved; the first: {done[0][2].message}",
+            done[0][2].path)
+    n = len(done)
+    for k, (sess, why, res) in enumerate(done):
+        if not isinstance(res, SessionResult):
+            continue
+        res.data["part"] = {"index": k + 1, "of": n, "first_frame": sess.frames[0].name, "last_frame": sess.frames[-1].name,
+                            "frames": len(sess.frames), "begins": why}
+        if n > 1:
+            others = [f"{d[0].frames[0].name}…{d[0].frames[-1].name}: " + (
+                "solved separately" if isinstance(d[2], SessionResult) else f"not solved ({d[2].message})")
+                for j, d in enumerate(done) if j != k]
+            res.data["warnings"].insert(0, f"the frames form {n} sessions; this is part {k + 1} ({sess.frames[0].name}"
+                                        f"…{sess.frames[-1].name}{', after ' + why if why else ''}); " + "; ".join(others))
+    return results
 
-    # the first vertical: the frames' approximate zeniths (the header's, or a blind solution's)
+
+def _sub_session(sess: Session, frames: list) -> Session:
+    from .frames import find_opposite_pairs
+
+    t0 = frames[0].t_mid
+    pairs = find_opposite_pairs([f.rotation_deg for f in frames], [(f.t_mid - t0).sec for f in frames])
+    return Session(frames=frames, pairs=pairs, warnings=list(sess.warnings))
+
+
+def solve_session(source, *, catalog: str | None = None, plate_model: str = "affine", fill: bool = True,
+                  fill_method: str = "rigorous",
+                  progress: Callable | None = None, cache: dict | None = None, executor: Executor | None = None,
+                  workers: int | None = None, eop_file: str | None = None, allow_eop_extrapolation: bool = False,
+                  approx_lat_deg: float | None = None, approx_lon_deg: float | None = None,
+                  blind: bool = True, defects: str = "auto", dark=None, flat=None, bias=None, bad_pixels=None,
+                  assume_level_arcsec: float | None = None, max_gap_s: float = 1800.0,
+                  max_deflection_arcsec: float = MAX_HEADER_OFFSET_ARCSEC,
+                  defect_map=None, settings: SolveSettings | None = None) -> SessionResult:
+    """Solve a session (a folder of frames, or a list of files) for the plumb line.
+
+    Returns a :class:`SessionResult` whose ``to_dict()`` is the JSON of docs/result.md.  Raises a
+    :class:`~dzc.errors.DzcError` (one line: file and cause) when no position can be determined,
+    and when the frames are of more than one set-up (:func:`solve_sessions` solves each).
+    """
+    kw = dict(catalog=catalog, plate_model=plate_model, fill=fill, fill_method=fill_method, progress=progress,
+              cache=cache, executor=executor, workers=workers, eop_file=eop_file,
+              allow_eop_extrapolation=allow_eop_extrapolation, approx_lat_deg=approx_lat_deg,
+              approx_lon_deg=approx_lon_deg, blind=blind, defects=defects, dark=dark, flat=flat, bias=bias,
+              bad_pixels=bad_pixels, assume_level_arcsec=assume_level_arcsec, max_gap_s=max_gap_s,
+              max_deflection_arcsec=max_deflection_arcsec, defect_map=defect_map, settings=settings)
+    results = solve_sessions(source, **kw)
+    part = results[0].data["part"]
+    if part["of"] > 1:
+        why = next((r.data["part"]["begins"] for r in results if r.data["part"]["begins"]), None)
+        raise SolveError(f"the frames form {part['of']} sessions ({why}): one answer would mix set-ups; solve them "
+                         "separately ('dzc solve' does, and solve_sessions() in Python) or raise --max-gap",
+                         Path(source) if isinstance(source, (str, os.PathLike)) else None)
+    return results[0]
+
+
+solve_sessions.__doc__ += _SOLVE_DOC
+solve_session.__doc__ += _SOLVE_DOC
+
+
+def _empty_plate() -> FramePlate:
+    return FramePlate(None, np.zeros((0, 2)), np.zeros((0, 3)), np.zeros(0), np.zeros(0, np.int64), np.zeros(0, bool), "x")
+
+
+def _plates_and_pairs(works: list[FrameWork], session: Session, settings: SolveSettings, warnings: list[str], eop,
+                      use_tilt: Callable[[int, int], bool]):
+    """Stage 2: plate solutions (refraction iterated about the plumb line), filling, the pairs and
+    their robust mean.  ``use_tilt(i, j)``: whether pair (i, j) is tilt-corrected.
+    Returns ``(plates, pair_rows, pairs_ij, mean)``; ``pair_rows`` empty when no pair could be solved."""
     zs = [w.approx_zenith for w in works if w.status == "ok" and w.approx_zenith is not None]
     if zs:
-        zenith = np.mean(zs, axis=0)
-        zenith /= np.linalg.norm(zenith)
+        zenith = unit_mean(zs)
     else:
         lat0, lon0 = _approx_position(session.frames[0], settings)
         zenith = vector_from_lonlat_deg(lon0, lat0)
     plates: list[FramePlate | None] = [None] * len(works)
     pair_rows: list[dict] = []
+    pairs_ij: list[tuple[int, int]] = []
     extras: dict[int, dict] = {}
     mean = None
+    fill_notes: list[str] = []
     for it in range(max(1, settings.refraction_iterations) + 1):
         if it == 0:   # refraction about each frame's approximate zenith: the workers' first plates
             plates = [(w.plate0 if w.plate0 is not None else _fit(w, w.approx_zenith, settings.plate_model))
@@ -786,28 +935,22 @@ def solve_session(source, *, catalog: str | None = None, plate_model: str = "aff
         else:
             plates = [(_fit(w, zenith, settings.plate_model, extras.get(k)) if w.status == "ok" else None) for k, w in enumerate(works)]
         if it == 0 and settings.fill:
-            fplates = [p if p is not None else FramePlate(None, np.zeros((0, 2)), np.zeros((0, 3)), np.zeros(0), np.zeros(0, np.int64), np.zeros(0, bool), "x") for p in plates]
-            extras = _fill_extras(works, fplates, session, warnings, settings.fill_method, eop)
+            fplates = [p if p is not None else _empty_plate() for p in plates]
+            extras = _fill_extras(works, fplates, session, fill_notes, settings.fill_method, eop)
             for k in extras:   # refit the filled frames only
                 plates[k] = _fit(works[k], works[k].approx_zenith, settings.plate_model, extras[k])
-        pair_rows = []
+        pair_rows, pairs_ij = [], []
         for i, j in session.pairs:
             pi, pj = plates[i], plates[j]
             if pi is None or pj is None or pi.plate is None or pj.plate is None:
                 continue
-            pair_rows.append(_pair_solution(works[i], works[j], pi, pj))
+            pair_rows.append(_pair_solution(works[i], works[j], pi, pj, use_tilt(i, j)))
+            pairs_ij.append((i, j))
         if not pair_rows:
-            bad = [(w.info.name, w.status if w.status != "ok" else (plates[k].status if plates[k] else "dropped"))
-                   for k, w in enumerate(works)]
-            bad = [(nm, st[9:] if st.startswith("dropped: ") else st) for nm, st in bad if st != "ok"]
-            where = session.frames[0].path.parent
-            if bad:
-                raise SolveError(f"no opposite pair could be solved: {len(bad)} of {len(works)} frames dropped, "
-                                 f"e.g. {bad[0][0]}: {bad[0][1]}", where)
-            raise SolveError("no opposite pair could be solved", where)
+            break
         floor = float(np.median([math.hypot(r["formal_sigma_latitude_arcsec"], r["formal_sigma_longitude_arcsec"]) for r in pair_rows]))
         mean = session_mean([r["astronomical_latitude_deg"] for r in pair_rows], [r["astronomical_longitude_deg"] for r in pair_rows],
-                            floor_arcsec=floor)
+                            floor_arcsec=max(floor, 0.5 * settings.prior_pair_sigma_arcsec / math.sqrt(2)))
         new_zenith = vector_from_lonlat_deg(mean.lon_deg, mean.lat_deg)
         moved = np.linalg.norm(np.cross(new_zenith, zenith)) * ARCSEC_PER_RAD
         zenith = new_zenith
@@ -815,75 +958,201 @@ def solve_session(source, *, catalog: str | None = None, plate_model: str = "aff
         # about R0·moved: iterate until that is below 0.1 mas
         if moved * REFRACTION_CONSTANT_MAX_RAD < 1e-4:
             break
+    warnings += fill_notes
+    return plates, pair_rows, pairs_ij, mean
+
+
+def unit_mean(vs) -> np.ndarray:
+    v = np.mean(np.asarray(vs, float), axis=0)
+    return v / np.linalg.norm(v)
+
+
+def _no_pair_error(works, plates, session) -> SolveError:
+    bad = [(w.info.name, w.status if w.status != "ok" else (plates[k].status if plates[k] else "dropped"))
+           for k, w in enumerate(works)]
+    bad = [(nm, st[9:] if st.startswith("dropped: ") else st) for nm, st in bad if st != "ok"]
+    where = session.frames[0].path.parent
+    if bad:
+        return SolveError(f"no opposite pair could be solved: {len(bad)} of {len(works)} frames dropped, "
+                          f"e.g. {bad[0][0]}: {bad[0][1]}", where)
+    return SolveError("no opposite pair could be solved", where)
+
+
+def _pair_arrays(rows: list[dict]):
+    """The used pairs' values for the uncertainty and the tilt check: axis directions and tilts as
+    tangent coordinates (east, north; rad) about their mean, M, axis pixels, tilt half-sums."""
+    a = unit_mean([r["_a"] for r in rows])
+    A = tangent_coords(np.array([r["_a"] for r in rows]), a)
+    e, n = local_en(a)
+    T = np.array([[r["_t"] @ e, r["_t"] @ n] if r["_t"] is not None else [0.0, 0.0] for r in rows])
+    V = np.array([[r["_v"] @ e, r["_v"] @ n] if r["_v"] is not None else [0.0, 0.0] for r in rows])
+    M = [r["_M"] for r in rows]
+    P = np.array([r["_p"] for r in rows])
+    return A, T, M, P, V
+
+
+def _uncertainty(rows: list[dict], mean, settings: SolveSettings, systematic_arcsec: float):
+    """The honest σ (dzc.zenith.honest_sigma) of the mean of the used pairs ``rows``."""
+    lat = np.array([r["astronomical_latitude_deg"] for r in rows])
+    lon = np.array([r["astronomical_longitude_deg"] for r in rows])
+    c = math.cos(math.radians(mean.lat_deg))
+    between = np.c_[(lat - mean.lat_deg) * 3600.0, ((lon - mean.lon_deg + 180.0) % 360.0 - 180.0) * 3600.0 * c]
+    formal = np.array([[r["formal_sigma_latitude_arcsec"], r["formal_sigma_longitude_arcsec"]] for r in rows])
+    within = None
+    if len(rows) > 1:
+        _, _, M, P, V = _pair_arrays(rows)
+        used_t = np.array([r["_t_used"] for r in rows])
+        V = V * used_t[:, None]
+        w_en = within_pair_residuals(M, P, list(V)) * ARCSEC_PER_RAD
+        within = w_en[:, ::-1]       # (north, east)
+    return honest_sigma(between, within, formal, prior_pair_sigma_arcsec=settings.prior_pair_sigma_arcsec,
+                        systematic_arcsec=(systematic_arcsec, systematic_arcsec))
+
+
+def _tilt_check(rows: list[dict], works, pairs_ij):
+    from .zenith import TiltCheck
+
+    rows_t = [r for r in rows if r["_t"] is not None]
+    frames = sorted({k for ij, r in zip(pairs_ij, rows) if r["_t"] is not None for k in ij})
+    tilts = [(works[k].info.tilt_x_arcsec, works[k].info.tilt_y_arcsec) for k in frames]
+    if not rows_t:
+        return TiltCheck(None, None, True, "no readings")
+    A, T, M, P, V = _pair_arrays(rows_t)
+    g, sg, dof = tilt_gain(A, T, M, P, V) if len(rows_t) >= 2 else (None, None, 0)
+    return check_tilt_readings(tilts, g, sg, dof)
+
+
+def _axis_jump(rows: list[dict], pairs_ij, works):
+    """Where the pairs' axis pixel jumps (time order): ``(first frame of the new part, why)`` or None."""
+    if len(rows) < 4:
+        return None
+    P = np.array([r["_p"] for r in rows])
+    order = np.argsort([works[i].info.t_mid.jd for i, _ in pairs_ij])
+    P = P[order]
+    best = None   # the change point: the split with the least scatter of both sides about their medians
+    for s in range(2, len(P) - 1):
+        L, R = P[:s], P[s:]
+        mL, mR = np.median(L, axis=0), np.median(R, axis=0)
+        res = np.r_[np.hypot(*(L - mL).T), np.hypot(*(R - mR).T)]
+        cost = float(res.sum())
+        if best is None or cost < best[2]:
+            best = (float(np.hypot(*(mL - mR))), s, cost, 1.4826 * float(np.median(res)) + 1e-6)
+    if best is None or best[0] <= max(AXIS_JUMP_PX, 10.0 * best[3]):
+        return None
+    d, s = best[0], best[1]
+    first = works[pairs_ij[order[s]][0]].info      # the new part begins with the first pair after the jump
+    return first, f"the rotation axis' pixel jumps by {d:.1f} px at {first.name} (the camera moved in its mount)"
+
+
+def _cycles(rows: list[dict], used: np.ndarray, settings: SolveSettings, systematic: float) -> list[dict]:
+    """The per-cycle time series of a long occupation: consecutive groups of CYCLE_PAIRS pairs."""
+    out = []
+    for c0 in range(0, len(rows), CYCLE_PAIRS):
+        grp = [r for r, u in zip(rows[c0:c0 + CYCLE_PAIRS], used[c0:c0 + CYCLE_PAIRS]) if u]
+        if not grp:
+            continue
+        m = session_mean([r["astronomical_latitude_deg"] for r in grp], [r["astronomical_longitude_deg"] for r in grp],
+                         outlier_alpha=0.0)
+        unc = _uncertainty(grp, m, settings, systematic)
+        from astropy.time import Time
+
+        ep = Time([r["epoch_utc"] for r in grp], scale="utc")
+        out.append({"index": len(out) + 1, "epoch_utc": Time(np.mean(ep.jd), format="jd", scale="utc").isot,
+                    "pairs_used": len(grp), "first_frame": grp[0]["frames"][0], "last_frame": grp[-1]["frames"][1],
+                    "astronomical_latitude_deg": m.lat_deg, "astronomical_longitude_deg": m.lon_deg,
+                    "sigma_latitude_arcsec": unc.sigma_lat_arcsec, "sigma_longitude_arcsec": unc.sigma_lon_arcsec})
+    return out
+
+
+def _solve_part(source, session: Session, works: list[FrameWork], settings: SolveSettings, defects, cat, eop,
+                t_start: float, t_stage1: float):
+    """Stage 2 and the result of one set-up's frames.  Returns ``(SessionResult, None)`` or
+    ``(None, (first frame of a new part, why))`` when the axis pixel jumps."""
+    warnings = list(session.warnings)
+    assume = settings.assume_level_arcsec
+    has = [w.info.has_tilt for w in works]
+    paired = sorted({k for ij in session.pairs for k in ij})
+    no_tilt = [works[k].info.name for k in paired if not has[k]]
+    tilt_note = None
+    if no_tilt and assume is None:
+        if len(no_tilt) == len(paired):
+            raise SolveError("no TILTX/TILTY in the frames: the plumb line is then uncertain by the instrument's "
+                             "unknown tilt; give --assume-level ARCSEC (the axis' level, σ per axis) to solve with it "
+                             "counted in σ", session.frames[0].path.parent)
+        warnings.append(f"no TILTX/TILTY in {len(no_tilt)} frame(s) ({', '.join(no_tilt[:3])}{'…' if len(no_tilt) > 3 else ''}): "
+                        "their pairs are not used (--assume-level ARCSEC uses them, the tilt counted in σ)")
+    drop_untilted = bool(no_tilt) and assume is None
+    pairs_all = session.pairs
+    if drop_untilted:
+        session = Session(frames=session.frames, pairs=[(i, j) for i, j in pairs_all if has[i] and has[j]],
+                          warnings=session.warnings)
+        if not session.pairs:
+            raise SolveError("no opposite pair with TILTX/TILTY in both frames; give --assume-level ARCSEC to solve "
+                             "without them", session.frames[0].path.parent)
+    use_tilt = lambda i, j: True  # noqa: E731
+    t_sol = time.perf_counter()
+    plates, pair_rows, pairs_ij, mean = _plates_and_pairs(works, session, settings, warnings, eop, use_tilt)
+    if not pair_rows:
+        raise _no_pair_error(works, plates, session)
+    jump = _axis_jump(pair_rows, pairs_ij, works)
+    if jump is not None:
+        return None, jump
+    check = _tilt_check(pair_rows, works, pairs_ij)
+    if not check.ok:
+        if assume is None:
+            raise SolveError(f"{check.reason}: not used; give --assume-level ARCSEC to solve without the readings "
+                             "(the axis' tilt counted in σ)", session.frames[0].path.parent)
+        tilt_note = f"tilt readings not used: {check.reason}"
+        warnings.append(tilt_note)
+        use_tilt = lambda i, j: False  # noqa: E731
+        plates, pair_rows, pairs_ij, mean = _plates_and_pairs(works, session, settings, [], eop, use_tilt)
     assert mean is not None
+    uncorrected = [r for r in pair_rows if not r["tilt_available"]]
+    systematic = float(assume) if (uncorrected and assume is not None) else 0.0
+    if uncorrected and assume is not None:
+        warnings.append(f"{len(uncorrected)} of {len(pair_rows)} pairs are not tilt-corrected: σ includes the assumed "
+                        f"level of {assume:g}\" per axis")
     t_stage2 = time.perf_counter()
-
-    # --- formal σ of the mean from the pairs' formal σ (independent pairs)
     used = mean.used
-    fl = np.array([r["formal_sigma_latitude_arcsec"] for r in pair_rows])[used]
-    fo = np.array([r["formal_sigma_longitude_arcsec"] for r in pair_rows])[used]
-    formal_lat = float(math.sqrt(np.sum(fl ** 2)) / len(fl))
-    formal_lon = float(math.sqrt(np.sum(fo ** 2)) / len(fo))
-    if mean.n_used >= 2:
-        sig_lat = max(mean.sigma_lat_arcsec, formal_lat)
-        sig_lon = max(mean.sigma_lon_arcsec, formal_lon)
-    else:
-        sig_lat, sig_lon = formal_lat, formal_lon
-        warnings.append("only one opposite pair: σ is the formal σ of its plate solutions, not a scatter")
-
-    # --- joint adjustment of all frames
+    rows_used = [r for r, u in zip(pair_rows, used) if u]
+    unc = _uncertainty(rows_used, mean, settings, systematic)
+    n_used = mean.n_used
+    if n_used < 3:
+        warnings.append(f"only {n_used} opposite pair{'s' if n_used > 1 else ''}: σ rests mostly on the a-priori "
+                        f"per-pair σ ({settings.prior_pair_sigma_arcsec:g}\"), not on a measured scatter")
+    if not unc.pooled and unc.anisotropy_p is not None:
+        warnings.append(f"the pairs scatter differently in latitude and longitude (F-test p = {unc.anisotropy_p:.3f}): "
+                        "σ per axis (timing errors show in longitude only)")
+    joint = _joint(plates, works, pair_rows, mean, warnings)
     ok_frames = [k for k, p in enumerate(plates) if p is not None and p.plate is not None]
-    joint = None
-    if len(ok_frames) >= 3:
-        maps = [plates[k].plate.pixel_to_dir for k in ok_frames]
-        tilts = [((works[k].info.tilt_x_arcsec, works[k].info.tilt_y_arcsec) if works[k].info.has_tilt else None) for k in ok_frames]
-        try:
-            j = joint_adjustment(maps, (pair_rows[0]["axis_x_px"], pair_rows[0]["axis_y_px"]), tilts_arcsec=tilts if all(tilts) else None)
-            d_lat = (j.lat_deg - mean.lat_deg) * 3600.0
-            d_lon = ((j.lon_deg - mean.lon_deg + 180) % 360 - 180) * 3600.0 * math.cos(math.radians(mean.lat_deg))
-            joint = {"astronomical_latitude_deg": j.lat_deg, "astronomical_longitude_deg": j.lon_deg,
-                     "sigma_latitude_arcsec": j.sigma_lat_arcsec, "sigma_longitude_arcsec": j.sigma_lon_arcsec,
-                     "axis_x_px": float(j.pixel[0]), "axis_y_px": float(j.pixel[1]), "frames": len(ok_frames),
-                     "rms_arcsec": j.rms_arcsec,
-                     "minus_pair_mean_latitude_arcsec": d_lat, "minus_pair_mean_longitude_arcsec": d_lon}
-        except Exception as exc:  # the pair solution stands on its own
-            warnings.append(f"joint adjustment failed: {exc}")
-
-    f0 = session.frames[0]
-    xi, eta = deflection_arcsec(mean.lat_deg, mean.lon_deg, f0.site_lat_deg, f0.site_lon_deg)
+    site = _mean_site([works[k].info for k in ok_frames] or [session.frames[0]])
+    xi, eta = deflection_arcsec(mean.lat_deg, mean.lon_deg, site[0], site[1])
+    xi, eta = _plausible(xi, eta, mean, works, settings, warnings)
     n_blind = sum(1 for w in works if w.status == "ok" and (w.ident.get("blind") or {}).get("ok"))
     if n_blind:
         warnings.append(f"{n_blind} of {len(works)} frames identified without a prior (blind identification): "
                         "the local identification about the header position failed")
-    off_arcsec = math.hypot(xi, eta)
-    if off_arcsec > MAX_HEADER_OFFSET_ARCSEC:
-        off = f"{off_arcsec / 3600.0:.1f}°" if off_arcsec >= 3600.0 else f"{off_arcsec:.0f}\""
-        warnings.append(f"the header position SITELAT/SITELONG is {off} from the astronomical position; ξ, η are "
-                        f"not computed (they need a trustworthy geodetic position; no deflection of the vertical "
-                        f"on Earth exceeds {MAX_HEADER_OFFSET_ARCSEC:.0f}\")")
-        xi = eta = None
+    cycles = _cycles(pair_rows, used, settings, systematic) if len(pair_rows) > CYCLE_PAIRS else []
     for r, u in zip(pair_rows, used):
         r["used"] = bool(u)
-        r.pop("_u", None)
+        for k in [k for k in r if k.startswith("_")]:
+            r.pop(k)
     bad_pairs = [f"{r['frames'][0]}+{r['frames'][1]}" for r in pair_rows if not r["used"]]
     if bad_pairs:
         warnings.append(f"pairs rejected as outliers: {', '.join(bad_pairs)}")
-    if not all(f.has_tilt for f in session.frames):
-        warnings.append("no TILTX/TILTY in some frames: their pairs are not tilt-corrected")
     meteo_sources = sorted({_atmosphere(f)[1] for f in session.frames})
-    if eop_info.predicted if hasattr(eop_info, "predicted") else False:
+    eop_info = eop.at(session.frames[0].t_mid)
+    if getattr(eop_info, "predicted", False):
         warnings.append("UT1 and polar motion are IERS predictions for these epochs: reprocess when final values exist")
-    frames_out = []
-    for k, w in enumerate(works):
-        fp = plates[k]
-        frames_out.append(_frame_dict(w, fp))
+    frames_out = [_frame_dict(w, plates[k]) for k, w in enumerate(works)]
     dropped = [f"{w.info.name} ({w.status[9:] if w.status.startswith('dropped: ') else w.status})" for w in works if w.status != "ok"]
     if dropped:
         warnings.append(f"frames dropped: {'; '.join(dropped)}")
-    used_times = [w.info.t_mid for k, w in enumerate(works) if k in ok_frames]
     from astropy.time import Time
 
+    used_times = [works[k].info.t_mid for k in ok_frames]
     epoch = Time(np.mean([t.jd for t in used_times]), format="jd", scale="utc").isot if used_times else None
+    calib = _calibration(settings)
     data = {
         "software_version": __version__,
         "created_utc": Time.now().utc.isot[:19] + "Z",
@@ -892,34 +1161,92 @@ def solve_session(source, *, catalog: str | None = None, plate_model: str = "aff
         "epoch_utc": epoch,
         "astronomical_latitude_deg": mean.lat_deg,
         "astronomical_longitude_deg": mean.lon_deg,
-        "sigma_latitude_arcsec": sig_lat,
-        "sigma_longitude_arcsec": sig_lon,
+        "sigma_latitude_arcsec": unc.sigma_lat_arcsec,
+        "sigma_longitude_arcsec": unc.sigma_lon_arcsec,
+        "sigma_arcsec": unc.sigma_arcsec,
+        "uncertainty": unc.to_dict(),
         "scatter_sigma_latitude_arcsec": mean.sigma_lat_arcsec,
         "scatter_sigma_longitude_arcsec": mean.sigma_lon_arcsec,
         "pair_std_latitude_arcsec": mean.std_lat_arcsec,
         "pair_std_longitude_arcsec": mean.std_lon_arcsec,
-        "formal_sigma_latitude_arcsec": formal_lat,
-        "formal_sigma_longitude_arcsec": formal_lon,
-        "geodetic_latitude_deg": f0.site_lat_deg,
-        "geodetic_longitude_deg": f0.site_lon_deg,
-        "geodetic_height_m": f0.site_height_m,
+        "formal_sigma_latitude_arcsec": unc.formal_lat_arcsec,
+        "formal_sigma_longitude_arcsec": unc.formal_lon_arcsec,
+        "geodetic_latitude_deg": site[0],
+        "geodetic_longitude_deg": site[1],
+        "geodetic_height_m": site[2],
         "xi_arcsec": xi,
         "eta_arcsec": eta,
-        "pairs_used": mean.n_used,
+        "pairs_used": n_used,
+        "frames_used": len(ok_frames),
+        "frames_dropped": len(works) - len(ok_frames),
+        "tilt": {"source": "header" if not uncorrected else ("header and assumed level" if len(uncorrected) < len(pair_rows) else "assumed level"),
+                 "assume_level_arcsec": assume, "pairs_corrected": len(pair_rows) - len(uncorrected),
+                 "check": check.to_dict()},
         "joint": joint,
         "pairs": pair_rows,
+        "cycles": cycles,
         "frames": frames_out,
         "defects": defects.summary() if defects is not None else {"source": "off"},
-        "calibration": _calibration(settings).to_dict() if _calibration(settings) is not None else None,
+        "calibration": calib.to_dict() if calib is not None else None,
         "warnings": warnings,
         "catalog": {k: v for k, v in cat.describe().items() if isinstance(v, (str, int, float, bool)) or v is None},
         "eop": {"source": getattr(eop_info, "source", "astropy-iers-data"), "predicted": bool(getattr(eop_info, "predicted", False))},
         "meteo": {"source": "; ".join(meteo_sources)},
         "settings": settings.to_dict(),
-        "timing_s": {"total": time.perf_counter() - t_start, "frames": t_stage1 - t_start, "solution": t_stage2 - t_stage1,
+        "timing_s": {"total": time.perf_counter() - t_start, "frames": t_stage1 - t_start, "solution": t_stage2 - t_sol,
                      "per_frame": {k: float(np.sum([w.timing_s.get(k, 0.0) for w in works])) for k in ("read", "extract", "catalog", "identify", "plate")}},
     }
-    return SessionResult(data=data, works=works, plates=plates, defect_map=defects)
+    return SessionResult(data=data, works=works, plates=plates, defect_map=defects), None
+
+
+def _mean_site(infos) -> tuple[float, float, float]:
+    """The frames' mean geodetic position (SITELAT, SITELONG, SITEELEV)."""
+    v = unit_mean([vector_from_lonlat_deg(f.site_lon_deg, f.site_lat_deg) for f in infos])
+    lon, lat = lonlat_deg(v)
+    return lat, lon, float(np.mean([f.site_height_m for f in infos]))
+
+
+def _joint(plates, works, pair_rows, mean, warnings) -> dict | None:
+    """The joint adjustment of all frames (a check on the pairs' mean)."""
+    ok_frames = [k for k, p in enumerate(plates) if p is not None and p.plate is not None]
+    if len(ok_frames) < 3:
+        return None
+    maps = [plates[k].plate.pixel_to_dir for k in ok_frames]
+    tilts = [((works[k].info.tilt_x_arcsec, works[k].info.tilt_y_arcsec) if works[k].info.has_tilt else None) for k in ok_frames]
+    try:
+        j = joint_adjustment(maps, (pair_rows[0]["axis_x_px"], pair_rows[0]["axis_y_px"]), tilts_arcsec=tilts if all(tilts) else None)
+    except Exception as exc:  # the pair solution stands on its own
+        warnings.append(f"joint adjustment failed: {exc}")
+        return None
+    d_lat = (j.lat_deg - mean.lat_deg) * 3600.0
+    d_lon = ((j.lon_deg - mean.lon_deg + 180) % 360 - 180) * 3600.0 * math.cos(math.radians(mean.lat_deg))
+    return {"astronomical_latitude_deg": j.lat_deg, "astronomical_longitude_deg": j.lon_deg,
+            "sigma_latitude_arcsec": j.sigma_lat_arcsec, "sigma_longitude_arcsec": j.sigma_lon_arcsec,
+            "axis_x_px": float(j.pixel[0]), "axis_y_px": float(j.pixel[1]), "frames": len(ok_frames),
+            "rms_arcsec": j.rms_arcsec,
+            "minus_pair_mean_latitude_arcsec": d_lat, "minus_pair_mean_longitude_arcsec": d_lon}
+
+
+def _plausible(xi: float, eta: float, mean, works, settings: SolveSettings, warnings: list[str]):
+    """ξ, η, or (None, None) with a warning when the header (geodetic) position cannot be right:
+    |ξ| or |η| beyond ``max_deflection_arcsec``, or the header further from the solved zenith than
+    the local identification's window (paper 000, eq. 15)."""
+    from .fov import field_of_view
+
+    lim = settings.max_deflection_arcsec
+    off = math.hypot(xi, eta)
+    f0 = works[0].info
+    fov = field_of_view(pixels_x=f0.naxis1, pixels_y=f0.naxis2, pixel_size_x_um=f0.pixel_size_x_um,
+                        pixel_size_y_um=f0.pixel_size_y_um, focal_length_mm=f0.focal_length_mm, latitude_deg=mean.lat_deg)
+    window = max(fov.approx_max_lat_error_deg, 0.5) * 3600.0
+    if abs(xi) <= lim and abs(eta) <= lim and off <= window:
+        return xi, eta
+    txt = f"{off / 3600.0:.1f}°" if off >= 3600.0 else f"{off:.0f}\""
+    why = (f"beyond the identification window ({window / 3600:.2f}°)" if off > window else
+           f"|ξ| or |η| > {lim:g}\" (--max-deflection; no deflection of the vertical on Earth is that large)")
+    warnings.append(f"the header position SITELAT/SITELONG is {txt} from the astronomical position, {why}: ξ, η are "
+                    "not reported (they need a trustworthy geodetic position); Φ, Λ stand")
+    return None, None
 
 
 def _frame_dict(w: FrameWork, fp: FramePlate | None) -> dict:

@@ -231,6 +231,18 @@ def _result_dict(result: Any) -> dict:
     return to_dict()
 
 
+#: a watch converges only with at least this many pairs: σ from fewer rests on the prior
+MIN_CONVERGED_PAIRS = 3
+
+
+def _latest_session(paths, **kw):
+    """The default solver: :func:`dzc.solve.solve_sessions` on the frames so far, the last
+    set-up (a new one begins after a gap or a move: the operator's current station)."""
+    from .solve import solve_sessions
+
+    return solve_sessions(paths, **kw)[-1]
+
+
 def _sigma(res: dict) -> float:
     vals = [res.get("sigma_latitude_arcsec"), res.get("sigma_longitude_arcsec")]
     vals = [float(v) for v in vals if isinstance(v, (int, float)) and not isinstance(v, bool)]
@@ -255,7 +267,9 @@ def watch(directory: str | os.PathLike, *, out: str | os.PathLike | None = None,
         ``directory/result.json``).
     target_sigma_arcsec:
         The σ (max of latitude and longitude, arcsec) at which the station counts as
-        converged; the first update that reaches it has ``first_converged`` set.
+        converged, with at least :data:`MIN_CONVERGED_PAIRS` pairs used (σ from fewer pairs
+        rests on the a-priori per-pair σ); the first update that reaches it has
+        ``first_converged`` set.
     idle_s:
         Stop after this many seconds without a new frame (``None``: never); the time spent
         solving does not count.
@@ -271,7 +285,7 @@ def watch(directory: str | os.PathLike, *, out: str | os.PathLike | None = None,
     on_frame:
         Called as ``on_frame(path, n_frames, n_pairs)`` for each frame taken.
     solve:
-        The solver (default :func:`dzc.solve.solve_session`); called as
+        The solver (default: :func:`dzc.solve.solve_sessions`, its last set-up); called as
         ``solve(paths, catalog=..., plate_model=..., fill=..., cache=cache)``.
     max_frames:
         Stop after this many frames were taken (for tests and replays).
@@ -298,7 +312,7 @@ def watch(directory: str | os.PathLike, *, out: str | os.PathLike | None = None,
     if learn_defects is None:
         learn_defects = solve is None
     if solve is None:
-        from .solve import solve_session as solve
+        solve = _latest_session
 
     watcher = FrameWatcher(directory)
     summary = WatchSummary(reason="stopped", out=out_path)
@@ -356,7 +370,8 @@ def watch(directory: str | os.PathLike, *, out: str | os.PathLike | None = None,
                         summary.result = res
                         summary.n_solutions += 1
                         sig = _sigma(res)
-                        now_conv = sig <= target_sigma_arcsec
+                        used = res.get("pairs_used", len(pairs))
+                        now_conv = sig <= target_sigma_arcsec and used >= MIN_CONVERGED_PAIRS
                         first = now_conv and not converged
                         if first:
                             summary.converged_after_pairs = len(pairs)

@@ -152,6 +152,14 @@ def pair_tilt_vector(tilt_i_arcsec: tuple[float, float], tilt_j_arcsec: tuple[fl
     return a * ex_i + b * ey_i
 
 
+def pair_tilt_half_sum(tilt_i_arcsec: tuple[float, float], tilt_j_arcsec: tuple[float, float],
+                       ex_i: np.ndarray, ey_i: np.ndarray) -> np.ndarray:
+    """Half the sum of an opposite pair's readings as a sky vector in frame i's axes (radians):
+    (t_i − t_j)/2 plus the zero offset (fixed in the instrument).  It measures how the axis tilt
+    changed between the two frames (:func:`within_pair_residuals`)."""
+    return pair_tilt_vector(tilt_i_arcsec, (-tilt_j_arcsec[0], -tilt_j_arcsec[1]), ex_i, ey_i)
+
+
 def plumb_line(axis_dir: np.ndarray, tilt_vec: np.ndarray) -> np.ndarray:
     """U = A − t, normalised."""
     return unit(np.asarray(axis_dir) - np.asarray(tilt_vec))
@@ -304,3 +312,243 @@ def joint_adjustment(maps: Sequence[PixelMap], start_px: Sequence[float], *,
     sig = np.sqrt(np.sum(r ** 2, axis=0) / max(k - 1, 1)) / math.sqrt(k) * honest_factor(max(k - 2, 1))
     return JointSolution(pixel=p, axis_direction=a, tilt_vector=t_vec, plumb=u, lat_deg=lat, lon_deg=lon,
                          sigma_lat_arcsec=float(sig[1]), sigma_lon_arcsec=float(sig[0]), rms_arcsec=rms)
+
+
+# --------------------------------------------------------------------------- the honest σ
+
+#: a-priori σ of one pair's plumb line per axis (arcsec): the image motion of short exposures
+#: through the turbulent atmosphere, 0.15–0.3" per pair for 0.1–1 s exposures (Hirt et al. 2010,
+#: J. Geodesy 84; Bürki et al. 2004); plus the tiltmeter's noise.  Used as the prior of the
+#: per-pair variance (docs/method.md, "Uncertainty"); it matters for 1–3 pairs only.
+PRIOR_PAIR_SIGMA_ARCSEC = 0.25
+#: degrees of freedom of that prior (how many pairs' worth of scatter it is worth)
+PRIOR_DOF = 2.5
+#: the model's own error (refraction model, catalogue frame, plate model), per axis, arcsec: noise-free
+#: simulated sessions are right to 0.0024"; added in quadrature, not reduced by the number of pairs
+MODEL_FLOOR_ARCSEC = 0.005
+#: the two axes are pooled only when an F-test does not find them different at this level
+ANISOTROPY_ALPHA = 0.30
+#: ... and when each axis has at least this many degrees of freedom from the data (4 pairs)
+POOL_MIN_DOF = 6
+
+
+@dataclass
+class Uncertainty:
+    """The honest σ of a session mean (per axis) and how it was found (docs/method.md)."""
+
+    sigma_lat_arcsec: float
+    sigma_lon_arcsec: float              # as arc (Λ·cos Φ)
+    sigma_arcsec: float | None           # the pooled σ when the axes agree, else None
+    pair_sigma_lat_arcsec: float         # estimated σ of one pair (posterior scale)
+    pair_sigma_lon_arcsec: float
+    dof_lat: float                       # posterior degrees of freedom (prior + data)
+    dof_lon: float
+    pooled: bool
+    anisotropy_p: float | None           # p-value of the F-test of equal axis variances (None: too few dof)
+    n_pairs: int
+    between: dict                        # scatter of the pairs' values: s per axis and its dof
+    within: dict                         # scatter of the pairs' axis pixels (on the sky): s per axis and dof
+    formal_lat_arcsec: float             # the plate solutions' formal σ of the mean
+    formal_lon_arcsec: float
+    systematic_lat_arcsec: float = 0.0   # terms not reduced by averaging (an assumed level)
+    systematic_lon_arcsec: float = 0.0
+    prior_pair_sigma_arcsec: float = PRIOR_PAIR_SIGMA_ARCSEC
+    prior_dof: float = PRIOR_DOF
+    floor_arcsec: float = MODEL_FLOOR_ARCSEC
+
+    def to_dict(self) -> dict:
+        return {
+            "model": "per-pair variance: prior (scaled inverse chi-square) updated with the pairs' scatter and the "
+                     "scatter of their axis pixels; sigma = s/sqrt(n) * t(0.99865, dof)/3, plus floor and systematic terms",
+            "pairs": self.n_pairs,
+            "pooled": self.pooled, "anisotropy_p": self.anisotropy_p,
+            "pair_sigma_latitude_arcsec": self.pair_sigma_lat_arcsec,
+            "pair_sigma_longitude_arcsec": self.pair_sigma_lon_arcsec,
+            "dof_latitude": self.dof_lat, "dof_longitude": self.dof_lon,
+            "between_pairs": self.between, "within_pairs": self.within,
+            "formal_sigma_latitude_arcsec": self.formal_lat_arcsec,
+            "formal_sigma_longitude_arcsec": self.formal_lon_arcsec,
+            "systematic_latitude_arcsec": self.systematic_lat_arcsec,
+            "systematic_longitude_arcsec": self.systematic_lon_arcsec,
+            "prior_pair_sigma_arcsec": self.prior_pair_sigma_arcsec, "prior_dof": self.prior_dof,
+            "floor_arcsec": self.floor_arcsec,
+        }
+
+
+def within_pair_residuals(M: Sequence[np.ndarray], p_px: Sequence[np.ndarray],
+                          tilt_half_sum_rad: Sequence[np.ndarray] | None = None) -> np.ndarray:
+    """The pairs' axis pixels as sky errors (east, north; radians), about their common value.
+
+    For an opposite pair (maps d_i, d_j, Jacobians J_i, J_j at the axis pixel) the errors δd_i,
+    δd_j of the two frames' directions (image motion, timing, centroids) move the axis pixel by
+    δp with M·δp = (δd_j − δd_i)/2, M = (J_i − J_j)/2, while the pair's axis direction moves by
+    (δd_i + δd_j)/2: the same variance, independent of it.  A real difference of the two frames'
+    axis tilts t_i, t_j moves the pixel too, by M·δp = (t_j − t_i)/2; the tiltmeter measures it up
+    to its zero offset, which is fixed in the instrument and so absorbed by the common pixel:
+    ``tilt_half_sum_rad[k]`` is the sky vector of (TILT_i + TILT_j)/2 in frame i's axes (see
+    :func:`pair_tilt_vector`; half the sum instead of half the difference).
+
+    Returns the residuals r_k = M_k (p_k − p̄) + v_k (k, 2) after the least-squares p̄ (2 unknowns)."""
+    M = [np.asarray(m, float) for m in M]
+    q = [m @ np.asarray(p, float) for m, p in zip(M, p_px)]
+    if tilt_half_sum_rad is not None:
+        q = [qi + np.asarray(v, float) for qi, v in zip(q, tilt_half_sum_rad)]
+    N = sum(m.T @ m for m in M)
+    b = sum(m.T @ qi for m, qi in zip(M, q))
+    pbar = np.linalg.lstsq(N, b, rcond=None)[0]
+    return np.array([qi - m @ pbar for m, qi in zip(M, q)])
+
+
+def honest_sigma(between_arcsec: np.ndarray, within_arcsec: np.ndarray | None, formal_arcsec: np.ndarray, *,
+                 prior_pair_sigma_arcsec: float = PRIOR_PAIR_SIGMA_ARCSEC, prior_dof: float = PRIOR_DOF,
+                 floor_arcsec: float = MODEL_FLOOR_ARCSEC, systematic_arcsec: tuple[float, float] = (0.0, 0.0),
+                 anisotropy_alpha: float = ANISOTROPY_ALPHA) -> Uncertainty:
+    """σ of the mean of n pairs, per axis, for any n ≥ 1 (docs/method.md, "Uncertainty").
+
+    ``between_arcsec`` (n, 2): the pairs' values (latitude, longitude as arc) minus their mean;
+    ``within_arcsec`` (n, 2) or None: :func:`within_pair_residuals` as (north, east) arcsec, an
+    independent estimate of the same per-pair variance (n − 1 dof per axis); ``formal_arcsec``
+    (n, 2): the pairs' formal σ (latitude, longitude).
+
+    Per axis the per-pair variance has the prior s0² = prior² + mean(formal²) worth ``prior_dof``
+    pairs (a scaled inverse chi-square); the data add their sums of squares and dof:
+    s² = (ν0·s0² + SS)/(ν0 + ν).  The mean's σ is s/√n · t(0.99865, ν0 + ν)/3, so that
+    |error| > 3σ happens 0.27 % of the time under the model, continuous from one pair (prior
+    only: ×3.4 for ν0 = 3) to many (×1).  The axes are pooled (one s for both, twice the dof) when
+    each has ≥ POOL_MIN_DOF dof and an F-test does not find their variances different; otherwise
+    each has its own.  Added in quadrature and not averaged down: the model floor and the
+    ``systematic_arcsec`` terms (e.g. an assumed level without tiltmeter readings)."""
+    B = np.atleast_2d(np.asarray(between_arcsec, float))
+    n = B.shape[0]
+    F = np.atleast_2d(np.asarray(formal_arcsec, float))
+    ss = np.sum(B ** 2, axis=0)
+    dof = np.full(2, float(n - 1))
+    between = {"s_latitude_arcsec": float(math.sqrt(ss[0] / dof[0])) if n > 1 else None,
+               "s_longitude_arcsec": float(math.sqrt(ss[1] / dof[1])) if n > 1 else None, "dof": n - 1}
+    within = {"s_latitude_arcsec": None, "s_longitude_arcsec": None, "dof": 0}
+    if within_arcsec is not None and n > 1:
+        W = np.atleast_2d(np.asarray(within_arcsec, float))
+        ssw = np.sum(W ** 2, axis=0)
+        ss = ss + ssw
+        dof = dof + (n - 1)
+        within = {"s_latitude_arcsec": float(math.sqrt(ssw[0] / (n - 1))),
+                  "s_longitude_arcsec": float(math.sqrt(ssw[1] / (n - 1))), "dof": n - 1}
+    s0_sq = prior_pair_sigma_arcsec ** 2 + np.mean(F ** 2, axis=0)
+    p_aniso = None
+    pooled = False
+    if min(dof) >= POOL_MIN_DOF and min(ss) > 0:
+        ratio = (ss[0] / dof[0]) / (ss[1] / dof[1])
+        cdf = float(stats.f.cdf(ratio, dof[0], dof[1]))
+        p_aniso = 2.0 * min(cdf, 1.0 - cdf)
+        pooled = p_aniso >= anisotropy_alpha
+    def update(s0sq, ss_, dof_):
+        # a prior that yields to data that contradict it: its weight shrinks by s0²/ŝ² when the
+        # data's variance ŝ² exceeds it (only ever a larger σ), and, once the data have
+        # POOL_MIN_DOF dof of their own (then the classical Student-t interval holds without
+        # it), by ŝ²/s0² when it is smaller: a quiet axis is not held up by the prior
+        r = 1.0
+        if dof_ > 0 and ss_ > 0:
+            v = ss_ / dof_
+            r = min(1.0, s0sq / v) if dof_ < POOL_MIN_DOF else min(s0sq / v, v / s0sq)
+        nu0 = prior_dof * r
+        nu = nu0 + dof_
+        return (nu0 * s0sq + ss_) / nu, nu
+
+    if pooled:
+        s_sq, nu = update(float(s0_sq.mean()), float(ss.sum()), float(dof.sum()))
+        s_post = np.full(2, s_sq)
+        nu_post = np.full(2, nu)
+    else:
+        upd = [update(float(s0_sq[a]), float(ss[a]), float(dof[a])) for a in range(2)]
+        s_post = np.array([u[0] for u in upd])
+        nu_post = np.array([u[1] for u in upd])
+    factor = np.array([honest_factor(v) for v in nu_post])
+    sig_mean = np.sqrt(s_post / n) * factor
+    sys_ = np.asarray(systematic_arcsec, float)
+    sig = np.sqrt(sig_mean ** 2 + floor_arcsec ** 2 + sys_ ** 2)
+    formal = np.sqrt(np.sum(F ** 2, axis=0)) / n
+    return Uncertainty(
+        sigma_lat_arcsec=float(sig[0]), sigma_lon_arcsec=float(sig[1]),
+        sigma_arcsec=float(sig.max()) if pooled and abs(sys_[0] - sys_[1]) < 1e-12 else None,
+        pair_sigma_lat_arcsec=float(math.sqrt(s_post[0])), pair_sigma_lon_arcsec=float(math.sqrt(s_post[1])),
+        dof_lat=float(nu_post[0]), dof_lon=float(nu_post[1]), pooled=pooled, anisotropy_p=p_aniso, n_pairs=n,
+        between=between, within=within, formal_lat_arcsec=float(formal[0]), formal_lon_arcsec=float(formal[1]),
+        systematic_lat_arcsec=float(sys_[0]), systematic_lon_arcsec=float(sys_[1]),
+        prior_pair_sigma_arcsec=prior_pair_sigma_arcsec, prior_dof=prior_dof, floor_arcsec=floor_arcsec)
+
+
+@dataclass
+class TiltCheck:
+    """Do the tiltmeter readings follow the astrometric axis?  (docs/method.md, "Tilt check")"""
+
+    gain: float | None               # fitted factor on the readings (1 expected; −1: reversed sign; 0: stuck)
+    sigma_gain: float | None
+    ok: bool
+    reason: str
+
+    def to_dict(self) -> dict:
+        return {"gain": self.gain, "sigma_gain": self.sigma_gain, "ok": self.ok, "reason": self.reason}
+
+
+def tilt_gain(axis_en_rad: np.ndarray, tilt_en_rad: np.ndarray, M: Sequence[np.ndarray], p_px: np.ndarray,
+              half_sum_en_rad: np.ndarray) -> tuple[float | None, float | None, int]:
+    """Least-squares factor g on the tilt readings that best explains the pairs' axes.
+
+    Between pairs the astrometric axis A_k moves with the instrument's tilt: A_k = U + g·t_k;
+    within a pair the axis pixel moves with the difference of the two frames' tilts:
+    M_k p_k = M_k p̄ − g·v_k (v_k: :func:`within_pair_residuals`' half-sum vector).  Unknowns U
+    (2), p̄ (2), g.  Returns (g, σ_g, degrees of freedom); (None, None, dof) when it cannot be told."""
+    n = len(M)
+    rows, rhs = [], []
+    for k in range(n):
+        for a in range(2):
+            r = np.zeros(5)
+            r[a] = 1.0
+            r[4] = tilt_en_rad[k, a]
+            rows.append(r)
+            rhs.append(axis_en_rad[k, a])
+        q = M[k] @ p_px[k]
+        for a in range(2):
+            r = np.zeros(5)
+            r[2:4] = M[k][a]
+            r[4] = -half_sum_en_rad[k, a]
+            rows.append(r)
+            rhs.append(q[a])
+    A = np.array(rows)
+    y = np.array(rhs)
+    dof = A.shape[0] - 5
+    if dof < 1:
+        return None, None, dof
+    x, *_ = np.linalg.lstsq(A, y, rcond=None)
+    res = y - A @ x
+    s2 = float(res @ res) / dof
+    try:
+        cov = np.linalg.inv(A.T @ A) * s2
+    except np.linalg.LinAlgError:
+        return None, None, dof
+    sg = float(math.sqrt(max(cov[4, 4], 0.0)))
+    return float(x[4]), (sg if math.isfinite(sg) else None), dof
+
+
+#: the tilt check's false-alarm probability for readings that are right
+TILT_CHECK_ALPHA = 1e-4
+
+
+def check_tilt_readings(tilts_arcsec: Sequence[tuple[float, float]], gain: float | None, sigma_gain: float | None,
+                        dof: int = 0, *, min_frames: int = 4) -> TiltCheck:
+    """Judge the tiltmeter readings of a session: stuck (the same values in every frame of a
+    turning instrument), or a gain (:func:`tilt_gain`) that disagrees with 1 (a reversed sign
+    gives −1) by more than Student's t at TILT_CHECK_ALPHA (two-sided) with ``dof`` degrees of
+    freedom, and by more than 0.35."""
+    t = np.asarray(tilts_arcsec, float)
+    if len(t) >= min_frames and np.ptp(t[:, 0]) == 0.0 and np.ptp(t[:, 1]) == 0.0:
+        return TiltCheck(gain, sigma_gain, False, f"TILTX/TILTY are the same in all {len(t)} frames while the "
+                         "instrument turns: the tiltmeter is stuck or not read")
+    if gain is None or sigma_gain is None or sigma_gain > 0.5 or dof < 1:
+        return TiltCheck(gain, sigma_gain, True, "the readings vary too little to check them against the astrometric axis")
+    crit = float(stats.t.ppf(1.0 - TILT_CHECK_ALPHA / 2.0, dof))
+    if abs(gain - 1.0) > max(crit * sigma_gain, 0.35):
+        hint = " (reversed sign?)" if gain < 0 else (" (stuck or not read?)" if abs(gain) < 0.35 else " (wrong scale?)")
+        return TiltCheck(gain, sigma_gain, False, f"the tilt readings disagree with the astrometric axis: gain "
+                         f"{gain:+.2f} ± {sigma_gain:.2f}, 1 expected{hint}")
+    return TiltCheck(gain, sigma_gain, True, f"the readings follow the astrometric axis (gain {gain:+.2f} ± {sigma_gain:.2f})")

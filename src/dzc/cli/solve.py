@@ -24,6 +24,33 @@ def add_solve_options(p) -> None:
                    help="do not identify a frame blindly (whole-sky index) when the local identification about the "
                    "header position fails")
     add_calibration_options(p)
+    add_session_options(p)
+
+
+def add_session_options(p) -> None:
+    """Tilt, set-ups and plausibility (solve, watch, batch; docs/method.md, "Uncertainty")."""
+    g = p.add_argument_group("tilt, sessions and plausibility")
+    g.add_argument("--assume-level", type=float, metavar="ARCSEC",
+                   help="solve frames without TILTX/TILTY (or with readings that fail the tilt check), the axis "
+                   "taken as level with this σ per axis, counted in the result's σ (default: refuse such frames)")
+    g.add_argument("--max-gap", type=float, metavar="MIN", default=30.0,
+                   help="frames further apart than this (minutes) are different set-ups, solved separately "
+                   "(default: 30)")
+    g.add_argument("--max-deflection", type=float, metavar="ARCSEC", default=120.0,
+                   help="|xi| or |eta| beyond this means a wrong header position: xi, eta are not reported "
+                   "(default: 120)")
+
+
+def session_kwargs(args) -> dict:
+    """The solver's keyword arguments for the tilt, session and plausibility options."""
+    kw = {}
+    if getattr(args, "assume_level", None) is not None:
+        kw["assume_level_arcsec"] = float(args.assume_level)
+    if getattr(args, "max_gap", None) is not None and float(args.max_gap) != 30.0:   # defaults are left out
+        kw["max_gap_s"] = float(args.max_gap) * 60.0                                    # (batch settings hash)
+    if getattr(args, "max_deflection", None) is not None and float(args.max_deflection) != 120.0:
+        kw["max_deflection_arcsec"] = float(args.max_deflection)
+    return kw
 
 
 def add_calibration_options(p) -> None:
@@ -82,7 +109,17 @@ def register(sub) -> None:
     p.add_argument("--workers", type=int, help="processes for the per-frame work (default: 2 or the cores)")
     p.add_argument("--approx-lat", type=float, help="approximate latitude (deg) instead of SITELAT")
     p.add_argument("--approx-lon", type=float, help="approximate longitude (deg, east) instead of SITELONG")
+    p.add_argument("--one-session", action="store_true",
+                   help="refuse frames of more than one set-up (see --max-gap) instead of solving each")
     p.set_defaults(func=run)
+
+
+def part_path(path, k: int, n: int) -> Path:
+    """``result.json`` → ``result.json`` (one part) or ``result-2.json`` (part 2 of several)."""
+    path = Path(path)
+    if n <= 1:
+        return path
+    return path.with_name(f"{path.stem}-{k}{path.suffix}")
 
 
 def summary_lines(d: dict) -> list[str]:
@@ -96,27 +133,39 @@ def summary_lines(d: dict) -> list[str]:
 
 def run(args) -> int:
     from ..progress import terminal_progress
-    from ..solve import solve_session, write_identified_csv, write_result_json
+    from ..solve import solve_session, solve_sessions, write_identified_csv, write_result_json
 
     src = args.frames[0] if len(args.frames) == 1 else args.frames
+    fn = solve_session if getattr(args, "one_session", False) else solve_sessions
     with terminal_progress("frames", quiet=getattr(args, "quiet", False)) as bar:
-        result = solve_session(src, catalog=args.catalog, plate_model=args.plate_model, fill=not args.no_fill, fill_method=args.fill_method,
-                               progress=bar, workers=args.workers, eop_file=args.eop,
-                               allow_eop_extrapolation=args.allow_eop_extrapolation,
-                               approx_lat_deg=args.approx_lat, approx_lon_deg=args.approx_lon,
-                               **calibration_kwargs(args))
-    out = write_result_json(result, args.out)
-    if args.identified_csv:
-        write_identified_csv(result, args.identified_csv)
-    if args.report:
-        from ..report import write_report
+        results = fn(src, catalog=args.catalog, plate_model=args.plate_model, fill=not args.no_fill, fill_method=args.fill_method,
+                     progress=bar, workers=args.workers, eop_file=args.eop,
+                     allow_eop_extrapolation=args.allow_eop_extrapolation,
+                     approx_lat_deg=args.approx_lat, approx_lon_deg=args.approx_lon,
+                     **calibration_kwargs(args), **session_kwargs(args))
+    if not isinstance(results, list):
+        results = [results]
+    n = len(results)
+    quiet = getattr(args, "quiet", False)
+    if n > 1 and not quiet:
+        print(f"the frames form {results[0].to_dict()['part']['of']} sessions (set-ups); {n} solved, each on its own:")
+    for result in results:
+        d = result.to_dict()
+        k, n = d["part"]["index"], d["part"]["of"]
+        out = write_result_json(result, part_path(args.out, k, n))
+        if args.identified_csv:
+            write_identified_csv(result, part_path(args.identified_csv, k, n) if n > 1 else args.identified_csv)
+        if args.report:
+            from ..report import write_report
 
-        write_report(result.to_dict(), args.report)
-    d = result.to_dict()
-    for w in d["warnings"]:
-        log.warning("warning: %s", w)
-    if not getattr(args, "quiet", False):
-        for line in summary_lines(d):
-            print(line)
-        print(f"result: {Path(out)}")
+            write_report(d, part_path(args.report, k, n))
+        for w in d["warnings"]:
+            log.warning("warning: %s", w)
+        if not quiet:
+            if n > 1:
+                p = d["part"]
+                print(f"session {p['index']} of {p['of']}: {p['first_frame']} … {p['last_frame']} ({p['frames']} frames)")
+            for line in summary_lines(d):
+                print(line)
+            print(f"result: {Path(out)}")
     return 0

@@ -21,7 +21,8 @@ def register(subparsers) -> None:
     p.add_argument("directory", metavar="DIR", help="folder the frames are written into")
     p.add_argument("--out", metavar="JSON", help="result file to keep up to date (default DIR/result.json)")
     p.add_argument("--target-sigma", type=float, default=0.1, metavar="ARCSEC",
-                   help="say when sigma (the larger of latitude and longitude) falls to this (default 0.1)")
+                   help="say when sigma (the larger of latitude and longitude) falls to this, with at least 3 pairs used "
+                   "(default 0.1)")
     p.add_argument("--idle", type=float, default=None, metavar="SECONDS",
                    help="stop after this many seconds without a new frame (default: run until Ctrl-C)")
     p.add_argument("--poll", type=float, default=1.0, metavar="SECONDS",
@@ -65,7 +66,9 @@ def run(args) -> int:
         Catalog.open(catalog)  # a bad catalogue is an error now, not at the first pair
     from .solve import calibration_kwargs
 
-    solve_kwargs = calibration_kwargs(args)
+    from .solve import session_kwargs
+
+    solve_kwargs = {**calibration_kwargs(args), **session_kwargs(args)}
     if getattr(args, "eop", None):
         solve_kwargs["eop_file"] = args.eop
     if getattr(args, "allow_eop_extrapolation", False):

@@ -1,0 +1,302 @@
+"""No confident wrong answer (issue 13): the honest σ for any number of pairs, per axis; missing
+or wrong tilt readings; frames of several set-ups; implausible header positions.
+
+Each case ends in a clear refusal or a result within 3σ of the simulator's truth."""
+import json
+import math
+import shutil
+
+import numpy as np
+import pytest
+from astropy.io import fits
+
+from dzc.cli import main
+from dzc.errors import SolveError
+from dzc.simulate import SimConfig, simulate_session
+from dzc.solve import solve_session, solve_sessions
+from dzc.zenith import (
+    MODEL_FLOOR_ARCSEC, PRIOR_DOF, PRIOR_PAIR_SIGMA_ARCSEC, check_tilt_readings, honest_factor, honest_sigma, tilt_gain,
+    within_pair_residuals,
+)
+
+
+def err_arcsec(result: dict, truth: dict) -> tuple[float, float]:
+    dlat = (result["astronomical_latitude_deg"] - truth["astronomical_latitude_deg"]) * 3600
+    dlon = ((result["astronomical_longitude_deg"] - truth["astronomical_longitude_deg"] + 180) % 360 - 180) * 3600
+    return dlat, dlon * math.cos(math.radians(truth["astronomical_latitude_deg"]))
+
+
+def within_3_sigma(r: dict, truth: dict) -> bool:
+    e_lat, e_lon = err_arcsec(r, truth)
+    return abs(e_lat) < 3 * r["sigma_latitude_arcsec"] and abs(e_lon) < 3 * r["sigma_longitude_arcsec"]
+
+
+# --------------------------------------------------------------------------- the model alone
+
+def _draw(rng, n, s_lat, s_lon):
+    """n pairs' errors (lat, lon) and their within-pair counterparts, as the frames make them."""
+    e = rng.normal(0, 1, (n, 2)) * [s_lat, s_lon]
+    w = rng.normal(0, 1, (n, 2)) * [s_lat, s_lon]
+    w = w - w.mean(axis=0) if n > 1 else w * 0          # a common pixel is fitted
+    return e, w
+
+
+@pytest.mark.parametrize("s_lat,s_lon", [(0.18, 0.18), (0.18, 0.7)])   # 0.7": 80 ms timing jitter at 34°
+def test_honest_sigma_covers_for_any_number_of_pairs(s_lat, s_lon):
+    rng = np.random.default_rng(3)
+    for n in (1, 2, 3, 4, 8, 16):
+        z, sig = [], []
+        err = []
+        for _ in range(1500):
+            e, w = _draw(rng, n, s_lat, s_lon)
+            m = e.mean(axis=0)
+            u = honest_sigma(e - m, w if n > 1 else None, np.full((n, 2), 0.01))
+            s = np.array([u.sigma_lat_arcsec, u.sigma_lon_arcsec])
+            z.append(m / s)
+            sig.append(s)
+            err.append(m)
+        z, sig, err = np.array(z), np.array(sig), np.array(err)
+        beyond3 = np.mean(np.abs(z) > 3, axis=0)
+        assert (beyond3 <= 0.01).all(), (n, beyond3)
+        if n >= 4:   # honest, not by being huge (per axis, 6 dof: Student's t alone is 1.6)
+            ratio = sig.mean(axis=0) / np.sqrt(np.mean(err ** 2, axis=0))
+            assert (ratio <= (1.5 if s_lat == s_lon else 1.7)).all(), (n, ratio)
+
+
+def test_honest_sigma_is_continuous_and_per_axis():
+    # one pair: the prior with its dof, formal σ added
+    u = honest_sigma(np.zeros((1, 2)), None, np.array([[0.01, 0.01]]))
+    exp = math.sqrt(PRIOR_PAIR_SIGMA_ARCSEC ** 2 + 0.01 ** 2) * honest_factor(PRIOR_DOF)
+    assert u.sigma_lat_arcsec == pytest.approx(math.hypot(exp, MODEL_FLOOR_ARCSEC), rel=1e-9)
+    assert u.n_pairs == 1 and not u.pooled
+    # a much noisier longitude (timing errors): not pooled, σ per axis
+    rng = np.random.default_rng(1)
+    e, w = _draw(rng, 8, 0.1, 0.9)
+    u = honest_sigma(e - e.mean(0), w, np.full((8, 2), 0.01))
+    assert not u.pooled and u.sigma_arcsec is None
+    assert u.sigma_lon_arcsec > 3 * u.sigma_lat_arcsec
+    # equal axes: pooled, one σ for both
+    e, w = _draw(rng, 8, 0.2, 0.2)
+    u = honest_sigma(e - e.mean(0), w, np.full((8, 2), 0.01))
+    if u.pooled:
+        assert u.sigma_lat_arcsec == u.sigma_lon_arcsec == u.sigma_arcsec
+    # noise-free pairs: never below the model floor; an assumed level is not averaged down
+    u = honest_sigma(np.zeros((16, 2)), np.zeros((16, 2)), np.full((16, 2), 1e-5), systematic_arcsec=(2.0, 2.0))
+    assert u.sigma_lat_arcsec >= 2.0 and u.sigma_lon_arcsec >= 2.0
+    u = honest_sigma(np.zeros((16, 2)), np.zeros((16, 2)), np.full((16, 2), 1e-5))
+    assert u.sigma_lat_arcsec >= MODEL_FLOOR_ARCSEC
+
+
+def test_within_pair_residuals_measure_the_pair_variance():
+    """The axis pixels' scatter, mapped to the sky, has the variance of the pairs' axis errors."""
+    rng = np.random.default_rng(7)
+    scale = 12.4 / 206264.8
+    out = []
+    for _ in range(300):
+        M, P = [], []
+        for k in range(8):
+            a = math.radians(45 * (k % 4))
+            R = scale * np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]])
+            d = rng.normal(0, 0.2 / 206264.8, 2)         # (δd_j − δd_i)/2 on the sky
+            M.append(R)
+            P.append(np.array([500.0, 480.0]) + np.linalg.solve(R, d))
+        r = within_pair_residuals(M, P) * 206264.8
+        out.append(np.sum(r ** 2, axis=0) / 7)
+    assert np.sqrt(np.mean(out, axis=0)) == pytest.approx([0.2, 0.2], rel=0.05)
+
+
+def test_tilt_check_sees_a_reversed_sign_and_a_stuck_meter():
+    rng = np.random.default_rng(5)
+    scale = 12.4 / 206264.8
+    n = 8
+    M = [scale * np.eye(2) * (1 if k % 2 else -1) for k in range(n)]
+    t = rng.normal(0, 0.3, (n, 2)) / 206264.8          # the pairs' mean tilts (they wobble)
+    v = rng.normal(0, 0.3, (n, 2)) / 206264.8          # half the tilt differences within the pairs
+    noise = lambda: rng.normal(0, 0.05, (n, 2)) / 206264.8  # noqa: E731
+    A = t + noise()                                     # the astrometric axis follows the true tilt
+    P = np.array([np.linalg.solve(M[k], -v[k] + noise()[k]) for k in range(n)]) + 500.0
+    g, sg, dof = tilt_gain(A, t, M, P, v)
+    assert g == pytest.approx(1.0, abs=0.15) and check_tilt_readings(rng.normal(0, 1, (16, 2)), g, sg, dof).ok
+    g, sg, dof = tilt_gain(A, -t, M, P, -v)           # readings with the sign reversed
+    chk = check_tilt_readings(rng.normal(0, 1, (16, 2)), g, sg, dof)
+    assert g == pytest.approx(-1.0, abs=0.15) and not chk.ok and "reversed sign" in chk.reason
+    chk = check_tilt_readings(np.tile([1.2, -0.4], (16, 1)), None, None, 0)
+    assert not chk.ok and "stuck" in chk.reason
+
+
+# --------------------------------------------------------------------------- rendered sessions
+
+@pytest.fixture(scope="module")
+def session(tmp_path_factory):
+    """A realistic small-preset session with the typical detector defects."""
+    d = tmp_path_factory.mktemp("honest")
+    truth = simulate_session(d, SimConfig.preset("small", seed=21, defects="typical", xi_arcsec=3.0, eta_arcsec=-4.0))
+    return d, truth
+
+
+def _copy(src, dst, edit=None, names=None):
+    dst.mkdir(parents=True, exist_ok=True)
+    for p in sorted(src.glob("frame_*.fits")):
+        if names is not None and p.name not in names:
+            continue
+        q = dst / p.name
+        shutil.copy(p, q)
+        if edit is not None:
+            with fits.open(q, mode="update") as hdul:
+                edit(hdul[0].header)
+    return dst
+
+
+def test_one_pair_is_honest(session, tmp_path):
+    d, truth = session
+    files = [str(d / "frame_011.fits"), str(d / "frame_015.fits")]
+    r = solve_session(files, workers=1).to_dict()
+    assert r["pairs_used"] == 1 and within_3_sigma(r, truth)
+    # the a-priori per-pair σ with its 2.5 dof: no formal 0.015" any more
+    assert r["sigma_latitude_arcsec"] > 0.5 and r["uncertainty"]["pairs"] == 1
+    assert any("only 1 opposite pair" in w for w in r["warnings"])
+
+
+def test_two_and_three_pairs_are_honest(session):
+    d, truth = session
+    for names in (["frame_000.fits", "frame_004.fits", "frame_001.fits", "frame_005.fits"],
+                  ["frame_008.fits", "frame_012.fits", "frame_009.fits", "frame_013.fits", "frame_010.fits", "frame_014.fits"]):
+        r = solve_session([str(d / n) for n in names], workers=1).to_dict()
+        assert within_3_sigma(r, truth), (names, err_arcsec(r, truth), r["sigma_latitude_arcsec"])
+
+
+def test_full_session_sigma_is_measured(session):
+    d, truth = session
+    r = solve_session(d, workers=1).to_dict()
+    assert within_3_sigma(r, truth)
+    u = r["uncertainty"]
+    # both estimates of the per-pair scatter are there, each with 7 dof, and they agree
+    assert u["between_pairs"]["dof"] == 7 and u["within_pairs"]["dof"] == 7
+    for ax in ("latitude", "longitude"):
+        b, w = u["between_pairs"][f"s_{ax}_arcsec"], u["within_pairs"][f"s_{ax}_arcsec"]
+        assert 0.3 < b / w < 3.0
+    # realistic image motion (0.25" per frame): σ is neither formal nor huge
+    assert 0.03 < r["sigma_latitude_arcsec"] < 0.2
+    assert r["tilt"]["check"]["ok"] and r["tilt"]["source"] == "header"
+
+
+def test_missing_tilt_refuses_or_counts_the_assumed_level(session, tmp_path):
+    d, truth = session
+
+    def strip(h):
+        del h["TILTX"], h["TILTY"]
+
+    s = _copy(d, tmp_path / "notilt", strip)
+    with pytest.raises(SolveError, match="no TILTX/TILTY.*--assume-level"):
+        solve_session(s, workers=1)
+    assert main(["solve", str(s), "-o", str(tmp_path / "r.json")]) == 2
+    assert not (tmp_path / "r.json").exists()
+    r = solve_session(s, workers=1, assume_level_arcsec=5.0).to_dict()
+    # the axis is 4.7" off the plumb line: inside the assumed 5" (σ per axis)
+    assert r["sigma_latitude_arcsec"] >= 5.0 and within_3_sigma(r, truth)
+    assert r["tilt"]["source"] == "assumed level" and r["tilt"]["pairs_corrected"] == 0
+
+
+@pytest.mark.parametrize("kind", ["reversed", "stuck"])
+def test_wrong_tilt_readings_are_caught(session, tmp_path, kind):
+    d, truth = session
+
+    def edit(h):
+        if kind == "reversed":
+            h["TILTX"], h["TILTY"] = -h["TILTX"], -h["TILTY"]
+        else:
+            h["TILTX"], h["TILTY"] = 1.25, -0.5
+
+    s = _copy(d, tmp_path / kind, edit)
+    with pytest.raises(SolveError, match="reversed sign" if kind == "reversed" else "stuck"):
+        solve_session(s, workers=1)
+    r = solve_session(s, workers=1, assume_level_arcsec=6.0).to_dict()
+    assert within_3_sigma(r, truth) and not r["tilt"]["check"]["ok"]
+    assert any("tilt readings not used" in w for w in r["warnings"])
+
+
+def test_two_nights_in_one_folder_are_two_sessions(session, tmp_path):
+    d, truth1 = session
+    both = _copy(d, tmp_path / "both")
+    d2 = tmp_path / "night2"
+    truth2 = simulate_session(d2, SimConfig.preset("small", seed=22, defects="typical", xi_arcsec=10.0, eta_arcsec=2.0,
+                                                   start_utc="2025-10-16T15:00:00.000"))
+    for p in sorted(d2.glob("frame_*.fits")):
+        shutil.copy(p, both / p.name.replace("frame_", "night2_"))
+    with pytest.raises(SolveError, match=r"form 2 sessions.*gap of 2\d.\d h"):
+        solve_session(both, workers=1)
+    res = solve_sessions(both, workers=1)
+    assert [r.data["part"]["index"] for r in res] == [1, 2]
+    for r, t in zip(res, (truth1, truth2)):
+        d_ = r.to_dict()
+        assert d_["part"]["frames"] == 16 and within_3_sigma(d_, t)
+        assert d_["xi_arcsec"] == pytest.approx(t["xi_arcsec"], abs=3 * d_["sigma_latitude_arcsec"])
+        assert any("form 2 sessions" in w for w in d_["warnings"])
+    # the CLI solves each and says so; --one-session refuses
+    out = tmp_path / "res.json"
+    assert main(["solve", str(both), "-o", str(out), "--quiet"]) == 0
+    assert (tmp_path / "res-1.json").exists() and (tmp_path / "res-2.json").exists() and not out.exists()
+    assert main(["solve", str(both), "-o", str(out), "--one-session"]) == 2
+    # a --max-gap longer than the gap joins them (the user's choice)
+    one = solve_sessions(both, workers=1, max_gap_s=30 * 3600)
+    assert len(one) == 1 and one[0].data["part"]["of"] == 1
+
+
+def test_axis_pixel_jump_splits(tmp_path):
+    a = tmp_path / "a"
+    b = tmp_path / "b"
+    base = dict(seed=31, xi_arcsec=3.0, eta_arcsec=-4.0, image_motion_arcsec=0.1)
+    ta = simulate_session(a, SimConfig.preset("small", **base))
+    tb = simulate_session(b, SimConfig.preset("small", **{**base, "seed": 32}, optical_offset_x_arcmin=4.5,
+                                              start_utc="2025-10-15T14:06:00.000"))
+    both = _copy(a, tmp_path / "both")
+    for p in sorted(b.glob("frame_*.fits")):
+        shutil.copy(p, both / p.name.replace("frame_", "later_"))
+    res = solve_sessions(both, workers=1)
+    assert len(res) == 2
+    assert "pixel jumps" in res[1].data["part"]["begins"]
+    for r, t in zip(res, (ta, tb)):
+        assert within_3_sigma(r.to_dict(), t)
+
+
+def test_header_position_two_degrees_off(session, tmp_path):
+    d, truth = session
+
+    def shift(h):
+        h["SITELAT"] = h["SITELAT"] + 2.0
+
+    s = _copy(d, tmp_path / "off", shift)
+    r = solve_session(s, workers=1).to_dict()
+    assert r["xi_arcsec"] is None and r["eta_arcsec"] is None
+    assert within_3_sigma(r, truth)
+    assert any("not reported" in w and "SITELAT" in w for w in r["warnings"])
+
+
+def test_max_deflection_option(session, tmp_path):
+    d, truth = session
+    r = solve_session(d, workers=1, max_deflection_arcsec=3.5).to_dict()   # |η| = 4" here
+    assert r["xi_arcsec"] is None and any("--max-deflection" in w for w in r["warnings"])
+
+
+def test_timing_jitter_gives_a_larger_longitude_sigma(tmp_path):
+    d = tmp_path / "jitter"
+    truth = simulate_session(d, SimConfig.preset("small", seed=41, n_frames=32, timing_jitter_s=0.08,
+                                                 image_motion_arcsec=0.1))
+    r = solve_session(d, workers=1).to_dict()
+    assert within_3_sigma(r, truth)
+    assert r["sigma_longitude_arcsec"] > 2 * r["sigma_latitude_arcsec"] and r["sigma_arcsec"] is None
+    assert any("latitude and longitude" in w for w in r["warnings"])
+    # a long occupation: the per-cycle time series
+    assert len(r["cycles"]) == 2 and all(c["pairs_used"] >= 7 for c in r["cycles"])
+    for c in r["cycles"]:
+        assert within_3_sigma(c, truth)
+
+
+def test_noise_free_sigma_has_a_floor(tmp_path):
+    d = tmp_path / "clean"
+    truth = simulate_session(d, SimConfig.preset("small", seed=11, noise_free=True, image_motion_arcsec=0.0,
+                                                 axis_wobble_arcsec=0.0, tilt_noise_arcsec=0.0, distortion_corner_px=0.0,
+                                                 faint_mag_max=10.0))
+    r = solve_session(d, workers=1).to_dict()
+    assert r["sigma_latitude_arcsec"] >= MODEL_FLOOR_ARCSEC and within_3_sigma(r, truth)
+    json.dumps(r)
