@@ -864,6 +864,30 @@ def _e(v: Any) -> str:
     return html.escape("" if v is None else str(v))
 
 
+def _sigma_explained(result: dict) -> str:
+    """One paragraph: how the σ per axis was found (docs/method.md §8)."""
+    u = result.get("uncertainty")
+    if not isinstance(u, dict):   # results of dzc < 0.2
+        return (f"scatter of the pairs {_fmt(result.get('scatter_sigma_latitude_arcsec'))}″ / "
+                f"{_fmt(result.get('scatter_sigma_longitude_arcsec'))}″, formal "
+                f"{_fmt(result.get('formal_sigma_latitude_arcsec'))}″ / {_fmt(result.get('formal_sigma_longitude_arcsec'))}″ "
+                "(latitude / longitude)")
+    b, w = u.get("between_pairs") or {}, u.get("within_pairs") or {}
+    txt = (f"σ per axis (latitude / longitude) from {u.get('pairs')} pair(s): one pair's σ estimated at "
+           f"{_fmt(u.get('pair_sigma_latitude_arcsec'))}″ / {_fmt(u.get('pair_sigma_longitude_arcsec'))}″ from the "
+           f"pairs' scatter ({_fmt(b.get('s_latitude_arcsec'))}″ / {_fmt(b.get('s_longitude_arcsec'))}″, {b.get('dof', 0)} dof), "
+           f"the scatter of their axis pixels ({_fmt(w.get('s_latitude_arcsec'))}″ / {_fmt(w.get('s_longitude_arcsec'))}″, "
+           f"{w.get('dof', 0)} dof) and the a-priori {_fmt(u.get('prior_pair_sigma_arcsec'), '.2f')}″ worth "
+           f"{_fmt(u.get('prior_dof'), 'g')} pairs; Student's t for {_fmt(u.get('dof_latitude'), '.0f')} / "
+           f"{_fmt(u.get('dof_longitude'), '.0f')} dof makes ±3σ a 99.73 % interval; formal σ "
+           f"{_fmt(u.get('formal_sigma_latitude_arcsec'))}″ / {_fmt(u.get('formal_sigma_longitude_arcsec'))}″; floor "
+           f"{_fmt(u.get('floor_arcsec'))}″")
+    if _num(u.get("systematic_latitude_arcsec"), 0.0) > 0:
+        txt += f"; assumed level {_fmt(u.get('systematic_latitude_arcsec'), 'g')}″ per axis (no tilt readings)"
+    txt += "; axes pooled (they agree)" if u.get("pooled") else "; axes separate"
+    return txt
+
+
 def _summary_html(result: dict) -> str:
     lat, lon = float(result["astronomical_latitude_deg"]), float(result["astronomical_longitude_deg"])
     s_lat, s_lon = _num(result.get("sigma_latitude_arcsec")), _num(result.get("sigma_longitude_arcsec"))
@@ -891,10 +915,7 @@ def _summary_html(result: dict) -> str:
         out.append(f'<tr><td class="l">{_e(name)}</td><td class="big">{_e(v)}</td><td class="big">{_e(dms)}</td>'
                    f'<td>{_e(sig)}</td></tr>')
     out.append("</table>")
-    sc = (f"scatter of the pairs {_fmt(result.get('scatter_sigma_latitude_arcsec'))}″ / "
-          f"{_fmt(result.get('scatter_sigma_longitude_arcsec'))}″, formal "
-          f"{_fmt(result.get('formal_sigma_latitude_arcsec'))}″ / {_fmt(result.get('formal_sigma_longitude_arcsec'))}″ "
-          "(latitude / longitude); the σ above is the larger of the two")
+    sc = _sigma_explained(result)
     details = [
         ("Pairs used", f"{n_used} of {len(pairs)} opposite pairs"),
         ("Frames", f"{n_ok} of {len(frames)} used" if frames else "—"),
