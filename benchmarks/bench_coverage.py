@@ -1,0 +1,145 @@
+"""Coverage of dzc's σ: is the truth within ±3σ as often as σ says, for 1 to 16 pairs?
+
+Renders realistic sessions (``dzc.simulate``, the small preset with the typical detector
+defects, two 16-frame cycles = 16 opposite pairs), solves each once (the per-frame work kept in
+a cache), then solves disjoint subsets of its pairs: 16 single pairs, 8 × 2, 5 × 3, 4 × 4,
+2 × 8 and 1 × 16 pairs per session.  Scenarios: the realistic preset (image motion 0.25" per
+frame, axis wobble 0.3", tiltmeter noise 0.05"), 80 ms timing jitter per frame, anisotropic
+image motion (0.5" east, 0.12" north), few stars (catalogue stars to G = 7.5 only).
+
+Printed per scenario and pair count: samples, the fraction of errors beyond 2σ and 3σ per
+axis, the RMS of error/σ, and mean σ / RMS error.  Targets (issue 13): beyond 3σ ≤ 1 % for
+every pair count; mean σ ≤ 1.5 × the RMS error for ≥ 4 pairs.
+
+    python benchmarks/bench_coverage.py                  # 12 sessions per scenario (~40 min on 2 cores)
+    python benchmarks/bench_coverage.py --sessions 3 --scenarios realistic timing
+    python benchmarks/bench_coverage.py --json coverage.json
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import tempfile
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from pathlib import Path
+
+import numpy as np
+
+SCENARIOS = {
+    "realistic": {},
+    "timing": {"timing_jitter_s": 0.08},
+    "anisotropic": {"image_motion_east_arcsec": 0.5, "image_motion_north_arcsec": 0.12},
+    "few-stars": {"catalog_mag_max": 7.5, "faint_mag_max": 9.0},
+}
+PAIR_COUNTS = (1, 2, 3, 4, 8, 16)
+
+
+def run_session(scenario: str, seed: int, workdir: str) -> list[dict]:
+    """Render one session, solve it and its pair subsets; return one record per subset."""
+    os.environ.setdefault("DZC_DEFECTS_DIR", str(Path(workdir) / "defects"))
+    from dzc.errors import DzcError
+    from dzc.frames import read_session
+    from dzc.simulate import SimConfig, simulate_session
+    from dzc.solve import solve_session
+
+    rng = np.random.default_rng(seed)
+    cfg = SimConfig.preset("small", defects="typical", n_frames=32, seed=seed,
+                           xi_arcsec=float(rng.uniform(-20, 20)), eta_arcsec=float(rng.uniform(-20, 20)),
+                           **SCENARIOS[scenario])
+    out = Path(workdir) / f"{scenario}-{seed}"
+    simulate_session(out, cfg, overwrite=True)
+    truth = json.loads((out / "truth.json").read_text())
+    lat_t, lon_t = truth["astronomical_latitude_deg"], truth["astronomical_longitude_deg"]
+    cache: dict = {}
+    full = solve_session(out, cache=cache, workers=1)
+    dmap = full.defect_map
+    sess = read_session(out)
+    pairs = sorted(sess.pairs, key=lambda ij: sess.frames[ij[0]].t_mid.jd)
+    recs = []
+    for n in PAIR_COUNTS:
+        for g in range(len(pairs) // n):
+            grp = pairs[g * n:(g + 1) * n]
+            files = sorted({str(sess.frames[k].path) for ij in grp for k in ij})
+            try:
+                r = solve_session(files, cache=cache, workers=1, defect_map=dmap).to_dict()
+            except DzcError as exc:
+                recs.append({"scenario": scenario, "seed": seed, "n": n, "refused": exc.message})
+                continue
+            e_lat = (r["astronomical_latitude_deg"] - lat_t) * 3600.0
+            e_lon = ((r["astronomical_longitude_deg"] - lon_t + 180) % 360 - 180) * 3600.0 * math.cos(math.radians(lat_t))
+            recs.append({"scenario": scenario, "seed": seed, "n": n, "pairs_used": r["pairs_used"],
+                         "err_lat": e_lat, "err_lon": e_lon,
+                         "sig_lat": r["sigma_latitude_arcsec"], "sig_lon": r["sigma_longitude_arcsec"],
+                         "pooled": r["uncertainty"]["pooled"], "tilt_ok": r["tilt"]["check"]["ok"]})
+    import shutil
+
+    shutil.rmtree(out, ignore_errors=True)
+    return recs
+
+
+def table(recs: list[dict]) -> tuple[str, bool]:
+    lines = []
+    ok_all = True
+    hdr = (f"{'scenario':12s} {'pairs':>5s} {'n':>4s} {'>2σ lat':>8s} {'>2σ lon':>8s} {'>3σ lat':>8s} {'>3σ lon':>8s} "
+           f"{'rms e/σ lat':>11s} {'rms e/σ lon':>11s} {'σ/rms lat':>9s} {'σ/rms lon':>9s} {'refused':>7s}  target")
+    lines.append(hdr)
+    lines.append("-" * len(hdr))
+    for sc in SCENARIOS:
+        for n in PAIR_COUNTS:
+            rs = [r for r in recs if r["scenario"] == sc and r["n"] == n and "err_lat" in r]
+            nref = sum(1 for r in recs if r["scenario"] == sc and r["n"] == n and "refused" in r)
+            if not rs:
+                continue
+            el, eo = np.array([r["err_lat"] for r in rs]), np.array([r["err_lon"] for r in rs])
+            sl, so = np.array([r["sig_lat"] for r in rs]), np.array([r["sig_lon"] for r in rs])
+            zl, zo = el / sl, eo / so
+            b2l, b2o = np.mean(np.abs(zl) > 2) * 100, np.mean(np.abs(zo) > 2) * 100
+            b3l, b3o = np.mean(np.abs(zl) > 3) * 100, np.mean(np.abs(zo) > 3) * 100
+            rl, ro = math.sqrt(np.mean(zl ** 2)), math.sqrt(np.mean(zo ** 2))
+            ql, qo = np.mean(sl) / math.sqrt(np.mean(el ** 2)), np.mean(so) / math.sqrt(np.mean(eo ** 2))
+            ok = b3l <= 1.0 and b3o <= 1.0 and (n < 4 or (ql <= 1.5 and qo <= 1.5))
+            ok_all &= ok
+            lines.append(f"{sc:12s} {n:5d} {len(rs):4d} {b2l:7.1f}% {b2o:7.1f}% {b3l:7.1f}% {b3o:7.1f}% "
+                         f"{rl:11.2f} {ro:11.2f} {ql:9.2f} {qo:9.2f} {nref:7d}  {'met' if ok else 'MISSED'}")
+    return "\n".join(lines), ok_all
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--sessions", type=int, default=12, help="sessions per scenario (default 12)")
+    ap.add_argument("--scenarios", nargs="+", default=list(SCENARIOS), choices=list(SCENARIOS))
+    ap.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
+    ap.add_argument("--seed", type=int, default=1000)
+    ap.add_argument("--json", help="write every subset's record here")
+    args = ap.parse_args(argv)
+    t0 = time.perf_counter()
+    recs: list[dict] = []
+    with tempfile.TemporaryDirectory(prefix="dzc-coverage-") as tmp:
+        os.environ["DZC_DEFECTS_DIR"] = str(Path(tmp) / "defects")
+        jobs = [(sc, args.seed + k) for sc in args.scenarios for k in range(args.sessions)]
+        with ProcessPoolExecutor(max_workers=args.workers) as ex:
+            futs = {ex.submit(run_session, sc, seed, tmp): (sc, seed) for sc, seed in jobs}
+            for k, fut in enumerate(as_completed(futs), 1):
+                sc, seed = futs[fut]
+                try:
+                    recs += fut.result()
+                except Exception as exc:  # a session that cannot be rendered or solved at all
+                    print(f"session {sc} seed {seed}: {type(exc).__name__}: {exc}", file=sys.stderr)
+                print(f"[{k}/{len(jobs)}] {sc} seed {seed}  ({time.perf_counter() - t0:.0f} s)", file=sys.stderr, flush=True)
+    txt, ok = table(recs)
+    print(f"coverage of σ: {args.sessions} sessions of 16 pairs per scenario, small preset with typical defects "
+          f"({time.perf_counter() - t0:.0f} s)")
+    print(txt)
+    print("targets: beyond 3σ <= 1 % for every pair count; mean σ <= 1.5 x RMS error for >= 4 pairs: "
+          + ("all met" if ok else "NOT all met"))
+    if args.json:
+        Path(args.json).write_text(json.dumps(recs, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
