@@ -300,3 +300,17 @@ def test_noise_free_sigma_has_a_floor(tmp_path):
     r = solve_session(d, workers=1).to_dict()
     assert r["sigma_latitude_arcsec"] >= MODEL_FLOOR_ARCSEC and within_3_sigma(r, truth)
     json.dumps(r)
+
+
+def test_a_stray_frame_after_a_gap_is_not_a_session(session, tmp_path):
+    d, truth = session
+    s = _copy(d, tmp_path / "stray")
+
+    def later(h):
+        h["DATE-OBS"] = "2025-10-15T15:30:00.000"
+
+    _copy(d, tmp_path / "stray_src", later, names={"frame_000.fits"})
+    shutil.copy(tmp_path / "stray_src" / "frame_000.fits", s / "frame_099.fits")
+    r = solve_session(s, workers=1).to_dict()
+    assert r["part"]["of"] == 1 and r["part"]["frames"] == 16 and within_3_sigma(r, truth)
+    assert any("frame_099.fits not used" in w for w in r["warnings"])

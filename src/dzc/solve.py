@@ -824,12 +824,13 @@ def solve_sessions(source, *, catalog: str | None = None, plate_model: str = "af
     index = {id(f): k for k, f in enumerate(full.frames)}
     todo = [(sess, why) for sess, why in sessions_of(full, max_gap_s=settings.max_gap_s)]
     done: list[tuple[Session, str | None, SessionResult | DzcError]] = []
+    strays: list[str] = []
     while todo:
         sess, why = todo.pop(0)
         works = [works_all[index[id(f)]] for f in sess.frames]
-        if not sess.pairs:
-            done.append((sess, why, SolveError(f"{len(sess.frames)} frame(s) from {sess.frames[0].name} without an "
-                                               "opposite pair", sess.frames[0].path)))
+        if not sess.pairs:   # stray frames (a test exposure after a gap): not a session of their own
+            strays.append(f"{len(sess.frames)} frame(s) from {sess.frames[0].name} not used: no opposite pair among "
+                          f"them{' (after ' + why + ')' if why else ''}")
             continue
         try:
             res, jump = _solve_part(source, sess, works, settings, dmap, cat, eop, t_start, t_stage1)
@@ -845,6 +846,11 @@ def solve_sessions(source, *, catalog: str | None = None, plate_model: str = "af
         done.append((sess, why, res))
     done.sort(key=lambda d: d[0].frames[0].t_mid.jd)
     results = [d[2] for d in done if isinstance(d[2], SessionResult)]
+    if not done:
+        raise SolveError("no opposite pair: no two frames of one set-up whose ROTATANG differ by 180 deg (+-2)",
+                         Path(source) if isinstance(source, (str, os.PathLike)) else full.frames[0].path)
+    for r in results:
+        r.data["warnings"][:0] = strays
     if not results:
         raise done[0][2] if len(done) == 1 else SolveError(
             f"none of the {len(done)} sessions in these frames could be solved; the first: {done[0][2].message}",
