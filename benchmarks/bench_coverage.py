@@ -47,7 +47,12 @@ def run_session(scenario: str, seed: int, workdir: str) -> list[dict]:
     from dzc.solve import solve_session
 
     rng = np.random.default_rng(seed)
-    cfg = SimConfig.preset("small", defects="typical", n_frames=32, seed=seed,
+    from astropy.time import Time
+    import astropy.units as u
+
+    # each session at another sidereal time: another star field (67 min apart)
+    start = (Time("2025-10-15T14:00:00", scale="utc") + (seed % 1000) * 67 * u.min).isot[:23]
+    cfg = SimConfig.preset("small", defects="typical", n_frames=32, seed=seed, start_utc=start,
                            xi_arcsec=float(rng.uniform(-20, 20)), eta_arcsec=float(rng.uniform(-20, 20)),
                            **SCENARIOS[scenario])
     out = Path(workdir) / f"{scenario}-{seed}"

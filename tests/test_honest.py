@@ -242,19 +242,22 @@ def test_two_nights_in_one_folder_are_two_sessions(session, tmp_path):
     assert len(one) == 1 and one[0].data["part"]["of"] == 1
 
 
-def test_axis_pixel_jump_splits(tmp_path):
+@pytest.mark.parametrize("change,why", [({"optical_offset_x_arcmin": 4.5}, "pixel jumps"),
+                                        ({"tilt_zero_x_arcsec": 6.5}, "zero offset jumps")])
+def test_a_changed_set_up_without_a_gap_splits(tmp_path, change, why):
+    """The camera moved in its mount, or the tiltmeter was re-zeroed, between two cycles."""
     a = tmp_path / "a"
     b = tmp_path / "b"
     base = dict(seed=31, xi_arcsec=3.0, eta_arcsec=-4.0, image_motion_arcsec=0.1)
     ta = simulate_session(a, SimConfig.preset("small", **base))
-    tb = simulate_session(b, SimConfig.preset("small", **{**base, "seed": 32}, optical_offset_x_arcmin=4.5,
+    tb = simulate_session(b, SimConfig.preset("small", **{**base, "seed": 32}, **change,
                                               start_utc="2025-10-15T14:06:00.000"))
     both = _copy(a, tmp_path / "both")
     for p in sorted(b.glob("frame_*.fits")):
         shutil.copy(p, both / p.name.replace("frame_", "later_"))
     res = solve_sessions(both, workers=1)
     assert len(res) == 2
-    assert "pixel jumps" in res[1].data["part"]["begins"]
+    assert why in res[1].data["part"]["begins"] and res[1].data["part"]["first_frame"] == "later_000.fits"
     for r, t in zip(res, (ta, tb)):
         assert within_3_sigma(r.to_dict(), t)
 

@@ -52,6 +52,8 @@ CYCLE_PAIRS = 8
 #: the axis pixel jumps (the camera was re-mounted or moved in its mount) when consecutive pairs'
 #: axis pixels differ by more than this and 10 times their scatter: the frames are split there
 AXIS_JUMP_PX = 2.0
+#: ... likewise the tiltmeter's zero offset (half the sum of a pair's readings), arcsec
+TILT_ZERO_JUMP_ARCSEC = 2.0
 
 
 @dataclass(frozen=True)
@@ -1028,26 +1030,44 @@ def _tilt_check(rows: list[dict], works, pairs_ij):
     return check_tilt_readings(tilts, g, sg, dof)
 
 
-def _axis_jump(rows: list[dict], pairs_ij, works):
-    """Where the pairs' axis pixel jumps (time order): ``(first frame of the new part, why)`` or None."""
-    if len(rows) < 4:
-        return None
-    P = np.array([r["_p"] for r in rows])
-    order = np.argsort([works[i].info.t_mid.jd for i, _ in pairs_ij])
-    P = P[order]
-    best = None   # the change point: the split with the least scatter of both sides about their medians
+def _change_point(P: np.ndarray, min_step: float):
+    """The split of a time-ordered series of 2-vectors with the least scatter of both sides about
+    their medians: ``(step between the medians, index of the first of the right side)``, or None
+    when the step is not above ``min_step`` and 10 times the scatter."""
+    best = None
     for s in range(2, len(P) - 1):
         L, R = P[:s], P[s:]
         mL, mR = np.median(L, axis=0), np.median(R, axis=0)
         res = np.r_[np.hypot(*(L - mL).T), np.hypot(*(R - mR).T)]
         cost = float(res.sum())
         if best is None or cost < best[2]:
-            best = (float(np.hypot(*(mL - mR))), s, cost, 1.4826 * float(np.median(res)) + 1e-6)
-    if best is None or best[0] <= max(AXIS_JUMP_PX, 10.0 * best[3]):
+            best = (float(np.hypot(*(mL - mR))), s, cost, 1.4826 * float(np.median(res)) + 1e-9)
+    if best is None or best[0] <= max(min_step, 10.0 * best[3]):
         return None
-    d, s = best[0], best[1]
-    first = works[pairs_ij[order[s]][0]].info      # the new part begins with the first pair after the jump
-    return first, f"the rotation axis' pixel jumps by {d:.1f} px at {first.name} (the camera moved in its mount)"
+    return best[0], best[1]
+
+
+def _axis_jump(rows: list[dict], pairs_ij, works):
+    """Where the set-up changes within the pairs (time order): the rotation axis' pixel jumps (the
+    camera moved in its mount) or the tiltmeter's zero offset jumps (half the sum of a pair's
+    readings; the meter was re-mounted or re-zeroed).  ``(first frame of the new part, why)`` or None."""
+    if len(rows) < 4:
+        return None
+    order = np.argsort([works[i].info.t_mid.jd for i, _ in pairs_ij])
+    P = np.array([r["_p"] for r in rows])[order]
+    cp = _change_point(P, AXIS_JUMP_PX)
+    if cp is not None:
+        first = works[pairs_ij[order[cp[1]]][0]].info      # the new part begins with the first pair after the jump
+        return first, f"the rotation axis' pixel jumps by {cp[0]:.1f} px at {first.name} (the camera moved in its mount)"
+    infos = [(works[i].info, works[j].info) for i, j in pairs_ij]
+    if all(a.has_tilt and b.has_tilt for a, b in infos):
+        Z = np.array([[(a.tilt_x_arcsec + b.tilt_x_arcsec) / 2, (a.tilt_y_arcsec + b.tilt_y_arcsec) / 2]
+                      for a, b in infos])[order]
+        cp = _change_point(Z, TILT_ZERO_JUMP_ARCSEC)
+        if cp is not None:
+            first = works[pairs_ij[order[cp[1]]][0]].info
+            return first, f"the tiltmeter's zero offset jumps by {cp[0]:.1f}\" at {first.name} (re-mounted or re-zeroed)"
+    return None
 
 
 def _cycles(rows: list[dict], used: np.ndarray, settings: SolveSettings, systematic: float) -> list[dict]:
