@@ -1149,7 +1149,7 @@ def _solve_part(source, session: Session, works: list[FrameWork], settings: Solv
     if not unc.pooled and unc.anisotropy_p is not None:
         warnings.append(f"the pairs scatter differently in latitude and longitude (F-test p = {unc.anisotropy_p:.3f}): "
                         "σ per axis (timing errors show in longitude only)")
-    joint = _joint(plates, works, pair_rows, mean, warnings)
+    joint = _joint(plates, works, pair_rows, mean, warnings, use_tilt=check.ok)
     ok_frames = [k for k, p in enumerate(plates) if p is not None and p.plate is not None]
     site = _mean_site([works[k].info for k in ok_frames] or [session.frames[0]])
     xi, eta = deflection_arcsec(mean.lat_deg, mean.lon_deg, site[0], site[1])
@@ -1232,13 +1232,15 @@ def _mean_site(infos) -> tuple[float, float, float]:
     return lat, lon, float(np.mean([f.site_height_m for f in infos]))
 
 
-def _joint(plates, works, pair_rows, mean, warnings) -> dict | None:
-    """The joint adjustment of all frames (a check on the pairs' mean)."""
+def _joint(plates, works, pair_rows, mean, warnings, use_tilt: bool = True) -> dict | None:
+    """The joint adjustment of all frames (a check on the pairs' mean); the tilt readings only
+    when they are used (``use_tilt``)."""
     ok_frames = [k for k, p in enumerate(plates) if p is not None and p.plate is not None]
     if len(ok_frames) < 3:
         return None
     maps = [plates[k].plate.pixel_to_dir for k in ok_frames]
-    tilts = [((works[k].info.tilt_x_arcsec, works[k].info.tilt_y_arcsec) if works[k].info.has_tilt else None) for k in ok_frames]
+    tilts = [((works[k].info.tilt_x_arcsec, works[k].info.tilt_y_arcsec) if works[k].info.has_tilt and use_tilt else None)
+             for k in ok_frames]
     try:
         j = joint_adjustment(maps, (pair_rows[0]["axis_x_px"], pair_rows[0]["axis_y_px"]), tilts_arcsec=tilts if all(tilts) else None)
     except Exception as exc:  # the pair solution stands on its own
