@@ -58,9 +58,9 @@ def test_honest_sigma_covers_for_any_number_of_pairs(s_lat, s_lon):
         z, sig, err = np.array(z), np.array(sig), np.array(err)
         beyond3 = np.mean(np.abs(z) > 3, axis=0)
         assert (beyond3 <= 0.01).all(), (n, beyond3)
-        if n >= 4:   # honest, not by being huge (per axis, 6 dof: Student's t alone is 1.6)
+        if n >= 4:   # honest, not by being huge (4 pairs per axis, 6 dof: Student's t alone is 1.4-1.6)
             ratio = sig.mean(axis=0) / np.sqrt(np.mean(err ** 2, axis=0))
-            assert (ratio <= (1.5 if s_lat == s_lon else 1.7)).all(), (n, ratio)
+            assert (ratio <= (1.7 if n == 4 else 1.5)).all(), (n, ratio)
 
 
 def test_honest_sigma_is_continuous_and_per_axis():

@@ -328,8 +328,11 @@ PRIOR_DOF = 2.5
 MODEL_FLOOR_ARCSEC = 0.005
 #: the two axes are pooled only when an F-test does not find them different at this level
 ANISOTROPY_ALPHA = 0.30
-#: ... and when each axis has at least this many degrees of freedom from the data (4 pairs)
-POOL_MIN_DOF = 6
+#: ... and when each axis has at least this many degrees of freedom from the data (6 pairs: with
+#: fewer, an F-test misses a 4:1 anisotropy often enough to under-cover the noisy axis)
+POOL_MIN_DOF = 10
+#: the prior also yields to data smaller than it once they have this many dof (4 pairs)
+YIELD_MIN_DOF = 6
 
 
 @dataclass
@@ -444,12 +447,12 @@ def honest_sigma(between_arcsec: np.ndarray, within_arcsec: np.ndarray | None, f
     def update(s0sq, ss_, dof_):
         # a prior that yields to data that contradict it: its weight shrinks by s0²/ŝ² when the
         # data's variance ŝ² exceeds it (only ever a larger σ), and, once the data have
-        # POOL_MIN_DOF dof of their own (then the classical Student-t interval holds without
+        # YIELD_MIN_DOF dof of their own (then the classical Student-t interval holds without
         # it), by ŝ²/s0² when it is smaller: a quiet axis is not held up by the prior
         r = 1.0
         if dof_ > 0 and ss_ > 0:
             v = ss_ / dof_
-            r = min(1.0, s0sq / v) if dof_ < POOL_MIN_DOF else min(s0sq / v, v / s0sq)
+            r = min(1.0, s0sq / v) if dof_ < YIELD_MIN_DOF else min(s0sq / v, v / s0sq)
         nu0 = prior_dof * r
         nu = nu0 + dof_
         return (nu0 * s0sq + ss_) / nu, nu
