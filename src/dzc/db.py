@@ -28,6 +28,7 @@ COLUMN``, the new columns filled from the stored ``result_json``), in one transa
 """
 from __future__ import annotations
 
+import contextlib
 import csv
 import io
 import json
@@ -315,20 +316,27 @@ class StationDB:
             c.execute("PRAGMA journal_mode = DELETE")
         c.execute("PRAGMA synchronous = NORMAL" if str(mode).lower() == "wal" else "PRAGMA synchronous = FULL")
         if not tables:
-            c.execute("BEGIN IMMEDIATE")
-            try:
+            with self._transaction():
                 for stmt in _SCHEMA.split(";"):
                     if stmt.strip():
                         c.execute(stmt)
                 if c.execute("SELECT COUNT(*) FROM schema_version").fetchone()[0] == 0:
                     c.execute("INSERT INTO schema_version (version) VALUES (?)", (SCHEMA_VERSION,))
-                c.execute("COMMIT")
-            except BaseException:
-                if c.in_transaction:
-                    c.execute("ROLLBACK")
-                raise
         elif self.schema_version < SCHEMA_VERSION:
             self._migrate()
+
+    @contextlib.contextmanager
+    def _transaction(self):
+        """One write transaction (BEGIN IMMEDIATE: the write lock at once); rolled back on any error."""
+        c = self.conn
+        c.execute("BEGIN IMMEDIATE")
+        try:
+            yield c
+            c.execute("COMMIT")
+        except BaseException:
+            if c.in_transaction:
+                c.execute("ROLLBACK")
+            raise
 
     def _migrate(self) -> None:
         """Upgrade an older schema in place, in one transaction (another process may be doing
@@ -336,8 +344,7 @@ class StationDB:
         c = self.conn
         old = self.schema_version
         try:
-            c.execute("BEGIN IMMEDIATE")
-            try:
+            with self._transaction():
                 version = int(c.execute("SELECT version FROM schema_version").fetchone()[0])
                 if version < 2:
                     have = {r[1] for r in c.execute("PRAGMA table_info(sessions)")}
@@ -356,11 +363,6 @@ class StationDB:
                         c.execute(f"UPDATE sessions SET {sets} WHERE id = ?", (*_quality_params(res), sid))
                 if version < SCHEMA_VERSION:
                     c.execute("UPDATE schema_version SET version = ?", (SCHEMA_VERSION,))
-                c.execute("COMMIT")
-            except BaseException:
-                if c.in_transaction:
-                    c.execute("ROLLBACK")
-                raise
         except sqlite3.Error as exc:
             raise DzcError(f"cannot upgrade the station database from schema version {old} to "
                            f"{SCHEMA_VERSION} ({exc})", path=self.path) from None
@@ -453,16 +455,8 @@ class StationDB:
         res = rec.result if rec.status == "ok" else None
         if rec.status == "ok" and not isinstance(res, dict):
             raise ValueError("an ok session needs its result dictionary")
-        c = self.conn
-        c.execute("BEGIN IMMEDIATE")
-        try:
-            sid = self._write(rec, res)
-            c.execute("COMMIT")
-        except BaseException:
-            if c.in_transaction:
-                c.execute("ROLLBACK")
-            raise
-        return sid
+        with self._transaction():
+            return self._write(rec, res)
 
     def _write(self, rec: SessionRecord, res: dict | None) -> int:
         c = self.conn
