@@ -880,28 +880,15 @@ def _sub_session(sess: Session, frames: list) -> Session:
     return Session(frames=frames, pairs=pairs, warnings=list(sess.warnings))
 
 
-def solve_session(source, *, catalog: str | None = None, plate_model: str = "affine", fill: bool = True,
-                  fill_method: str = "rigorous",
-                  progress: Callable | None = None, cache: dict | None = None, executor: Executor | None = None,
-                  workers: int | None = None, eop_file: str | None = None, allow_eop_extrapolation: bool = False,
-                  approx_lat_deg: float | None = None, approx_lon_deg: float | None = None,
-                  blind: bool = True, defects: str = "auto", dark=None, flat=None, bias=None, bad_pixels=None,
-                  assume_level_arcsec: float | None = None, max_gap_s: float = 1800.0,
-                  max_deflection_arcsec: float = MAX_HEADER_OFFSET_ARCSEC,
-                  defect_map=None, settings: SolveSettings | None = None) -> SessionResult:
-    """Solve a session (a folder of frames, or a list of files) for the plumb line.
+def solve_session(source, **kwargs) -> SessionResult:
+    """Solve a session (a folder of frames, or a list of files) for the plumb line; the keyword
+    arguments are those of :func:`solve_sessions`.
 
     Returns a :class:`SessionResult` whose ``to_dict()`` is the JSON of docs/result.md.  Raises a
     :class:`~dzc.errors.DzcError` (one line: file and cause) when no position can be determined,
     and when the frames are of more than one set-up (:func:`solve_sessions` solves each).
     """
-    kw = dict(catalog=catalog, plate_model=plate_model, fill=fill, fill_method=fill_method, progress=progress,
-              cache=cache, executor=executor, workers=workers, eop_file=eop_file,
-              allow_eop_extrapolation=allow_eop_extrapolation, approx_lat_deg=approx_lat_deg,
-              approx_lon_deg=approx_lon_deg, blind=blind, defects=defects, dark=dark, flat=flat, bias=bias,
-              bad_pixels=bad_pixels, assume_level_arcsec=assume_level_arcsec, max_gap_s=max_gap_s,
-              max_deflection_arcsec=max_deflection_arcsec, defect_map=defect_map, settings=settings)
-    results = solve_sessions(source, **kw)
+    results = solve_sessions(source, **kwargs)
     part = results[0].data["part"]
     if part["of"] > 1:
         why = next((r.data["part"]["begins"] for r in results if r.data["part"]["begins"]), None)
@@ -920,9 +907,9 @@ def _empty_plate() -> FramePlate:
 
 
 def _plates_and_pairs(works: list[FrameWork], session: Session, settings: SolveSettings, warnings: list[str], eop,
-                      use_tilt: Callable[[int, int], bool]):
+                      use_tilt: bool = True):
     """Stage 2: plate solutions (refraction iterated about the plumb line), filling, the pairs and
-    their robust mean.  ``use_tilt(i, j)``: whether pair (i, j) is tilt-corrected.
+    their robust mean.  ``use_tilt``: whether the pairs are tilt-corrected (where both frames have readings).
     Returns ``(plates, pair_rows, pairs_ij, mean)``; ``pair_rows`` empty when no pair could be solved."""
     zs = [w.approx_zenith for w in works if w.status == "ok" and w.approx_zenith is not None]
     if zs:
@@ -952,7 +939,7 @@ def _plates_and_pairs(works: list[FrameWork], session: Session, settings: SolveS
             pi, pj = plates[i], plates[j]
             if pi is None or pj is None or pi.plate is None or pj.plate is None:
                 continue
-            pair_rows.append(_pair_solution(works[i], works[j], pi, pj, use_tilt(i, j)))
+            pair_rows.append(_pair_solution(works[i], works[j], pi, pj, use_tilt))
             pairs_ij.append((i, j))
         if not pair_rows:
             break
@@ -1072,6 +1059,8 @@ def _axis_jump(rows: list[dict], pairs_ij, works):
 
 def _cycles(rows: list[dict], used: np.ndarray, settings: SolveSettings, systematic: float) -> list[dict]:
     """The per-cycle time series of a long occupation: consecutive groups of CYCLE_PAIRS pairs."""
+    from astropy.time import Time
+
     out = []
     for c0 in range(0, len(rows), CYCLE_PAIRS):
         grp = [r for r, u in zip(rows[c0:c0 + CYCLE_PAIRS], used[c0:c0 + CYCLE_PAIRS]) if u]
@@ -1080,8 +1069,6 @@ def _cycles(rows: list[dict], used: np.ndarray, settings: SolveSettings, systema
         m = session_mean([r["astronomical_latitude_deg"] for r in grp], [r["astronomical_longitude_deg"] for r in grp],
                          outlier_alpha=0.0)
         unc = _uncertainty(grp, m, settings, systematic)
-        from astropy.time import Time
-
         ep = Time([r["epoch_utc"] for r in grp], scale="utc")
         out.append({"index": len(out) + 1, "epoch_utc": Time(np.mean(ep.jd), format="jd", scale="utc").isot,
                     "pairs_used": len(grp), "first_frame": grp[0]["frames"][0], "last_frame": grp[-1]["frames"][1],
@@ -1115,9 +1102,8 @@ def _solve_part(source, session: Session, works: list[FrameWork], settings: Solv
         if not session.pairs:
             raise SolveError("no opposite pair with TILTX/TILTY in both frames; give --assume-level ARCSEC to solve "
                              "without them", session.frames[0].path.parent)
-    use_tilt = lambda i, j: True  # noqa: E731
     t_sol = time.perf_counter()
-    plates, pair_rows, pairs_ij, mean = _plates_and_pairs(works, session, settings, warnings, eop, use_tilt)
+    plates, pair_rows, pairs_ij, mean = _plates_and_pairs(works, session, settings, warnings, eop)
     if not pair_rows:
         raise _no_pair_error(works, plates, session)
     jump = _axis_jump(pair_rows, pairs_ij, works)
@@ -1130,8 +1116,7 @@ def _solve_part(source, session: Session, works: list[FrameWork], settings: Solv
                              "(the axis' tilt counted in σ)", session.frames[0].path.parent)
         tilt_note = f"tilt readings not used: {check.reason}"
         warnings.append(tilt_note)
-        use_tilt = lambda i, j: False  # noqa: E731
-        plates, pair_rows, pairs_ij, mean = _plates_and_pairs(works, session, settings, [], eop, use_tilt)
+        plates, pair_rows, pairs_ij, mean = _plates_and_pairs(works, session, settings, [], eop, use_tilt=False)
     assert mean is not None
     uncorrected = [r for r in pair_rows if not r["tilt_available"]]
     systematic = float(assume) if (uncorrected and assume is not None) else 0.0
