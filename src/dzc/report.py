@@ -7,16 +7,23 @@ outside the file, so it opens offline in any browser and can be mailed as it is.
 
 Contents (see ``docs/report.md``):
 
-* a summary table: Φ, Λ (astronomical), ξ, η with σ, pairs used, catalogue, software;
+* a summary table: Φ, Λ (astronomical; mean of the pairs and the joint adjustment), ξ, η
+  with σ, pairs used, catalogue, software;
 * warnings;
 * the per-pair solutions with the session mean and its σ ellipse (paper 000, fig. 7);
+* the per-pair solutions against time, with the ±σ band of the mean;
 * stars per frame (detected / identified / filled) and the plate rms per frame;
 * each frame's star field (identified / unidentified / filled stars);
-* the plate residual vectors of all frames in the sensor plane;
+* the plate residual vectors of all frames, turned from the sky (east, north) into each
+  frame's sensor axes so that a distortion fixed to the sensor adds up over the frames;
 * the tilt readings over the session;
 * the filled points of cloudy frames (paper 001, fig. 7);
 * the approximate-position study when one was run (paper 000, fig. 8);
 * tables of the frames and the pairs, and the processing settings.
+
+Residuals are those stored in ``result.json`` (docs/result.md): plate model − catalogue (the
+plate model's sky position of the measured pixel minus the catalogue position), along (east,
+north), in arcsec.
 
 Pixel coordinates follow dzc's convention (origin 0 = centre of the first pixel, x = column,
 y = row); the star-field plots draw row 0 at the bottom, as FITS viewers (ds9) do.
@@ -204,7 +211,8 @@ def _stars(frame: dict) -> dict[str, np.ndarray]:
         x = y = np.zeros(0)
         kind = np.zeros(0, dtype=str)
         n = 0
-    return {"x": x, "y": y, "kind": kind, "rx": col("residual_x_arcsec"), "ry": col("residual_y_arcsec")}
+    return {"x": x, "y": y, "kind": kind,
+            "east_arcsec": col("residual_x_arcsec"), "north_arcsec": col("residual_y_arcsec")}
 
 
 def _sensor_extent(result: dict, frames: list[dict]) -> tuple[float, float]:
@@ -252,6 +260,13 @@ def _make(name: str, title: str, caption: str, fig) -> ReportFigure:
 # the figures
 # ------------------------------------------------------------------------------------------
 
+def _pair_offset_arcsec(pair: dict, lat0_deg: float, lon0_deg: float) -> tuple[float, float]:
+    """(east, north) offset of a pair's solution from (Φ, Λ) in arcsec: ((Λᵢ − Λ)·cos Φ, Φᵢ − Φ)."""
+    la, lo = _num(pair.get("astronomical_latitude_deg")), _num(pair.get("astronomical_longitude_deg"))
+    dlon_deg = (lo - lon0_deg + 180.0) % 360.0 - 180.0
+    return dlon_deg * 3600.0 * math.cos(math.radians(lat0_deg)), (la - lat0_deg) * 3600.0
+
+
 def _pair_offsets_arcsec(result: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[str]]:
     """Per-pair (east, north) offsets from the session mean in arcsec, and used flags.
 
@@ -259,16 +274,14 @@ def _pair_offsets_arcsec(result: dict) -> tuple[np.ndarray, np.ndarray, np.ndarr
     """
     lat0 = float(result["astronomical_latitude_deg"])
     lon0 = float(result["astronomical_longitude_deg"])
-    cphi = math.cos(math.radians(lat0))
     number = {str(f.get("file")): i + 1 for i, f in enumerate(_frames(result))}
     east, north, used, labels = [], [], [], []
     for p in _pairs(result):
-        la, lo = _num(p.get("astronomical_latitude_deg")), _num(p.get("astronomical_longitude_deg"))
-        if not (math.isfinite(la) and math.isfinite(lo)):
+        e, n = _pair_offset_arcsec(p, lat0, lon0)
+        if not (math.isfinite(e) and math.isfinite(n)):
             continue
-        dlon = (lo - lon0 + 180.0) % 360.0 - 180.0
-        east.append(dlon * 3600.0 * cphi)
-        north.append((la - lat0) * 3600.0)
+        east.append(e)
+        north.append(n)
         used.append(bool(p.get("used", True)))
         fr = [str(f) for f in (p.get("frames") or [])][:2]
         labels.append("+".join(str(number[f]) if f in number else _short(f) for f in fr))
@@ -315,11 +328,9 @@ def _fig_pairs(result: dict) -> ReportFigure | None:
                 label="scatter of one pair (1σ)")
     ax.scatter([0.0], [0.0], marker="+", s=160, color="#1a7f37", lw=2.0, zorder=4, label="session mean")
 
-    joint = result.get("joint") or {}
-    jla, jlo = _num(joint.get("astronomical_latitude_deg")), _num(joint.get("astronomical_longitude_deg"))
-    if math.isfinite(jla) and math.isfinite(jlo) and (jla != 0.0 or jlo != 0.0):
-        je = ((jlo - lon0 + 180.0) % 360.0 - 180.0) * 3600.0 * math.cos(math.radians(lat0))
-        jn = (jla - lat0) * 3600.0
+    joint = _joint_solution(result)
+    if joint is not None:
+        je, jn = _pair_offset_arcsec(joint, lat0, lon0)
         ax.scatter([je], [jn], marker="D", s=40, facecolor="none", edgecolor="#8250df", lw=1.5, zorder=4,
                    label="joint adjustment")
 
@@ -344,9 +355,24 @@ def _fig_pairs(result: dict) -> ReportFigure | None:
     return _make("pairs", "Per-pair solutions and the session mean", caption, fig)
 
 
+def _wrap_deg_for_display(value_deg: float, decimals: int = 2) -> str:
+    """An angle rounded to ``decimals`` decimals, then wrapped to [0, 360): ``359.999`` → ``"0.00"``,
+    ``-0.001`` → ``"0.00"``, ``180`` → ``"180.00"`` (no unit; ``"—"`` when not a number).
+
+    Rounding first is what keeps ``360.00`` (and ``-0.00``) out of the tables.
+    """
+    v = _num(value_deg)
+    if not math.isfinite(v):
+        return "—"
+    wrapped = round(round(v, decimals) % 360.0, decimals)
+    if wrapped >= 360.0:
+        wrapped -= 360.0
+    return f"{wrapped + 0.0:.{decimals}f}"  # + 0.0 turns -0.0 into 0.0
+
+
 def _rot_label(rot: float) -> str:
     """An encoder reading rounded to whole degrees in [0°, 360°) (359.99° → 0°)."""
-    return f"{round(rot) % 360:d}°" if math.isfinite(rot) else "?"
+    return f"{_wrap_deg_for_display(rot, 0)}°" if math.isfinite(rot) else "?"
 
 
 def _frame_tick_labels(frames: list[dict]) -> list[str]:
@@ -493,7 +519,10 @@ def _round_key(v: float) -> float:
 
 
 def _cell_means(x, y, rx, ry, w, h, n: int = 8, min_count: int = 3):
-    """Mean residual vector in an n × n grid of cells over the sensor (cells with ≥ min_count stars)."""
+    """Mean residual vector in an n × n grid of cells over the sensor (cells with ≥ min_count stars).
+
+    Returns the cell centres (px), the mean components and the star count of each such cell.
+    """
     ix = np.clip((x / w * n).astype(int), 0, n - 1)
     iy = np.clip((y / h * n).astype(int), 0, n - 1)
     cell = iy * n + ix
@@ -506,95 +535,310 @@ def _cell_means(x, y, rx, ry, w, h, n: int = 8, min_count: int = 3):
     return cx[ok], cy[ok], mx[ok] / cnt[ok], my[ok] / cnt[ok], cnt[ok]
 
 
-def _fig_residuals(result: dict, frames: list[dict]) -> ReportFigure | None:
-    xs, ys, rxs, rys = [], [], [], []
+def _sky_to_sensor_arcsec(east_arcsec, north_arcsec, plate_rotation_deg: float, parity: int):
+    """Turn sky residual components (east, north) into the frame's sensor axes (x, y).
+
+    ``plate_rotation_deg`` and ``parity`` are the frame's plate orientation (docs/result.md,
+    ``frames[].plate``; conventions of :mod:`dzc.plate`): a step of +1 px along y points at
+    position angle θ (north through east), so +y = (sin θ, cos θ) in (east, north); +x is 90°
+    clockwise of +y for parity +1 (east is to the left of north, as seen looking up) and 90°
+    anticlockwise for parity −1, i.e. +x = (−p·cos θ, p·sin θ).  The result is the residual
+    along sensor x and y, still in arcsec (same length, the plate's shear ignored)::
+
+        x = p·(−cos θ·east + sin θ·north),   y = sin θ·east + cos θ·north
+    """
+    th = math.radians(float(plate_rotation_deg))
+    c, s = math.cos(th), math.sin(th)
+    e = np.asarray(east_arcsec, dtype=float)
+    n = np.asarray(north_arcsec, dtype=float)
+    p = 1.0 if parity >= 0 else -1.0
+    return p * (-c * e + s * n), s * e + c * n
+
+
+def _plate_orientation(frame: dict) -> tuple[float, int] | None:
+    """(plate rotation [deg], parity ±1) of a frame's plate solution, None when not recorded."""
+    plate = frame.get("plate") or {}
+    rot = _num(plate.get("rotation_deg"))
+    par = _num(plate.get("parity"))
+    if not math.isfinite(rot) or par not in (1.0, -1.0):
+        return None
+    return rot, int(par)
+
+
+@dataclass
+class _ResidualData:
+    """The plate residuals of the identified stars of all frames, as the residual figure draws them.
+
+    ``east_arcsec``/``north_arcsec``: as stored (sky, plate model − catalogue);
+    ``sensor_x_arcsec``/``sensor_y_arcsec``: the same vectors turned into each frame's sensor axes
+    (NaN for frames without a recorded plate orientation); ``outlier``: beyond 5 robust σ;
+    ``cells``: the sensor-axis mean per cell of an 8 × 8 grid (outliers left out), as
+    ``(centre x [px], centre y [px], mean x [″], mean y [″], stars)``.
+    """
+
+    x_px: np.ndarray
+    y_px: np.ndarray
+    east_arcsec: np.ndarray
+    north_arcsec: np.ndarray
+    sensor_x_arcsec: np.ndarray
+    sensor_y_arcsec: np.ndarray
+    outlier: np.ndarray
+    robust_sigma_arcsec: float
+    width_px: float
+    height_px: float
+    n_frames: int
+    n_frames_turned: int
+    n_frames_unturned: int
+    cells: tuple
+
+
+def _residual_data(result: dict, frames: list[dict]) -> _ResidualData | None:
+    """Collect the identified stars' residuals of all frames, turned into sensor axes (None: none)."""
+    cols: dict[str, list] = {k: [] for k in ("x", "y", "e", "n", "sx", "sy")}
+    turned = unturned = 0
     for f in frames:
         s = _stars(f)
-        m = np.isfinite(s["rx"]) & np.isfinite(s["ry"]) & (s["kind"] == "identified")
-        xs.append(s["x"][m]); ys.append(s["y"][m]); rxs.append(s["rx"][m]); rys.append(s["ry"][m])
-    if not xs or sum(a.size for a in xs) == 0:
+        m = np.isfinite(s["east_arcsec"]) & np.isfinite(s["north_arcsec"]) & (s["kind"] == "identified")
+        if not m.any():
+            continue
+        e, n = s["east_arcsec"][m], s["north_arcsec"][m]
+        orient = _plate_orientation(f)
+        if orient is None:
+            sx = sy = np.full(e.size, np.nan)
+            unturned += 1
+        else:
+            sx, sy = _sky_to_sensor_arcsec(e, n, *orient)
+            turned += 1
+        for k, v in zip(("x", "y", "e", "n", "sx", "sy"), (s["x"][m], s["y"][m], e, n, sx, sy)):
+            cols[k].append(v)
+    if not cols["x"]:
         return None
-    x, y, rx, ry = (np.concatenate(a) for a in (xs, ys, rxs, rys))
+    x, y, e, n, sx, sy = (np.concatenate(cols[k]) for k in ("x", "y", "e", "n", "sx", "sy"))
     w, h = _sensor_extent(result, frames)
-    rms = float(np.sqrt(np.mean(rx**2 + ry**2)))
+    comp = np.r_[e, n]
+    rsig = max(1.4826 * float(np.median(np.abs(comp - np.median(comp)))), 1e-6)
+    outlier = np.hypot(e, n) > 5 * rsig * math.sqrt(2)
+    keep = ~outlier & np.isfinite(sx)
+    cells = _cell_means(x[keep], y[keep], sx[keep], sy[keep], w, h)
+    return _ResidualData(x, y, e, n, sx, sy, outlier, rsig, w, h, len(frames), turned, unturned, cells)
 
-    fig = _figure(12.5, 4.6)
-    ax, axm, ax2 = fig.subplots(1, 3, gridspec_kw={"width_ratios": [1.0, 1.0, 0.95]})
-    # (a) every star: the key residual (≈ the robust σ) spans 2.5 % of the sensor width; stars
-    # beyond 5 robust σ (most of them rejected by the plate fit) are drawn in red, clipped in length
-    rsig = max(1.4826 * float(np.median(np.abs(np.r_[rx, ry] - np.median(np.r_[rx, ry])))), 1e-6)
-    mag = np.hypot(rx, ry)
-    big = mag > 5 * rsig * math.sqrt(2)
-    key = _round_key(rsig * math.sqrt(2))
-    clip = np.where(big, 5 * rsig * math.sqrt(2) / np.maximum(mag, 1e-12), 1.0)
-    q = ax.quiver(x[~big], y[~big], rx[~big], ry[~big], angles="xy", scale_units="xy", scale=key / (0.025 * w),
+
+def _draw_residual_arrows(ax, d: _ResidualData) -> None:
+    """Panel (a): every star's residual in sensor axes; the key (≈ the robust σ) spans 2.5 % of
+    the sensor width; stars beyond 5 robust σ in red, shortened to 5σ."""
+    ok = np.isfinite(d.sensor_x_arcsec)
+    if not ok.any():
+        ax.text(0.5, 0.5, "no plate rotation/parity in the result:\ncannot turn the residuals into sensor axes",
+                transform=ax.transAxes, ha="center", va="center", fontsize=8, color="#57606a")
+        return
+    sx, sy, x, y = d.sensor_x_arcsec, d.sensor_y_arcsec, d.x_px, d.y_px
+    rs2 = d.robust_sigma_arcsec * math.sqrt(2)
+    key = _round_key(rs2)
+    scale = key / (0.025 * d.width_px)
+    normal, big = ok & ~d.outlier, ok & d.outlier
+    q = ax.quiver(x[normal], y[normal], sx[normal], sy[normal], angles="xy", scale_units="xy", scale=scale,
                   color="#1f6feb", width=0.003, alpha=0.7)
     if big.any():
-        ax.quiver(x[big], y[big], (rx * clip)[big], (ry * clip)[big], angles="xy", scale_units="xy",
-                  scale=key / (0.025 * w), color="#cf222e", width=0.004)
-    ax.quiverkey(q, 0.72, 0.955, key, f"{key:g}″", labelpos="E", coordinates="axes",
-                 fontproperties={"size": 8})
-    out_txt = f"; {int(big.sum())} beyond 5σ in red, shortened" if big.any() else ""
-    ax.set_title(f"each identified star: {x.size} stars of {len(frames)} frames\n"
-                 f"rms {rms:.3f}″, robust σ {rsig:.3f}″ per axis{out_txt}", fontsize=8.5)
-    # (b) the systematic part: mean vector per cell, its own (larger) scale
-    cx, cy, mx, my, cnt = _cell_means(x[~big], y[~big], rx[~big], ry[~big], w, h)
+        clip = 5 * rs2 / np.maximum(np.hypot(sx[big], sy[big]), 1e-12)
+        ax.quiver(x[big], y[big], sx[big] * clip, sy[big] * clip, angles="xy", scale_units="xy", scale=scale,
+                  color="#cf222e", width=0.004)
+    ax.quiverkey(q, 0.72, 0.955, key, f"{key:g}″", labelpos="E", coordinates="axes", fontproperties={"size": 8})
+
+
+def _draw_residual_cells(ax, d: _ResidualData) -> float:
+    """Panel (b): the sensor-axis mean residual per cell on its own (larger) scale; returns the
+    star-weighted rms of the cell means [arcsec]."""
+    cx, cy, mx, my, cnt = d.cells
     mag = np.hypot(mx, my)
-    keym = _round_key(max(float(np.max(mag)) if mag.size else 0.0, rsig / 10))
+    keym = _round_key(max(float(np.max(mag)) if mag.size else 0.0, d.robust_sigma_arcsec / 10))
     if cx.size:
-        qm = axm.quiver(cx, cy, mx, my, angles="xy", scale_units="xy", scale=keym / (0.09 * w), color="#d9480f",
-                        width=0.006)
-        axm.quiverkey(qm, 0.72, 0.955, keym, f"{keym:g}″", labelpos="E", coordinates="axes",
-                      fontproperties={"size": 8})
+        qm = ax.quiver(cx, cy, mx, my, angles="xy", scale_units="xy", scale=keym / (0.09 * d.width_px),
+                       color="#d9480f", width=0.006)
+        ax.quiverkey(qm, 0.72, 0.955, keym, f"{keym:g}″", labelpos="E", coordinates="axes",
+                     fontproperties={"size": 8})
     else:
-        axm.text(0.5, 0.5, "too few stars per cell", transform=axm.transAxes, ha="center", color="#57606a")
-    sysrms = float(np.sqrt(np.average(mx**2 + my**2, weights=cnt))) if cnt.size else math.nan
-    axm.set_title(f"mean per cell (8 × 8): the systematic part\n(rms of the cell means {sysrms:.3f}″)", fontsize=9)
+        ax.text(0.5, 0.5, "too few stars per cell", transform=ax.transAxes, ha="center", color="#57606a")
+    return float(np.sqrt(np.average(mx**2 + my**2, weights=cnt))) if cnt.size else math.nan
+
+
+def _draw_residual_histograms(ax, d: _ResidualData) -> None:
+    """Panel (c): histograms of the sky components (east, north) as stored."""
+    e, n = d.east_arcsec, d.north_arcsec
+    lim = min(max(float(np.percentile(np.abs(np.r_[e, n]), 99.5)), 1e-6) * 1.1, 8 * d.robust_sigma_arcsec)
+    bins = np.linspace(-lim, lim, 41)
+    ax.hist(np.clip(e, -lim, lim), bins=bins, histtype="step", lw=1.5, color="#1f6feb",
+            label=f"east (rms {np.sqrt(np.mean(e**2)):.3f}″)")
+    ax.hist(np.clip(n, -lim, lim), bins=bins, histtype="step", lw=1.5, color="#d9480f",
+            label=f"north (rms {np.sqrt(np.mean(n**2)):.3f}″)")
+    ax.set_xlabel("sky residual (plate model − catalogue) [arcsec]", fontsize=8)
+    ax.set_ylabel("stars", fontsize=8)
+    ax.tick_params(labelsize=7)
+    ax.legend(fontsize=7.5)
+    ax.grid(True, color="#eaeef2", lw=0.6)
+    ax.set_title("sky components east / north (the outermost\nbins hold all beyond the axis limits)", fontsize=8.5)
+
+
+def _residuals_figure(d: _ResidualData):
+    """The matplotlib figure of the residual section (three panels)."""
+    fig = _figure(12.5, 4.6)
+    ax, axm, ax2 = fig.subplots(1, 3, gridspec_kw={"width_ratios": [1.0, 1.0, 0.95]})
+    _draw_residual_arrows(ax, d)
+    rms = float(np.sqrt(np.mean(d.east_arcsec**2 + d.north_arcsec**2)))
+    n_big = int(d.outlier.sum())
+    out_txt = f"; {n_big} beyond 5σ in red, shortened" if n_big else ""
+    left_out = f"; {d.n_frames_unturned} frame(s) without plate orientation left out" if d.n_frames_unturned else ""
+    ax.set_title(f"each identified star, in sensor axes: {d.x_px.size} stars of {d.n_frames} frames\n"
+                 f"rms {rms:.3f}″, robust σ {d.robust_sigma_arcsec:.3f}″ per axis{out_txt}{left_out}", fontsize=8.5)
+    sysrms = _draw_residual_cells(axm, d)
+    axm.set_title("mean per cell (8 × 8) in sensor axes: the systematic\n"
+                  f"part fixed to the sensor (rms of the cell means {sysrms:.3f}″)", fontsize=9)
     for a in (ax, axm):
-        a.set_xlim(0, w)
-        a.set_ylim(0, h * 1.1)  # a band above the sensor for the arrow key
-        a.axhline(h, color="#8c959f", lw=0.6)
+        a.set_xlim(0, d.width_px)
+        a.set_ylim(0, d.height_px * 1.1)  # a band above the sensor for the arrow key
+        a.axhline(d.height_px, color="#8c959f", lw=0.6)
         a.set_aspect("equal")
         a.tick_params(labelsize=7)
-        a.set_xlabel("x = column [px]", fontsize=8)
-        a.set_ylabel("y = row [px]", fontsize=8)
-    lim = min(max(float(np.percentile(np.abs(np.r_[rx, ry]), 99.5)), 1e-6) * 1.1, 8 * rsig)
-    bins = np.linspace(-lim, lim, 41)
-    ax2.hist(np.clip(rx, -lim, lim), bins=bins, histtype="step", lw=1.5, color="#1f6feb",
-             label=f"along x (rms {np.sqrt(np.mean(rx**2)):.3f}″)")
-    ax2.hist(np.clip(ry, -lim, lim), bins=bins, histtype="step", lw=1.5, color="#d9480f",
-             label=f"along y (rms {np.sqrt(np.mean(ry**2)):.3f}″)")
-    ax2.set_xlabel("residual (observed − model) [arcsec]", fontsize=8)
-    ax2.set_ylabel("stars", fontsize=8)
-    ax2.tick_params(labelsize=7)
-    ax2.legend(fontsize=7.5)
-    ax2.grid(True, color="#eaeef2", lw=0.6)
-    ax2.set_title("residual components (the outermost bins hold\nall beyond the axis limits)", fontsize=8.5)
+        a.set_xlabel("sensor x = column [px]; arrows: residual along sensor x", fontsize=7.5)
+        a.set_ylabel("sensor y = row [px]; arrows: along sensor y", fontsize=7.5)
+    _draw_residual_histograms(ax2, d)
     fig.tight_layout()
-    caption = ("Plate-solution residuals (observed − model) of the identified stars of all frames, as arrows "
-               "at their positions on the sensor, greatly magnified (the keys give the scale). Left: every "
-               "star — random directions are centroid noise; red arrows are stars more than 5σ off (mostly rejected "
-               "by the plate fit as outliers). Middle: the mean arrow in each cell of an 8 × 8 "
-               "grid (without the red outliers), on a larger scale — a pattern here (a swirl, a radial trend) is a distortion the plate "
-               "model misses. Right: the distribution of the components along the image axes.")
-    return _make("residuals", "Residual vectors", caption, fig)
+    return fig
+
+
+_RESIDUALS_CAPTION = (
+    "Plate-solution residuals of the identified stars of all frames, plate model − catalogue: the sky "
+    "position the plate model gives the measured pixel minus the catalogue position (as stored in "
+    "result.json, along east and north). In the two left panels each "
+    "frame's residuals are turned from the sky into that frame's sensor axes with its plate rotation "
+    "and parity (the sky turns by 45° from frame to frame, the sensor does not), and drawn as arrows at "
+    "the stars' sensor positions, greatly magnified (the keys give the scale): an arrow along +x points "
+    "to increasing column, along +y to increasing row (row 0 at the bottom). Left: every star — "
+    "random directions are centroid noise; red arrows are stars more than 5σ off (mostly rejected by "
+    "the plate fit as outliers). Middle: the mean arrow in each cell of an 8 × 8 grid (without the red "
+    "outliers), on a larger scale — a pattern here (a swirl, a radial trend) is a distortion fixed to "
+    "the sensor that the plate model misses. Right: the distribution of the sky components east and "
+    "north.")
+
+
+def _fig_residuals(result: dict, frames: list[dict]) -> ReportFigure | None:
+    d = _residual_data(result, frames)
+    if d is None:
+        return None
+    return _make("residuals", "Residual vectors", _RESIDUALS_CAPTION, _residuals_figure(d))
+
+
+def _utc_seconds(text: Any) -> float:
+    """POSIX seconds of an ISO 8601 UTC time stamp (``2026-03-01T14:10:05.000``, a trailing ``Z``
+    allowed; a time without zone is UTC); NaN when it cannot be read."""
+    from datetime import datetime, timezone
+
+    try:
+        dt = datetime.fromisoformat(str(text).strip().replace("Z", "+00:00"))
+    except (TypeError, ValueError):
+        return math.nan
+    if dt.tzinfo is None:
+        dt = dt.replace(tzinfo=timezone.utc)
+    return dt.timestamp()
+
+
+def _frame_times_s(frames: list[dict]) -> np.ndarray:
+    """Mid-exposure times (``t_mid_utc``) of the frames as POSIX seconds (NaN when unreadable)."""
+    return np.array([_utc_seconds(f.get("t_mid_utc")) for f in frames], dtype=float)
 
 
 def _parse_times_min(frames: list[dict]) -> np.ndarray:
-    from datetime import datetime
-
-    out = []
-    for f in frames:
-        t = f.get("t_mid_utc")
-        try:
-            dt = datetime.fromisoformat(str(t).replace("Z", "+00:00"))
-            out.append(dt.timestamp())
-        except (TypeError, ValueError):
-            out.append(math.nan)
-    arr = np.array(out, dtype=float)
+    """Frame mid-exposure times in minutes since the first frame (NaN when unreadable)."""
+    arr = _frame_times_s(frames)
     if np.isfinite(arr).any():
         arr = (arr - np.nanmin(arr)) / 60.0
     return arr
+
+
+@dataclass
+class _PairSeries:
+    """The pair solutions against time: minutes since the first frame (or the first pair),
+    offsets from the session mean and the pairs' formal σ (NaN when absent), in arcsec."""
+
+    t_min: np.ndarray
+    north_arcsec: np.ndarray
+    east_arcsec: np.ndarray
+    sigma_north_arcsec: np.ndarray
+    sigma_east_arcsec: np.ndarray
+    used: np.ndarray
+    since_first_frame: bool
+
+
+def _pair_series(result: dict) -> _PairSeries | None:
+    """The pairs with a solution and a readable ``epoch_utc``; None when there are none (results
+    of older dzc versions carry no pair epochs)."""
+    lat0 = float(result["astronomical_latitude_deg"])
+    lon0 = float(result["astronomical_longitude_deg"])
+    rows = []
+    for p in _pairs(result):
+        t = _utc_seconds(p.get("epoch_utc")) if p.get("epoch_utc") else math.nan
+        e, n = _pair_offset_arcsec(p, lat0, lon0)
+        if not (math.isfinite(t) and math.isfinite(e) and math.isfinite(n)):
+            continue
+        rows.append((t, n, e, _num(p.get("formal_sigma_latitude_arcsec")),
+                     _num(p.get("formal_sigma_longitude_arcsec")), bool(p.get("used", True))))
+    if not rows:
+        return None
+    t, n, e, sn, se, used = (np.array(c) for c in zip(*rows))
+    ft = _frame_times_s(_frames(result))
+    since_frame = bool(np.isfinite(ft).any())
+    t0 = float(np.nanmin(ft)) if since_frame else float(t.min())
+    return _PairSeries((t - t0) / 60.0, n.astype(float), e.astype(float), sn.astype(float), se.astype(float),
+                       used.astype(bool), since_frame)
+
+
+def _draw_pair_series_axis(ax, t, v, err, used, sigma_mean, sigma_pair, colour: str) -> None:
+    """One panel of the pairs-against-time figure: points with error bars, the ±σ band of the mean
+    and, dashed, ±σ of one pair."""
+    if math.isfinite(sigma_mean) and sigma_mean > 0:
+        ax.axhspan(-sigma_mean, sigma_mean, color="#1a7f37", alpha=0.15, lw=0,
+                   label=f"±σ of the mean ({sigma_mean:.3f}″)")
+    if math.isfinite(sigma_pair) and sigma_pair > 0:
+        for sgn in (-1, 1):
+            ax.axhline(sgn * sigma_pair, color="#57606a", ls="--", lw=0.8,
+                       label=f"±σ of one pair ({sigma_pair:.3f}″)" if sgn > 0 else None)
+    ax.axhline(0.0, color="#1a7f37", lw=1.0)
+    yerr = np.where(np.isfinite(err), err, 0.0)
+    if used.any():
+        ax.errorbar(t[used], v[used], yerr=yerr[used], fmt="o", ms=4, color=colour, ecolor=colour, elinewidth=1,
+                    capsize=2, label="pair (error bar: its formal σ)" if np.isfinite(err).any() else "pair")
+    if (~used).any():
+        ax.errorbar(t[~used], v[~used], yerr=yerr[~used], fmt="x", ms=6, color="#cf222e", ecolor="#cf222e",
+                    elinewidth=1, capsize=2, label="pair rejected")
+    ax.grid(True, color="#eaeef2", lw=0.6)
+    ax.tick_params(labelsize=7)
+
+
+def _fig_pairs_time(result: dict) -> ReportFigure | None:
+    s = _pair_series(result)
+    if s is None:
+        return None
+    u = result.get("uncertainty") if isinstance(result.get("uncertainty"), dict) else {}
+    fig = _figure(8.0, 5.2)
+    ax_n, ax_e = fig.subplots(2, 1, sharex=True)
+    _draw_pair_series_axis(ax_n, s.t_min, s.north_arcsec, s.sigma_north_arcsec, s.used,
+                           _num(result.get("sigma_latitude_arcsec")), _num(u.get("pair_sigma_latitude_arcsec")),
+                           "#1f6feb")
+    _draw_pair_series_axis(ax_e, s.t_min, s.east_arcsec, s.sigma_east_arcsec, s.used,
+                           _num(result.get("sigma_longitude_arcsec")), _num(u.get("pair_sigma_longitude_arcsec")),
+                           "#d9480f")
+    ax_n.set_ylabel("latitude: Φᵢ − Φ [″]", fontsize=8)
+    ax_e.set_ylabel("longitude: (Λᵢ − Λ)·cos Φ [″]", fontsize=8)
+    ax_e.set_xlabel("pair epoch (mean of its two frames), minutes since the "
+                    + ("first frame" if s.since_first_frame else "first pair"), fontsize=8)
+    ax_n.legend(fontsize=7, loc="lower center", bbox_to_anchor=(0.5, 1.0), ncol=4, frameon=False)
+    fig.suptitle("Opposite-pair solutions over the session, relative to the session mean", fontsize=10)
+    fig.tight_layout()
+    caption = ("Each pair's latitude (top) and longitude as east–west arc (bottom) minus the session mean, "
+               "in arcseconds, at the pair's epoch (pairs[].epoch_utc, the mean of its two frames' epochs). "
+               "Error bars: the pair's formal σ; shaded band: ±1σ of the session mean (the summary's σ); "
+               "dashed: ±1σ of one pair. A trend over the session (refraction, a drifting levelling, "
+               "timing) shows here where the scatter plot of the pairs hides it.")
+    return _make("pairs_time", "Per-pair solutions over time", caption, fig)
 
 
 def _fig_tilt(frames: list[dict]) -> ReportFigure | None:
@@ -803,6 +1047,9 @@ def build_figures(result: dict, *, study: Any = None) -> tuple[list[ReportFigure
     figs: list[ReportFigure] = []
     f = _fig_pairs(result)
     figs.append(f) if f else notes.add("Per-pair solutions", "The result lists no pair solutions.")
+    f = _fig_pairs_time(result)
+    figs.append(f) if f else notes.add("Per-pair solutions over time", "The pairs carry no epochs "
+                                       "(pairs[].epoch_utc; results of older dzc versions).")
     f = _fig_stars_per_frame(frames)
     figs.append(f) if f else notes.add("Stars per frame", "The result lists no frames.")
     f = _fig_star_fields(result, frames)
@@ -888,6 +1135,36 @@ def _sigma_explained(result: dict) -> str:
     return txt
 
 
+def _joint_solution(result: dict) -> dict | None:
+    """The joint adjustment of all frames (``result["joint"]``) when it holds a solution, else None
+    (absent, null, or the all-zero placeholder)."""
+    joint = result.get("joint")
+    if not isinstance(joint, dict):
+        return None
+    jla, jlo = joint.get("astronomical_latitude_deg"), joint.get("astronomical_longitude_deg")
+    if not (_is_number(jla) and _is_number(jlo)) or (jla == 0.0 and jlo == 0.0):
+        return None
+    return joint
+
+
+def _joint_summary_rows(result: dict) -> list[tuple[str, str, str, str]]:
+    """Summary rows of the joint adjustment: Φ, Λ with their σ and the difference joint − pair mean."""
+    joint = _joint_solution(result)
+    if joint is None:
+        return []
+    lat0, lon0 = float(result["astronomical_latitude_deg"]), float(result["astronomical_longitude_deg"])
+    jla, jlo = float(joint["astronomical_latitude_deg"]), float(joint["astronomical_longitude_deg"])
+    d_e, d_n = _pair_offset_arcsec(joint, lat0, lon0)
+    d_n = round(_num(joint.get("minus_pair_mean_latitude_arcsec"), d_n), 3) + 0.0   # no "-0.000"
+    d_e = round(_num(joint.get("minus_pair_mean_longitude_arcsec"), d_e), 3) + 0.0
+    return [
+        ("Joint adjustment of all frames: Φ", f"{jla:.8f}°", format_dms(jla),
+         f"± {_fmt(joint.get('sigma_latitude_arcsec'))}″ (joint − pair mean {_fmt(d_n, '+.3f')}″)"),
+        ("Joint adjustment of all frames: Λ", f"{jlo:.8f}°", format_dms(jlo),
+         f"± {_fmt(joint.get('sigma_longitude_arcsec'))}″ (joint − pair mean {_fmt(d_e, '+.3f')}″ as arc)"),
+    ]
+
+
 def _summary_html(result: dict) -> str:
     lat, lon = float(result["astronomical_latitude_deg"]), float(result["astronomical_longitude_deg"])
     s_lat, s_lon = _num(result.get("sigma_latitude_arcsec")), _num(result.get("sigma_longitude_arcsec"))
@@ -897,8 +1174,12 @@ def _summary_html(result: dict) -> str:
     n_ok = sum(1 for f in frames if not _is_dropped(f))
     cat = result.get("catalog") or {}
     rows = [
-        ("Astronomical latitude Φ", f"{lat:.8f}°", format_dms(lat), f"± {_fmt(s_lat)}″"),
-        ("Astronomical longitude Λ (east +)", f"{lon:.8f}°", format_dms(lon), f"± {_fmt(s_lon)}″ (as arc, Λ·cos Φ)"),
+        ("Astronomical latitude Φ (mean of the pairs)", f"{lat:.8f}°", format_dms(lat), f"± {_fmt(s_lat)}″"),
+        ("Astronomical longitude Λ (east +, mean of the pairs)", f"{lon:.8f}°", format_dms(lon),
+         f"± {_fmt(s_lon)}″ (as arc, Λ·cos Φ)"),
+    ]
+    rows += _joint_summary_rows(result)
+    rows += [
         ("Deflection ξ = Φ − φ (north–south)", f"{_fmt(result.get('xi_arcsec'), '+.3f')}″", "",
          f"± {_fmt(s_lat)}″"),
         ("Deflection η = (Λ − λ)·cos φ (east–west)", f"{_fmt(result.get('eta_arcsec'), '+.3f')}″", "",
@@ -961,13 +1242,19 @@ def _frames_table(result: dict) -> str:
         cls = ' class="bad"' if _is_dropped(f) else ""
         out.append(
             f"<tr{cls}><td>{i + 1}</td><td class='l'>{_e(f.get('file'))}</td><td class='l'>{_e(f.get('t_mid_utc'))}</td>"
-            f"<td>{_fmt(f.get('rotation_deg'), '.2f', '°')}</td><td>{_e(f.get('stars_detected', '—'))}</td>"
+            f"<td>{_rot_cell(f.get('rotation_deg'))}</td><td>{_e(f.get('stars_detected', '—'))}</td>"
             f"<td>{_e(f.get('stars_identified', '—'))}</td><td>{_e(f.get('stars_filled', '—'))}</td>"
             f"<td>{_fmt(f.get('rms_arcsec'))}</td><td>{_fmt(f.get('tilt_x_arcsec'), '+.2f')}</td>"
             f"<td>{_fmt(f.get('tilt_y_arcsec'), '+.2f')}</td><td>{_fmt(plate.get('scale_arcsec_per_px'), '.4f')}</td>"
             f"<td>{'—' if not math.isfinite(fmp) else f'{fmp:.1e}'}</td><td class='l'>{_e(f.get('status', ''))}</td></tr>")
     out.append("</table>")
     return "\n".join(out)
+
+
+def _rot_cell(value_deg: Any) -> str:
+    """A rotation for the frames table: two decimals in [0°, 360°), "—" when absent."""
+    text = _wrap_deg_for_display(value_deg, 2)
+    return text if text == "—" else text + "°"
 
 
 def _pairs_table(result: dict) -> str:
@@ -998,8 +1285,8 @@ def _pairs_table(result: dict) -> str:
             f"<td>{_e(' / '.join(str(s) for s in stars))}</td>"
             f"<td>{_e(' / '.join(_fmt(r) for r in rms))}</td><td class='l'>{'yes' if used else 'no'}</td></tr>")
     out.append("</table>")
-    joint = result.get("joint") or {}
-    if joint and _is_number(joint.get("astronomical_latitude_deg")) and joint.get("astronomical_latitude_deg"):
+    joint = _joint_solution(result)
+    if joint is not None:
         out.append(
             "<p class='note'>Joint adjustment of all frames: Φ = "
             f"{_fmt(joint.get('astronomical_latitude_deg'), '.8f')}° ± {_fmt(joint.get('sigma_latitude_arcsec'))}″, "
@@ -1009,15 +1296,82 @@ def _pairs_table(result: dict) -> str:
     return "\n".join(out)
 
 
-def _settings_html(result: dict) -> str:
-    rows = []
-    for key in ("session", "pixel_origin", "settings", "catalog", "eop", "meteo", "timing_s"):
+#: the result keys listed in the "Processing" section, in this order
+_SETTINGS_KEYS = ("session", "pixel_origin", "settings", "catalog", "eop", "meteo", "tilt", "defects",
+                  "calibration", "part", "timing_s")
+
+#: at most this many elements of a list are shown in the "Processing" section
+_LIST_ITEMS_SHOWN = 5
+
+#: nested dicts in the "Processing" section are flattened down to this depth
+_SETTINGS_MAX_DEPTH = 4
+
+
+def _scalar_text(v: Any) -> str:
+    """A setting's value as plain text: None → "—", booleans yes/no, floats to 6 significant digits."""
+    if v is None:
+        return "—"
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    if isinstance(v, float):
+        return f"{v:.6g}"
+    return str(v)
+
+
+def _list_text(values: list, max_items: int = _LIST_ITEMS_SHOWN) -> str:
+    """A list shortened to its first ``max_items`` elements: ``1, 2, 3, … (20 in all)``; elements that
+    are short lists of numbers are written ``[x, y]``, longer lists and dicts are only counted."""
+    if not values:
+        return "(none)"
+
+    def one(v: Any) -> str:
+        if isinstance(v, dict):
+            return f"{{{len(v)} entries}}"
+        if isinstance(v, (list, tuple)):
+            if len(v) <= 4 and not any(isinstance(e, (dict, list, tuple)) for e in v):
+                return "[" + ", ".join(_scalar_text(e) for e in v) + "]"   # e.g. a pixel [x, y]
+            return f"[{len(v)} items]"
+        return _scalar_text(v)
+
+    shown = ", ".join(one(v) for v in values[:max_items])
+    return shown if len(values) <= max_items else f"{shown}, … ({len(values)} in all)"
+
+
+def _flatten_settings(value: Any, prefix: str, depth: int = 0) -> list[tuple[str, str]]:
+    """(dotted key, text) rows of a value: nested dicts become ``a.b.c`` keys, lists are shortened."""
+    if isinstance(value, dict):
+        if not value:
+            return [(prefix, "(none)")]
+        if depth >= _SETTINGS_MAX_DEPTH:
+            return [(prefix, f"{{{len(value)} entries}}")]
+        rows: list[tuple[str, str]] = []
+        for k in value:
+            rows += _flatten_settings(value[k], f"{prefix}.{k}" if prefix else str(k), depth + 1)
+        return rows
+    if isinstance(value, (list, tuple)):
+        return [(prefix, _list_text(list(value)))]
+    return [(prefix, _scalar_text(value))]
+
+
+def _settings_rows(result: dict) -> list[tuple[str, str]]:
+    """The rows of the "Processing" section: the settings-like keys of the result, flattened."""
+    rows: list[tuple[str, str]] = []
+    for key in _SETTINGS_KEYS:
         if key in result:
-            v = result[key]
-            text = (json.dumps(v, ensure_ascii=False, sort_keys=True, separators=(", ", ": "), default=str)
-                    if isinstance(v, (dict, list)) else str(v))
-            rows.append(f"<tr><th class='l'>{_e(key)}</th><td class='l'><code>{_e(text)}</code></td></tr>")
-    return '<table class="settings">' + "".join(rows) + "</table>" if rows else ""
+            rows += _flatten_settings(result[key], key)
+    return rows
+
+
+def _settings_html(result: dict) -> str:
+    """The "Processing" section: a two-column table (dotted key, value), HTML-escaped."""
+    rows = _settings_rows(result)
+    if not rows:
+        return '<p class="note">The result lists no processing settings.</p>'
+    out = ['<table class="settings"><tr><th class="l">setting</th><th class="l">value</th></tr>']
+    for k, v in rows:
+        out.append(f"<tr><th class='l'><code>{_e(k)}</code></th><td class='l'>{_e(v)}</td></tr>")
+    out.append("</table>")
+    return "\n".join(out)
 
 
 def render_html(result: dict, figures: list[ReportFigure], notes: list[tuple[str, str]] = ()) -> str:
@@ -1056,7 +1410,8 @@ def render_html(result: dict, figures: list[ReportFigure], notes: list[tuple[str
         '<h2 id="pairs-table">Opposite pairs</h2>', _pairs_table(result),
         '<h2 id="settings">Processing</h2>', _settings_html(result),
         f"<footer>Written by dzc {_e(result.get('software_version', '?'))}. Pixel coordinates: origin 0 = centre "
-        "of the first pixel, x = column, y = row. Longitudes east-positive. σ are 1σ.</footer>",
+        "of the first pixel, x = column, y = row. Longitudes east-positive. σ are 1σ. Plate residuals: "
+        "plate model − catalogue (sky east, north; turned into sensor x, y where so labelled).</footer>",
         "</main></body></html>",
     ]
     return "\n".join(parts)
@@ -1081,8 +1436,8 @@ def write_report(result: dict | str | os.PathLike, path: str | os.PathLike, *,
         The HTML file to write (atomically: temporary file + rename).
     png_dir:
         If given, each figure is also written there as ``<name>.png`` (``pairs.png``,
-        ``stars_per_frame.png``, ``star_fields.png``, ``residuals.png``, ``tilt.png``,
-        ``filled.png``, ``study.png`` — those that have something to show).
+        ``pairs_time.png``, ``stars_per_frame.png``, ``star_fields.png``, ``residuals.png``, ``tilt.png``,
+        ``defects.png``, ``filled.png``, ``study.png`` — those that have something to show).
     study:
         An approximate-position study: the dictionary of
         :func:`dzc.study.approx_position_study` or the path of its JSON
@@ -1115,6 +1470,10 @@ def write_report(result: dict | str | os.PathLike, path: str | os.PathLike, *,
     except OSError as exc:
         raise ReportError(f"cannot write the report: {exc.strerror or exc}",
                           path=getattr(exc, "filename", None) or out) from None
+    except DzcError as exc:  # dzc._io.OutputError: a folder that cannot be written, a frame in the way
+        why = exc.message[len("cannot write"):].strip() if exc.message.startswith("cannot write") else exc.message
+        raise ReportError(f"cannot write the report {why}" if why.startswith("(") else
+                          f"cannot write the report: {why}", path=exc.path or out) from None
     import logging
 
     logging.getLogger("dzc").debug("report %s: %d figures in %.2f s", out, len(figures), time.perf_counter() - t0)
