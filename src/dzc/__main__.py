@@ -1,3 +1,4 @@
+"""``python -m dzc``: the same as the ``dzc`` command."""
 import sys
 
 from .cli import main

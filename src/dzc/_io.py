@@ -3,6 +3,11 @@
 A temporary file is created in the destination's folder (same file system), written, flushed,
 and renamed over the destination with ``os.replace``; on any failure it is removed.  Programs
 watching a folder (``dzc watch``, a user's scripts) never see half a file.
+
+Inputs are sacred: :func:`check_output` refuses, before any work, an output path that is one
+of the command's inputs, that has a frame suffix (``.fits``, ``.fit``, ``.fts``, ``.fz``) or
+that cannot be written; and the atomic writers never replace an existing FITS file unless the
+caller writes FITS on purpose (``replace_fits=True``).  See docs/cli.md, "Outputs".
 """
 from __future__ import annotations
 
@@ -10,6 +15,107 @@ import os
 import tempfile
 from contextlib import contextmanager
 from pathlib import Path
+
+from .errors import DzcError
+
+#: the suffixes of frame files (the same as :data:`dzc.frames.FRAME_SUFFIXES`)
+FRAME_SUFFIXES = (".fits", ".fit", ".fts", ".fits.fz", ".fz")
+
+
+class OutputError(DzcError):
+    """An output path would destroy an input, or cannot be written."""
+
+
+def is_fits_file(path: str | os.PathLike) -> bool:
+    """True if ``path`` is an existing file that starts like a FITS file (``SIMPLE  =``)."""
+    try:
+        with open(path, "rb") as fh:
+            return fh.read(9) == b"SIMPLE  ="
+    except OSError:
+        return False
+
+
+def has_frame_suffix(path: str | os.PathLike) -> bool:
+    return Path(path).name.lower().endswith(FRAME_SUFFIXES)
+
+
+def _same_file(a: Path, b: Path) -> bool:
+    try:
+        return a.exists() and b.exists() and os.path.samefile(a, b)
+    except OSError:
+        return False
+
+
+def _existing_ancestor(path: Path) -> Path:
+    p = path.absolute()
+    while not p.exists() and p != p.parent:
+        p = p.parent
+    return p
+
+
+def _check_writable_folder(folder: Path, option: str, shown) -> None:
+    """The folder exists (or can be created below an existing folder) and a file can be
+    created in it: probed by creating and removing a temporary file, which is what the atomic
+    writers do (``os.access`` says yes to root on a read-only mount)."""
+    anc = _existing_ancestor(folder)
+    if not anc.is_dir():
+        raise OutputError(f"{option}: cannot be created: {anc} is a file, not a folder", shown)
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=".dzc-write-test.", dir=anc)
+    except OSError as exc:
+        why = exc.strerror or type(exc).__name__
+        raise OutputError(f"{option}: cannot write into {anc} ({why.lower()})", shown) from None
+    os.close(fd)
+    os.unlink(tmp)
+
+
+def check_output(path: str | os.PathLike | None, *, option: str, inputs=(), folder: bool = False,
+                 fits: bool = False, overwrite: bool = True, create: bool = True) -> Path | None:
+    """Refuse, before any work, an output that would destroy an input or cannot be written.
+
+    ``path``: the output (a file, or with ``folder=True`` a folder; ``None`` or ``'-'`` = none
+    or standard output, returned as is).  ``option``: its name in messages (``--out``).
+    ``inputs``: the command's input files and folders (frame folders count with the frames in
+    them).  ``fits``: the output is a FITS file on purpose (``platesolve --write-wcs``); else a
+    frame suffix is refused.  ``overwrite``: an existing file may be replaced (never a FITS file
+    unless ``fits``).  ``create``: the writer creates missing folders (else the output's folder
+    must exist).  Raises :class:`OutputError` with one line naming the path and the cause.
+    """
+    if path is None or str(path) == "-":
+        return path
+    shown = str(path)
+    out = Path(path).expanduser()
+    ins = [Path(p).expanduser() for p in (inputs if isinstance(inputs, (list, tuple, set)) else [inputs]) if p]
+    for inp in ins:
+        if _same_file(out, inp) or out.absolute() == inp.absolute():
+            raise OutputError(f"{option} is one of the inputs: dzc never writes over its input", shown)
+    if folder:
+        if out.exists() and not out.is_dir():
+            raise OutputError(f"{option} expects a folder; this is a file", shown)
+        _check_writable_folder(out, option, shown)
+        return out
+    if out.is_dir():
+        raise OutputError(f"{option} is a folder; give a file name", shown)
+    if not fits and has_frame_suffix(out):
+        raise OutputError(f"{option} has a frame suffix ({''.join(out.suffixes[-2:]) if out.name.lower().endswith('.fits.fz') else out.suffix}): "
+                          "dzc does not write results under frame names; choose another name", shown)
+    if fits:
+        for inp in ins:
+            if inp.is_dir() and out.absolute().parent == inp.absolute():
+                raise OutputError(f"{option} lies in the session folder {inp} as a frame name: it would be read as "
+                                  "a frame of the session next time; write it elsewhere", shown)
+    if out.exists():
+        if not out.is_file():
+            raise OutputError(f"{option} exists and is not a regular file", shown)
+        if is_fits_file(out) and not (fits and overwrite):
+            raise OutputError(f"{option} exists and is a FITS file: dzc never replaces a frame", shown)
+        if not overwrite:
+            raise OutputError(f"{option} exists (use --overwrite to replace it)", shown)
+    parent = out.parent if str(out.parent) else Path(".")
+    if not create and not parent.is_dir():
+        raise OutputError(f"the folder for {option} does not exist", shown)
+    _check_writable_folder(parent, option, shown)
+    return out
 
 
 def _normal_mode(tmp: str) -> None:
@@ -19,14 +125,24 @@ def _normal_mode(tmp: str) -> None:
 
 
 @contextmanager
-def atomic_path(path: str | os.PathLike, *, mkdir: bool = False):
+def atomic_path(path: str | os.PathLike, *, mkdir: bool = False, replace_fits: bool = False):
     """Yield a temporary path beside ``path``; on leaving the block it is renamed to ``path``
-    (for writers that need a file name, e.g. astropy's ``writeto``)."""
+    (for writers that need a file name, e.g. astropy's ``writeto``).
+
+    An existing FITS file at ``path`` is never replaced unless ``replace_fits`` (the writer
+    writes FITS on purpose): :class:`OutputError` before anything is written.  A folder that
+    cannot be written is an :class:`OutputError` too, in one line."""
     path = Path(path)
     folder = path.parent if str(path.parent) else Path(".")
-    if mkdir:
-        folder.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=folder)
+    if not replace_fits and is_fits_file(path):
+        raise OutputError("exists and is a FITS file: dzc never replaces a frame", path)
+    try:
+        if mkdir:
+            folder.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=folder)
+    except OSError as exc:
+        why = (exc.strerror or type(exc).__name__).lower()
+        raise OutputError(f"cannot write ({why})", path) from None
     os.close(fd)
     try:
         _normal_mode(tmp)
@@ -41,9 +157,10 @@ def atomic_path(path: str | os.PathLike, *, mkdir: bool = False):
 
 
 @contextmanager
-def atomic_open(path: str | os.PathLike, mode: str = "w", *, mkdir: bool = False, fsync: bool = False, **kwargs):
+def atomic_open(path: str | os.PathLike, mode: str = "w", *, mkdir: bool = False, fsync: bool = False,
+                replace_fits: bool = False, **kwargs):
     """``open()`` that writes to a temporary file and renames it to ``path`` on success."""
-    with atomic_path(path, mkdir=mkdir) as tmp:
+    with atomic_path(path, mkdir=mkdir, replace_fits=replace_fits) as tmp:
         with open(tmp, mode, **kwargs) as fh:
             yield fh
             fh.flush()
@@ -57,7 +174,7 @@ def atomic_write_text(path: str | os.PathLike, text: str, *, mkdir: bool = False
     return Path(path)
 
 
-def atomic_write_bytes(path: str | os.PathLike, data: bytes, *, mkdir: bool = False) -> Path:
-    with atomic_open(path, "wb", mkdir=mkdir) as fh:
+def atomic_write_bytes(path: str | os.PathLike, data: bytes, *, mkdir: bool = False, replace_fits: bool = False) -> Path:
+    with atomic_open(path, "wb", mkdir=mkdir, replace_fits=replace_fits) as fh:
         fh.write(data)
     return Path(path)

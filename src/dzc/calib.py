@@ -689,7 +689,7 @@ class BuildResult:
         with ExitStack() as stack:
             tmp_json = stack.enter_context(atomic_path(out / FILE_SUMMARY))  # renamed last
             for k, arr in todo:
-                tmp = stack.enter_context(atomic_path(out / MASTER_FILES[k]))
+                tmp = stack.enter_context(atomic_path(out / MASTER_FILES[k], replace_fits=True))
                 fits.PrimaryHDU(data=arr, header=self.headers.get(k)).writeto(tmp, overwrite=True)
                 written.append(out / MASTER_FILES[k])
             tmp_json.write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")

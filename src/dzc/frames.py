@@ -427,7 +427,7 @@ def write_frame(path, data: np.ndarray, header: fits.Header, *, overwrite: bool 
     path = Path(path)
     if path.exists() and not overwrite:
         raise FrameError("exists already (use overwrite)", path)
-    with atomic_path(path) as tmp:
+    with atomic_path(path, replace_fits=True) as tmp:   # a frame writer: FITS on purpose
         fits.PrimaryHDU(data=data, header=header).writeto(tmp, overwrite=True)
 
 

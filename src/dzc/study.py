@@ -3,6 +3,8 @@ identification finds when the approximate position is offset from the true one, 
 fails, beside the bound of eq. 15."""
 from __future__ import annotations
 
+from pathlib import Path
+
 import dataclasses
 import math
 
@@ -90,5 +92,11 @@ def plot_study(study: dict, path) -> None:
     ax.legend(fontsize=8)
     ax.grid(True, color="#eaeef2", lw=0.6)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    from ._io import atomic_path
+
+    fmt = Path(path).suffix.lstrip(".").lower() or "png"
+    try:
+        with atomic_path(path) as tmp:   # whole or not at all; never over a frame
+            fig.savefig(tmp, dpi=110, format=fmt)
+    finally:
+        plt.close(fig)

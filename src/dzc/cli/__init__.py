@@ -40,10 +40,19 @@ COMMANDS = [
 log = logging.getLogger("dzc")
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with the one-line error contract: ``dzc: error: <cause> (see 'dzc <cmd> --help')``
+    and exit 2, instead of the usage block before the error."""
+
+    def error(self, message: str):  # noqa: D401 - argparse's hook
+        msg = " ".join(str(message).split())
+        self.exit(2, f"dzc: error: {msg} (see '{self.prog} --help')\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
     from .. import __version__
 
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="dzc",
         description="Digital zenith camera processing: FITS frames -> astronomical latitude, "
         "longitude and the deflection of the vertical.",
@@ -85,6 +94,13 @@ def _setup_logging(args) -> None:
     root.handlers[:] = [handler]
     root.setLevel(level)
     root.propagate = False
+    # Libraries' warnings (astropy's "Header size is not multiple of 2880", numpy's RuntimeWarnings)
+    # are several lines each and would break the one-line contract; dzc says what matters in its
+    # own words.  They are shown with --verbose.
+    logging.captureWarnings(True)
+    pyw = logging.getLogger("py.warnings")
+    pyw.handlers[:] = [handler] if args.verbose else [logging.NullHandler()]
+    pyw.propagate = False
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -108,8 +124,9 @@ def main(argv: list[str] | None = None) -> int:
         except OSError:
             pass
         return 0
-    except KeyboardInterrupt:
-        print("dzc: interrupted", file=sys.stderr)
+    except KeyboardInterrupt:   # commands with something to report catch it themselves (watch, batch)
+        print(f"dzc: interrupted: {args.command} stopped before it finished; no file is half-written",
+              file=sys.stderr)
         return 130
     except Exception as exc:  # unexpected: still one line, traceback with --verbose
         if args.verbose:

@@ -54,6 +54,9 @@ def run(args) -> int:
         raise DzcError(f"--workers must be at least 1, not {args.workers}")
     if args.retries < 0:
         raise DzcError(f"--retries must be 0 or more, not {args.retries}")
+    from .._io import check_output
+
+    check_output(args.db, option="--db", inputs=[args.root])   # before the cluster starts
     bar = terminal_progress("batch", quiet=args.quiet)
     progress = bar if isinstance(bar, ProgressBar) else None  # else: one log line per session
     fp = {"auto": "auto", "yes": True, "no": False}[args.frame_parallel]

@@ -77,6 +77,9 @@ def _check_out(args, inputs: dict) -> None:
         if folder.is_dir() and out.exists() and folder.resolve() == out.resolve():
             raise DzcError(f"--out is the folder of the {role} frames: the masters would be read as raw {role} "
                            "frames next time; choose another folder", out)
+    from .._io import check_output
+
+    check_output(out, option="--out", inputs=list(inputs.values()), folder=True)
     if not args.overwrite and out.is_dir():
         names = [n for k, n in MASTER_FILES.items()] + [FILE_SUMMARY]
         for n in names:
@@ -179,8 +182,7 @@ def _info(args) -> int:
 
 def run(args) -> int:
     if args.action is None:
-        args._calib_parser.print_help()
-        return 2
+        raise DzcError("dzc calib needs an action: build or info (see 'dzc calib --help')")
     if args.action == "build":
         return _build(args)
     return _info(args)

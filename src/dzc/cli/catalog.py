@@ -42,8 +42,9 @@ def run(args) -> int:
     from .. import catalog as C
 
     if args.action is None:
-        args._catalog_parser.print_help()
-        return 2
+        from ..errors import DzcError
+
+        raise DzcError("dzc catalog needs an action: info, import, build or query (see 'dzc catalog --help')")
     if args.action == "info":
         cat = C.Catalog.open(args.catalog)
         d = cat.describe()
@@ -67,6 +68,9 @@ def run(args) -> int:
             print("sources:     " + ", ".join(f"{k} {v}" for k, v in d["sources"].items()))
         return 0
     if args.action == "import":
+        from .._io import check_output
+
+        check_output(args.out, option="--out", inputs=[args.file])
         path = C.import_catalog(args.file, args.out, fmt=args.format, name=args.name)
         cat = C.Catalog.open(path)
         print(f"wrote {path}: {len(cat)} stars ({cat.name})")

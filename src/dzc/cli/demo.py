@@ -51,6 +51,9 @@ def _prepare(out: Path) -> None:
         raise DzcError("exists and is not a folder; choose another --out", path=out)
     if out.is_dir() and any(out.iterdir()) and not (out / MARKER).exists():
         raise DzcError("exists, is not empty and is not a dzc demo folder; choose another --out", path=out)
+    from .._io import check_output
+
+    check_output(out, option="--out", folder=True)
     out.mkdir(parents=True, exist_ok=True)
     (out / MARKER).write_text("Written by 'dzc demo'; the next 'dzc demo' may overwrite this folder.\n")
 

@@ -87,7 +87,7 @@ def _write_csv(stars, out, path_label, info: dict) -> None:
     out = Path(out)
     folder = out.parent if str(out.parent) else Path(".")
     if not folder.is_dir():
-        raise DzcError("folder does not exist", folder)
+        raise DzcError("--csv: the folder does not exist", folder)
     from .._io import atomic_write_text
 
     atomic_write_text(out, text)
@@ -96,7 +96,10 @@ def _write_csv(stars, out, path_label, info: dict) -> None:
 def run(args) -> int:
     from ..extract import FLAG_BLENDED, FLAG_EDGE, FLAG_SATURATED, FLAG_SUSPECT, extract
 
+    from .._io import check_output
+
     path = args.frame
+    check_output(args.csv, option="--csv", inputs=[path], create=False)
     data, hdr = _read(path)
     gain = args.gain if args.gain is not None else hdr.get("gain")
     sat = args.saturation if args.saturation is not None else hdr.get("saturation")

@@ -41,6 +41,9 @@ def run(args) -> int:
 
     if len(args.neighbors) > 2:
         raise SolveError(f"give at most two --neighbor lists, got {len(args.neighbors)}")
+    from .._io import check_output
+
+    check_output(args.out, option="--out", inputs=[args.target, *args.neighbors], create=False)
     target = read_star_csv(args.target)
     nbs = [read_star_csv(n) for n in args.neighbors]
     try:

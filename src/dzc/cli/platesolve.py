@@ -278,7 +278,7 @@ def write_wcs_frame(out, data, header, plate) -> Path:
     from .._io import atomic_path
 
     try:
-        with atomic_path(out) as tmp:
+        with atomic_path(out, replace_fits=True) as tmp:
             fits.PrimaryHDU(data=np.asarray(data), header=hdr).writeto(tmp, overwrite=True)
     except OSError as exc:
         raise DzcError(f"cannot write the WCS frame ({exc.strerror or exc})", out) from None
@@ -287,17 +287,28 @@ def write_wcs_frame(out, data, header, plate) -> Path:
 
 # --------------------------------------------------------------------------- CLI
 
-def _check_output(out) -> None:
-    out = Path(out)
-    if out.exists() and out.is_dir():
-        raise DzcError("is a folder, not a file name for --write-wcs", out)
-    if not out.parent.exists():
-        raise DzcError("the folder for --write-wcs does not exist", out)
+def _check_output(out, frame=None) -> None:
+    """--write-wcs is a FITS file (the frame with its WCS): not the input, not in the input's
+    folder (it would be read as a frame of that session), and an existing FITS file there is
+    replaced only if ``dzc platesolve`` wrote it (DZCPLATE in its header)."""
+    from .._io import check_output, is_fits_file
+
+    inputs = [frame, Path(frame).parent] if frame is not None else []
+    out = check_output(out, option="--write-wcs", inputs=inputs, fits=True, create=False)
+    if is_fits_file(out):
+        from astropy.io import fits
+
+        try:
+            written_by_us = "DZCPLATE" in fits.getheader(out)
+        except (OSError, ValueError, TypeError):
+            written_by_us = False
+        if not written_by_us:
+            raise DzcError("--write-wcs exists and was not written by dzc platesolve: dzc never replaces a frame", out)
 
 
 def run(args) -> int:
     if args.write_wcs:  # fail before the work, not after it
-        _check_output(args.write_wcs)
+        _check_output(args.write_wcs, args.frame)
     result, plate, header, data = platesolve(
         args.frame, args.ra, args.dec, fov_deg=args.fov_deg, max_offset_deg=args.max_offset_deg,
         catalog=args.catalog, plate_model=args.plate_model, epoch_jyear=args.epoch_jyear)

@@ -29,6 +29,11 @@ def run(args) -> int:
 
     result = Path(args.result)
     out = Path(args.output) if args.output else result.with_name("report.html")
+    from .._io import check_output
+
+    inputs = [result] + ([args.study] if args.study else [])
+    check_output(out, option="--output", inputs=inputs)
+    check_output(args.png_dir, option="--png-dir", inputs=inputs, folder=True)
     t0 = time.perf_counter()
     write_report(result, out, png_dir=args.png_dir, study=args.study)
     log.info("wrote %s (%.1f s)%s", out, time.perf_counter() - t0,

@@ -163,6 +163,9 @@ def run(args) -> int:
 
     cfg = config_from_args(args)
     check_outdir(args.outdir, overwrite=args.overwrite)   # before the catalogue is opened (or built)
+    from .._io import check_output
+
+    check_output(args.outdir, option="OUTDIR", folder=True)
     t0 = time.perf_counter()
     sim = SessionSimulator(cfg)
     bar = terminal_progress("simulating")

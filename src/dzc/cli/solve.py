@@ -131,10 +131,27 @@ def summary_lines(d: dict) -> list[str]:
     ]
 
 
+def check_solve_outputs(args) -> None:
+    """Refuse, before any work, outputs that are inputs, frame names or not writable (the
+    result of every part: ``result.json``, ``result-2.json``, …)."""
+    from .._io import check_output
+
+    inputs = list(args.frames)
+    check_output(args.out, option="--out", inputs=inputs)
+    check_output(part_path(args.out, 2, 2), option="--out", inputs=inputs)   # the name of a second part
+    check_output(args.identified_csv, option="--identified-csv", inputs=inputs, folder=True)
+    check_output(args.report, option="--report", inputs=inputs)
+    if args.report and Path(args.report).absolute() == Path(args.out).absolute():
+        from ..errors import DzcError
+
+        raise DzcError("--report and --out are the same file", args.report)
+
+
 def run(args) -> int:
     from ..progress import terminal_progress
     from ..solve import solve_session, solve_sessions, write_identified_csv, write_result_json
 
+    check_solve_outputs(args)
     src = args.frames[0] if len(args.frames) == 1 else args.frames
     fn = solve_session if getattr(args, "one_session", False) else solve_sessions
     with terminal_progress("frames", quiet=getattr(args, "quiet", False)) as bar:

@@ -25,6 +25,10 @@ def run(args) -> int:
     from ..solve import write_json_atomic
     from ..study import approx_position_study, plot_study
 
+    from .._io import check_output
+
+    check_output(args.json, option="--json", inputs=[args.session])
+    check_output(args.plot, option="--plot", inputs=[args.session], create=False)
     with terminal_progress("offsets", quiet=getattr(args, "quiet", False)) as bar:
         st = approx_position_study(args.session, max_offset_deg=args.max_offset_deg, step_deg=args.step, frame=args.frame,
                                    catalog=args.catalog, reference=tuple(args.reference) if args.reference else None,

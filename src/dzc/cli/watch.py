@@ -92,17 +92,31 @@ def run(args) -> int:
             except DzcError as exc:
                 log.warning("report not updated: %s", exc)
 
+    if not Path(args.directory).is_dir():
+        raise DzcError("not a folder", args.directory)
     out = Path(args.out) if args.out else Path(args.directory) / "result.json"
+    from .._io import check_output
+
+    check_output(out, option="--out", inputs=[args.directory])
+    check_output(args.report, option="--report", inputs=[args.directory])
     log.info("watching %s (poll %gs%s); result -> %s; Ctrl-C to stop", args.directory, args.poll,
              f", stop after {args.idle:g}s idle" if args.idle else "", out)
-    summary = watch(args.directory, out=out, target_sigma_arcsec=args.target_sigma, idle_s=args.idle,
-                    poll_s=args.poll, catalog=catalog, plate_model=args.plate_model, fill=not args.no_fill,
-                    on_update=on_update, on_frame=on_frame, solve_kwargs=solve_kwargs)
-    why = {"idle": f"no new frame for {args.idle:g} s", "interrupted": "interrupted",
-           "stopped": "stopped", "max-frames": "frame limit reached"}[summary.reason]
+    try:
+        summary = watch(args.directory, out=out, target_sigma_arcsec=args.target_sigma, idle_s=args.idle,
+                        poll_s=args.poll, catalog=catalog, plate_model=args.plate_model, fill=not args.no_fill,
+                        on_update=on_update, on_frame=on_frame, solve_kwargs=solve_kwargs)
+    except KeyboardInterrupt:   # before the watch loop had started
+        print("dzc: interrupted: before the first frame was taken; nothing written", file=sys.stderr, flush=True)
+        return 130
+    why = {"idle": lambda: f"no new frame for {args.idle:g} s", "interrupted": lambda: "interrupted",
+           "stopped": lambda: "stopped", "max-frames": lambda: "frame limit reached"}[summary.reason]()
     for name, reason in sorted(summary.ignored.items()):
         log.warning("not used: %s: %s", name, reason)
     if summary.result is None:
+        if summary.reason == "interrupted":   # Ctrl-C: exit 130 with one line of what was kept
+            print(f"dzc: interrupted: {len(summary.frames)} frames seen, no solution yet "
+                  f"({summary.n_pairs} opposite pairs); nothing written", file=sys.stderr, flush=True)
+            return 130
         log.warning("stopped (%s) after %d frames: no solution yet (%d opposite pairs)", why,
                     len(summary.frames), summary.n_pairs)
         return 1
@@ -113,4 +127,8 @@ def run(args) -> int:
           f"Φ {r['astronomical_latitude_deg']:.7f}° ±{r['sigma_latitude_arcsec']:.3f}″, "
           f"Λ {r['astronomical_longitude_deg']:.7f}° ±{r['sigma_longitude_arcsec']:.3f}″; {conv}; "
           f"result in {summary.out}", file=sys.stdout, flush=True)
+    if summary.reason == "interrupted":
+        print(f"dzc: interrupted: {summary.n_pairs} pairs of {len(summary.frames)} frames kept in {summary.out}",
+              file=sys.stderr, flush=True)
+        return 130
     return 0
