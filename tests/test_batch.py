@@ -10,7 +10,9 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
+import socket
 import sqlite3
 import subprocess
 import sys
@@ -22,8 +24,8 @@ from pathlib import Path
 import cloudpickle
 import pytest
 
-from dzc.batch import (batch_settings, find_sessions, inputs_checksum, process_session, run_batch,
-                       settings_hash, station_name)
+from dzc.batch import (BatchInterrupted, BatchSummary, batch_settings, find_sessions, frame_files,
+                       inputs_checksum, process_session, run_batch, settings_hash, station_name)
 from dzc.db import StationDB
 from dzc.errors import DzcError, SolveError
 
@@ -130,6 +132,43 @@ def test_find_sessions_nested_and_suffixes(tmp_path):
     assert station_name(found[0], tmp_path) == "A"
     assert station_name(found[2], tmp_path) == "B"
     assert station_name(tmp_path, tmp_path) == tmp_path.name
+
+
+def write_fz_frame(path: Path) -> Path:
+    """A tile-compressed (.fits.fz, Rice) uint16 frame, as a camera writes it."""
+    import numpy as np
+    from astropy.io import fits
+    d = np.random.default_rng(3).integers(0, 65535, size=(32, 48), dtype=np.uint16)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fits.HDUList([fits.PrimaryHDU(), fits.CompImageHDU(data=d, compression_type="RICE_1")]).writeto(path)
+    return path
+
+
+def test_find_sessions_takes_every_frame_form_of_dzc_solve(tmp_path):
+    """.fits, tile-compressed .fits.fz and upper-case .FIT sessions are all found, with the
+    frame files dzc solve would take (dzc.frames decides: one definition); hidden files and
+    folders are not sessions."""
+    from dzc.frames import list_frame_files
+    make_fake_session(tmp_path / "A" / "n1")
+    fz = write_fz_frame(tmp_path / "B" / "n1" / "c000.fits.fz")
+    (tmp_path / "C" / "n1").mkdir(parents=True)
+    (tmp_path / "C" / "n1" / "F000.FIT").write_bytes(b"1")
+    (tmp_path / "D").mkdir()
+    (tmp_path / "D" / ".partial.fits").write_bytes(b"1")  # a hidden file only: no session
+    (tmp_path / ".trash" / "n1").mkdir(parents=True)
+    (tmp_path / ".trash" / "n1" / "f.fits").write_bytes(b"1")
+    found = find_sessions(tmp_path)
+    assert [p.relative_to(tmp_path.resolve()).as_posix() for p in found] == ["A/n1", "B/n1", "C/n1"]
+    assert frame_files(found[1]) == [fz.resolve()]
+    assert [p.name for p in frame_files(found[2])] == ["F000.FIT"]
+    for s in found:
+        assert frame_files(s) == list_frame_files(s)
+        assert inputs_checksum(s).startswith("stat:")
+    assert frame_files(tmp_path / "D") == []
+    with pytest.raises(DzcError, match="no frame files"):
+        inputs_checksum(tmp_path / "D")
+    import dzc.batch
+    assert not hasattr(dzc.batch, "FRAME_SUFFIXES")  # no second list of frame suffixes
 
 
 def test_checksum_changes_with_inputs(tmp_path):
@@ -341,6 +380,263 @@ def test_client_killed_loses_nothing(tmp_path, cluster, client):
     summ = run_batch(root, db, client=client, solve=fake_solve)
     assert (summ.skipped, summ.ok, summ.failed) == (2, 2, 0)
     assert all(r["status"] == "ok" for r in rows(db).values()) and len(rows(db)) == 4
+
+
+def test_batch_solves_fits_fz_and_upper_case_sessions(tmp_path, client):
+    root = tmp_path / "r"
+    make_fake_session(root / "A" / "n1")
+    write_fz_frame(root / "B" / "n1" / "c000.fits.fz")
+    write_fz_frame(root / "B" / "n1" / "c001.fits.fz")
+    (root / "C" / "n1").mkdir(parents=True)
+    (root / "C" / "n1" / "F000.FIT").write_bytes(b"1")
+    db = tmp_path / "db.sqlite"
+    summ = run_batch(root, db, client=client, solve=fake_solve)
+    assert (summ.total, summ.ok, summ.failed) == (3, 3, 0)
+    with StationDB(db) as s:
+        assert {r["station"]: r["n_frames"] for r in s.sessions()} == {"A": 4, "B": 2, "C": 1}
+
+
+# --------------------------------------------------------------------------------------------
+# two runs on one database: claims (leases)
+# --------------------------------------------------------------------------------------------
+def counting_solve(path, **kwargs):
+    """fake_solve that leaves one ``call.*.txt`` file per call in the session folder (not a
+    frame: the checksum does not see it)."""
+    import uuid
+    (Path(path) / f"call.{uuid.uuid4().hex}.txt").write_text(str(os.getpid()))
+    return fake_solve(path, **kwargs)
+
+
+def solver_calls(root: Path) -> dict[str, int]:
+    return {d.name: len(list(d.glob("call.*.txt"))) for d in sorted(root.iterdir()) if d.is_dir()}
+
+
+def test_two_runs_at_once_solve_each_session_once(tmp_path, cluster, client):
+    """Two batch runs (two clients, as two processes would have) started together on one root
+    and one database: every session is solved exactly once; a later run solves nothing."""
+    from distributed import Client
+    root = tmp_path / "survey"
+    for i in range(6):
+        make_fake_session(root / f"s{i}", size=100 + i, ctl={"sleep_s": 0.3})
+    db = tmp_path / "db.sqlite"
+    StationDB(db).close()
+    barrier = threading.Barrier(2)
+    summaries, errors = [], []
+
+    def one_run(cl):
+        try:
+            barrier.wait(timeout=60)
+            summaries.append(run_batch(root, db, client=cl, solve=counting_solve))
+        except Exception as exc:  # pragma: no cover - reported below
+            errors.append(exc)
+
+    with Client(cluster) as c1, Client(cluster) as c2:
+        threads = [threading.Thread(target=one_run, args=(c,)) for c in (c1, c2)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(timeout=300)
+    assert not errors, errors
+    assert solver_calls(root) == {f"s{i}": 1 for i in range(6)}
+    assert sum(x.ok for x in summaries) == 6 and all(x.failed == 0 for x in summaries)
+    assert all(x.ok + x.skipped + x.claimed == 6 and x.remaining == 0 for x in summaries)
+    with StationDB(db) as s:
+        assert s.counts()["sessions"] == 6 and s.leases(live=False) == []
+    again = run_batch(root, db, client=client, solve=counting_solve)
+    assert (again.ok, again.skipped, again.claimed) == (0, 6, 0)
+    assert solver_calls(root) == {f"s{i}": 1 for i in range(6)}
+
+
+def test_second_run_leaves_the_first_runs_sessions_to_it(tmp_path, client):
+    """A run started while another works: what is done is skipped, what the other run has
+    claimed is reported as "claimed by another run" and not solved."""
+    root = tmp_path / "survey"
+    for i in range(4):
+        make_fake_session(root / f"s{i}", size=100 + i)
+    db = tmp_path / "db.sqlite"
+    first_done, second_done = threading.Event(), threading.Event()
+    out = {}
+
+    def hold(done, total, label):  # the first run waits here, its 3 other sessions claimed
+        first_done.set()
+        second_done.wait(timeout=120)
+
+    t = threading.Thread(target=lambda: out.setdefault(
+        "a", run_batch(root, db, client=client, solve=counting_solve, progress=hold)))
+    t.start()
+    try:
+        assert first_done.wait(timeout=120)
+        b = run_batch(root, db, client=client, solve=counting_solve)
+    finally:
+        second_done.set()
+        t.join(timeout=120)
+    assert (b.ok, b.skipped, b.claimed, b.failed, b.remaining) == (0, 1, 3, 0, 0)
+    owners = {x["owner"] for x in b.sessions if x["status"] == "claimed"}
+    assert len(owners) == 1 and owners.pop().startswith(f"{socket.gethostname()}:{os.getpid()}:")
+    assert out["a"].ok == 4
+    assert solver_calls(root) == {f"s{i}": 1 for i in range(4)}
+
+
+def test_expired_or_dead_runs_claims_are_taken_over(tmp_path, client):
+    from dzc.db import utc_iso
+    root = tmp_path / "r"
+    for name in ("expired", "dead", "live"):
+        make_fake_session(root / name)
+    db = tmp_path / "db.sqlite"
+    sh = settings_hash(batch_settings())
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
+                          capture_output=True, text=True, check=True)
+    dead_owner = f"{socket.gethostname()}:{int(dead.stdout)}:0dead000"  # a run whose process is gone
+    with StationDB(db) as s:
+        for name, owner in (("expired", "otherhost:1:crashed0"), ("dead", dead_owner), ("live", "otherhost:2:working")):
+            assert s.claim_session(str((root / name).resolve()), sh, "stat:?", owner)[0] == "claimed"
+        s.conn.execute("UPDATE leases SET expires_utc = ? WHERE owner = 'otherhost:1:crashed0'",
+                       (utc_iso(time.time() - 1),))
+    summ = run_batch(root, db, client=client, solve=counting_solve)
+    assert (summ.ok, summ.claimed, summ.skipped) == (2, 1, 0)
+    assert solver_calls(root) == {"dead": 1, "expired": 1, "live": 0}
+    assert [x for x in summ.sessions if x["status"] == "claimed"][0]["owner"] == "otherhost:2:working"
+    with StationDB(db) as s:  # this run's claims are gone, the other live run's stays
+        assert [(Path(x["path"]).name, x["owner"]) for x in s.leases(live=False)] == [("live", "otherhost:2:working")]
+
+
+def test_claims_are_renewed_while_the_run_works(tmp_path, client):
+    root = tmp_path / "r"
+    make_fake_session(root / "slow", ctl={"sleep_s": 5.0})
+    db = tmp_path / "db.sqlite"
+    StationDB(db).close()
+    out = {}
+    t = threading.Thread(target=lambda: out.setdefault(
+        "s", run_batch(root, db, client=client, solve=counting_solve, lease_s=1.0)))
+    t.start()
+    with StationDB(db) as s:
+        deadline = time.time() + 60
+        while not s.leases(live=False) and time.time() < deadline:  # claimed (the session starts after)
+            time.sleep(0.02)
+        time.sleep(2.5)  # 2.5 lease times: without renewal the claim would have expired
+        live = s.leases(live=True)
+    t.join(timeout=120)
+    assert [Path(x["path"]).name for x in live] == ["slow"]
+    assert out["s"].ok == 1
+    with StationDB(db) as s:
+        assert s.leases(live=False) == []
+
+
+def test_interrupt_releases_claims_and_says_what_is_stored(tmp_path, client):
+    """Ctrl-C (a KeyboardInterrupt in the client) after the first stored session: BatchInterrupted
+    with the counts; this run's claims released; the next run does the rest."""
+    root = tmp_path / "r"
+    for i in range(3):
+        make_fake_session(root / f"s{i}", size=100 + i, ctl={"sleep_s": 0.5 * i})
+
+    def ctrl_c(done, total, label):
+        raise KeyboardInterrupt
+
+    db = tmp_path / "db.sqlite"
+    with pytest.raises(BatchInterrupted, match=r"^1 of 3 sessions stored in DB \(2 left to do\)$") as ei:
+        run_batch(root, db, client=client, solve=fake_solve, progress=ctrl_c)
+    assert isinstance(ei.value, KeyboardInterrupt) and ei.value.summary.ok == 1
+    with StationDB(db) as s:
+        assert s.leases(live=False) == [] and s.counts()["sessions"] == 1
+    summ = run_batch(root, db, client=client, solve=fake_solve)  # the client still works
+    assert (summ.skipped, summ.ok) == (1, 2)
+
+
+def test_cli_reports_claimed_sessions_and_interrupts(tmp_path, capsys, monkeypatch):
+    from dzc import batch
+    from dzc.cli import main
+    root = tmp_path / "r"
+    for i in range(2):
+        make_fake_session(root / f"s{i}")
+    db = tmp_path / "db.sqlite"
+    sh = settings_hash(batch_settings())
+    with StationDB(db) as s:  # another live run holds both: nothing to do, no cluster started
+        for i in range(2):
+            s.claim_session(str((root / f"s{i}").resolve()), sh, "stat:?", "otherhost:7:busy0000")
+    assert main(["batch", str(root), "--db", str(db)]) == 0
+    err = capsys.readouterr().err
+    assert "batch: 0 ok, 0 failed, 0 skipped, 2 claimed by another run of 2 session(s)" in err
+    assert "2 session(s) claimed by another run" in err
+
+    def interrupted(*a, **k):
+        raise BatchInterrupted(BatchSummary(total=5, ok=2, skipped=1))
+
+    monkeypatch.setattr(batch, "run_batch", interrupted)
+    saved = signal.getsignal(signal.SIGINT)
+    try:
+        assert main(["batch", str(root), "--db", str(db)]) == 130
+    finally:
+        signal.signal(signal.SIGINT, saved)  # the CLI ignores further Ctrl-Cs while it exits
+    assert capsys.readouterr().err == "dzc: interrupted: 3 of 5 sessions stored in DB (2 left to do)\n"
+
+
+INTERRUPT_SCRIPT = textwrap.dedent("""
+    import sys
+    sys.path.insert(0, {testdir!r})
+    if __name__ == "__main__":
+        import cloudpickle, test_batch
+        cloudpickle.register_pickle_by_value(test_batch)
+        import dzc.batch
+        run_batch = dzc.batch.run_batch
+        dzc.batch.run_batch = lambda *a, **k: run_batch(*a, solve=test_batch.fake_solve, **k)
+        from dzc.cli import main
+        sys.exit(main(["batch", {root!r}, "--db", {db!r}, "--workers", "2", "-q"]))
+""")
+
+
+def _group_alive(pgid: int) -> bool:
+    try:
+        os.killpg(pgid, 0)
+    except ProcessLookupError:
+        return False
+    return True
+
+
+def test_cli_ctrl_c_stops_quietly(tmp_path):
+    """Ctrl-C at the terminal (SIGINT to the whole process group: client, nannies, workers) while
+    `dzc batch` works on its own local cluster: exit 130, one line on stderr, no traceback, no
+    Dask log line, no claim left, no process left behind."""
+    root = tmp_path / "survey"
+    make_fake_session(root / "s0", size=500)                       # the biggest: runs first, quickly
+    for i in range(1, 4):
+        make_fake_session(root / f"s{i}", ctl={"sleep_s": 300})  # still running at the Ctrl-C
+    db = tmp_path / "db.sqlite"
+    script = INTERRUPT_SCRIPT.format(testdir=str(Path(__file__).parent), root=str(root), db=str(db))
+    p = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                         text=True, start_new_session=True)
+    try:
+        deadline = time.time() + 300
+        stored = 0
+        while time.time() < deadline and p.poll() is None and not stored:
+            time.sleep(0.2)
+            try:
+                con = sqlite3.connect(db, timeout=30)
+                stored = con.execute("SELECT COUNT(*) FROM sessions").fetchone()[0]
+                con.close()
+            except sqlite3.Error:  # not created yet
+                pass
+        assert stored, p.communicate(timeout=60) if p.poll() is not None else "no session stored in time"
+        os.killpg(p.pid, signal.SIGINT)
+        out, err = p.communicate(timeout=180)
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+    assert p.returncode == 130, err
+    assert "Traceback" not in err and "distributed" not in err and "Error" not in err, err
+    lines = err.splitlines()
+    assert len(lines) == 1, err
+    m = re.fullmatch(r"dzc: interrupted: (\d+) of 4 sessions stored in DB \((\d+) left to do\)", lines[0])
+    assert m and int(m[1]) + int(m[2]) == 4 and int(m[1]) >= 1, lines[0]
+    with StationDB(db) as s:
+        assert s.leases(live=False) == []               # this run's claims were released
+        assert [Path(r["path"]).name for r in s.sessions()] == ["s0"]
+    deadline = time.time() + 60                          # the workers were stopped, not orphaned
+    while _group_alive(p.pid) and time.time() < deadline:
+        time.sleep(0.2)
+    alive = _group_alive(p.pid)
+    if alive:
+        os.killpg(p.pid, signal.SIGKILL)
+    assert not alive, "processes of the interrupted batch were left running"
 
 
 def test_cli_errors(tmp_path, capsys):

@@ -12,12 +12,13 @@ import sqlite3
 import subprocess
 import sys
 import textwrap
+import threading
 import time
 
 import pytest
 
 from dzc.cli import main
-from dzc.db import EXPORT_COLUMNS, SCHEMA_VERSION, SessionRecord, StationDB, export
+from dzc.db import EXPORT_COLUMNS, SCHEMA_VERSION, SessionRecord, StationDB, export, utc_iso
 from dzc.errors import DzcError
 
 
@@ -252,7 +253,7 @@ def test_cli_show_and_export(tmp_path, capsys):
     assert main(["db", "show", "--db", str(tmp_path / "missing.sqlite")]) == 2
     assert "missing.sqlite: no such station database" in capsys.readouterr().err
     assert main(["db", "export", "--db", str(f), "--format", "csv", "-o", str(tmp_path / "no" / "x.csv")]) == 2
-    assert "output folder does not exist" in capsys.readouterr().err
+    assert "the folder for --output does not exist" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main(["db", "export", "--db", str(f), "--format", "kml"])
 
@@ -394,8 +395,9 @@ def _v1_db(path):
 def test_migrate_schema_1_in_place(tmp_path, capsys):
     f = _v1_db(tmp_path / "old.sqlite")
     with StationDB(f, create=False) as db:
-        assert db.schema_version == SCHEMA_VERSION == 2
-        assert [tuple(r) for r in db.conn.execute("SELECT version FROM schema_version")] == [(2,)]
+        assert db.schema_version == SCHEMA_VERSION == 3
+        assert [tuple(r) for r in db.conn.execute("SELECT version FROM schema_version")] == [(3,)]
+        assert db.leases(live=False) == []  # the table of schema 3 is there too
         cols = {r[1] for r in db.conn.execute("PRAGMA table_info(sessions)")}
         assert {"pairs_used", "pairs_total", "frames_total", "frames_dropped", "warnings", "n_warnings",
                 "sigma_arcsec"} <= cols
@@ -410,7 +412,7 @@ def test_migrate_schema_1_in_place(tmp_path, capsys):
         db.record_session(rec(path="/s/new", res=weak_result()))  # writes with the new schema
         assert db.conn.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
     with StationDB(f, create=False) as db:  # opening again changes nothing
-        assert db.schema_version == 2 and len(db.sessions()) == 4
+        assert db.schema_version == 3 and len(db.sessions()) == 4
         assert {r["path"]: r["n_warnings"] for r in db.sessions()}["/s/new"] == 3
     assert main(["db", "show", "--db", str(_v1_db(tmp_path / "old2.sqlite")), "--warnings"]) == 0
     out = capsys.readouterr().out
@@ -423,7 +425,7 @@ def test_migration_failure_is_a_dzc_error(tmp_path):
     con.execute("CREATE TRIGGER no_updates BEFORE UPDATE ON sessions BEGIN SELECT RAISE(ABORT, 'read only'); END")
     con.commit()
     con.close()
-    with pytest.raises(DzcError, match=r"old.sqlite: cannot upgrade the station database from schema version 1 to 2 \(read only\)"):
+    with pytest.raises(DzcError, match=r"old.sqlite: cannot upgrade the station database from schema version 1 to 3 \(read only\)"):
         StationDB(f, create=False)
     con = sqlite3.connect(f)  # rolled back: still schema 1, no half-added columns
     assert con.execute("SELECT version FROM schema_version").fetchone()[0] == 1
@@ -451,3 +453,128 @@ def test_batch_summary_names_weak_sessions(tmp_path, monkeypatch, capsys):
     assert "batch: 2 ok, 0 failed, 0 skipped of 3 session(s)" in err
     assert "batch: 1 of 2 solved session(s) with warnings" in err
     assert "batch: σ from few pairs (< 3 pairs used) in 1 session(s): /s/weak (1 of 2)" in err
+
+
+# --------------------------------------------------------------------------------------------
+# schema 3: claims (leases) of the sessions a batch run is solving (issue 14)
+# --------------------------------------------------------------------------------------------
+def _v2_db(path):
+    """A schema-2 file: today's schema without the leases table, version 2, one session."""
+    with StationDB(path) as db:
+        db.record_session(rec(path="/s/a"))
+    con = sqlite3.connect(path)
+    con.execute("DROP TABLE leases")
+    con.execute("UPDATE schema_version SET version = 2")
+    con.commit()
+    con.close()
+    return path
+
+
+def test_migrate_schema_2_adds_the_leases_table(tmp_path):
+    f = _v2_db(tmp_path / "v2.sqlite")
+    with StationDB(f, create=False) as db:
+        assert db.schema_version == SCHEMA_VERSION == 3
+        assert [r["path"] for r in db.sessions()] == ["/s/a"]  # nothing else changes
+        assert db.claim_session("/s/b", "h1", "stat:1", "run-1") == ("claimed", None)
+        assert db.conn.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
+    con = sqlite3.connect(f)
+    assert con.execute("SELECT version FROM schema_version").fetchone()[0] == 3
+    cols = [r[1] for r in con.execute("PRAGMA table_info(leases)")]
+    assert cols == ["path", "settings_hash", "owner", "claimed_utc", "expires_utc"]
+    con.close()
+
+
+def _expire(db, path):
+    db.conn.execute("UPDATE leases SET expires_utc = ? WHERE path = ?", (utc_iso(time.time() - 1), path))
+
+
+def test_claim_session_outcomes(tmp_path):
+    with StationDB(tmp_path / "c.sqlite") as db:
+        claim = db.claim_session
+        assert claim("/s/a", "h1", "stat:1", "A") == ("claimed", None)
+        assert claim("/s/a", "h1", "stat:1", "B") == ("busy", "A")        # A's claim is live
+        assert claim("/s/a", "h2", "stat:1", "B") == ("claimed", None)    # other settings: another key
+        assert claim("/s/a", "h1", "stat:1", "A") == ("claimed", None)    # A again: renewed
+        assert claim("/s/a", "h1", "stat:1", "B", owner_dead=lambda o: o == "A") == ("claimed", "A")
+        _expire(db, "/s/a")                                               # a crashed run's claims expire
+        assert claim("/s/a", "h1", "stat:1", "A") == ("claimed", "B")     # ... and are taken over
+        (lease,) = [x for x in db.leases() if x["settings_hash"] == "h1"]
+        assert lease["owner"] == "A" and lease["claimed_utc"] < lease["expires_utc"]
+
+        # recording the result releases the claim in the same transaction; then it is done
+        db.record_session(rec(path="/s/a", ck="stat:1"), lease_owner="A")
+        assert [x["settings_hash"] for x in db.leases(live=False)] == ["h2"]  # B's, expired
+        assert claim("/s/a", "h1", "stat:1", "B") == ("done", None)
+        assert claim("/s/a", "h1", "stat:2", "B") == ("claimed", None)    # other inputs: redo
+        db.release_leases("B")
+        assert claim("/s/a", "h1", "stat:1", "C", force=True) == ("claimed", None)
+        db.release_leases("C")
+        # ... except a row written since this run began (by another run): not redone
+        since = "2026-03-01T00:00:00.000000Z"
+        assert claim("/s/a", "h1", "stat:1", "C", force=True, since_utc=since) == ("done", None)
+
+        # a failed session is retried by a later run, not by one that began before it failed
+        db.record_session(rec(path="/s/f", status="failed", error="no pair", ck="stat:9",
+                              finished="2026-03-02T00:00:00.000000Z"))
+        assert claim("/s/f", "h1", "stat:9", "D", since_utc="2026-03-02T00:00:01.000000Z") == ("claimed", None)
+        assert claim("/s/f", "h1", "stat:9", "E", since_utc="2026-03-01T23:59:59.000000Z") == ("done", None)
+
+        # renew / release / live
+        _expire(db, "/s/f")
+        assert db.leases(live=True) == [x for x in db.leases(live=False) if x["path"] != "/s/f"]
+        assert db.renew_leases("D", lease_s=60) == 1
+        assert "/s/f" in [x["path"] for x in db.leases(live=True)]
+        assert db.release_leases("D") == 1 and db.release_leases("D") == 0
+
+
+def test_claims_race_exactly_one_winner(tmp_path):
+    """Many runs (threads, each with its own connection) claim the same sessions at once:
+    every session is claimed by exactly one of them."""
+    f = tmp_path / "race.sqlite"
+    StationDB(f).close()
+    n_runs, paths = 8, [f"/s/{i}" for i in range(20)]
+    barrier = threading.Barrier(n_runs)
+    won: dict[str, list[str]] = {p: [] for p in paths}
+    errors = []
+
+    def run(owner):
+        try:
+            with StationDB(f) as db:
+                barrier.wait(timeout=30)
+                for p in paths:
+                    outcome, _ = db.claim_session(p, "h1", "stat:1", owner)
+                    if outcome == "claimed":
+                        won[p].append(owner)
+        except Exception as exc:  # pragma: no cover - reported below
+            errors.append(exc)
+
+    threads = [threading.Thread(target=run, args=(f"run-{k}",)) for k in range(n_runs)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(timeout=120)
+    assert not errors
+    assert all(len(w) == 1 for w in won.values()), won
+    with StationDB(f) as db:
+        assert {x["path"]: x["owner"] for x in db.leases()} == {p: w[0] for p, w in won.items()}
+
+
+def test_cli_show_names_live_claims(tmp_path, capsys):
+    f = _db_with(tmp_path / "st.sqlite", rec(path="/s/a", station="A"))
+    assert main(["db", "show", "--db", str(f)]) == 0
+    assert "being solved now" not in capsys.readouterr().out  # no claims: the output as before
+    with StationDB(f) as db:
+        db.claim_session("/s/b", "h1", "stat:1", "host:123:abcd")
+    assert main(["db", "show", "--db", str(f)]) == 0
+    last = capsys.readouterr().out.splitlines()[-1]
+    assert last.startswith("1 session(s) being solved now by 1 dzc batch run(s) (host:123:abcd; claims expire ")
+
+
+def test_skipped_frames_count_as_dropped():
+    """Damaged files of the folder (result["frames_skipped"]) are frames the session lost too."""
+    from dzc.db import result_quality
+
+    r = {"pairs": [{"used": True}], "frames": [{"status": "ok"}, {"status": "ok"}, {"status": "dropped: clouds"}],
+         "frames_skipped": [{"file": "f4.fits", "reason": "empty file (0 bytes)"}]}
+    q = result_quality(r)
+    assert (q["frames_total"], q["frames_dropped"]) == (4, 2)

@@ -3,9 +3,10 @@
     from dzc.batch import run_batch
     summary = run_batch("survey/", "stations.sqlite", workers=4)
 
-* A **session** is a folder that directly contains frames (``*.fits``, ``*.fit``, ``*.fts``,
-  any letter case); folders may be nested (``ROOT/STATION/SESSION/``).  See
-  :func:`find_sessions`.
+* A **session** is a folder that directly contains frames, the files ``dzc solve`` takes from
+  a folder (:data:`dzc.frames.FRAME_SUFFIXES`: ``*.fits``, ``*.fit``, ``*.fts``,
+  ``*.fits.fz``, ``*.fz``, any letter case; hidden files skipped); folders may be nested
+  (``ROOT/STATION/SESSION/``).  See :func:`find_sessions`.
 * Sessions run as Dask tasks, by default on a :class:`distributed.LocalCluster` of worker
   *processes* (one per core, one thread each); with ``scheduler="tcp://host:8786"`` on an
   existing cluster whose workers see the same paths.  When there are fewer sessions than
@@ -14,6 +15,13 @@
 * Results are written to the station database (:mod:`dzc.db`) **only by this (client)
   process**, one transaction per finished session, as futures complete
   (``as_completed``) — workers never touch the database.
+* Several runs may share a database: before solving a session a run **claims** it (a lease
+  row, :meth:`dzc.db.StationDB.claim_session`) in the transaction that checks that no other
+  live run holds it and that it is not solved yet; a session claimed by another run is left
+  to it ("claimed by another run").  Claims are renewed while the run lives and released at
+  its end; the claims of a crashed run expire (:data:`dzc.db.LEASE_S`) and are taken over.
+* Ctrl-C stops the cluster quietly, releases this run's claims and raises
+  :class:`BatchInterrupted` (a ``KeyboardInterrupt``) saying how many sessions are stored.
 * Resumable: a session whose row is ``ok`` with the same inputs' checksum and settings hash
   is skipped (``force=True`` redoes it).  A killed client loses nothing that was committed;
   a killed worker's session is re-run by Dask on another worker (``retries``); a session whose
@@ -29,57 +37,69 @@ identity, plate model, fill, software version).
 """
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import inspect
 import json
 import logging
 import os
+import signal
 import socket
+import threading
 import time
 import uuid
+import warnings
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Callable
 
-from .errors import DzcError
+from .errors import DzcError, SessionError
 
 log = logging.getLogger("dzc.batch")
 
-#: suffixes of frame files (compared case-insensitively)
-FRAME_SUFFIXES = (".fits", ".fit", ".fts")
 #: checksum methods of :func:`inputs_checksum`
 CHECKSUM_METHODS = ("stat", "content")
+#: how the frame files of a session are named, for messages (dzc.frames.FRAME_SUFFIXES decides)
+FRAMES_GLOB = "*.fits, *.fit, *.fts, *.fits.fz or *.fz"
+#: seconds to wait for the Dask client and local cluster to close after a Ctrl-C
+INTERRUPT_CLOSE_TIMEOUT_S = 3.0
 
 
 # --------------------------------------------------------------------------------------------
 # sessions, checksums, settings
 # --------------------------------------------------------------------------------------------
 def frame_files(session_dir: str | os.PathLike) -> list[Path]:
-    """The frame files directly inside ``session_dir``, sorted by name (hidden files skipped)."""
+    """The frame files directly inside ``session_dir`` as ``dzc solve`` finds them
+    (:func:`dzc.frames.list_frame_files`: sorted by name, any letter case, hidden files
+    skipped); ``[]`` if there are none."""
+    from .frames import list_frame_files
     d = Path(session_dir)
     try:
-        entries = list(d.iterdir())
+        if not d.is_dir():
+            raise NotADirectoryError("no such folder")
+        return list_frame_files(d)
+    except SessionError:  # "no FITS frames in this folder"
+        return []
     except OSError as exc:
         raise DzcError(f"cannot list the session folder ({exc.strerror or exc})", path=d) from None
-    return sorted(p for p in entries
-                  if p.suffix.lower() in FRAME_SUFFIXES and not p.name.startswith(".") and p.is_file())
 
 
 def find_sessions(root: str | os.PathLike) -> list[Path]:
-    """Every folder under ``root`` (``root`` included) that directly contains frame files,
-    as absolute paths sorted by path.  Hidden folders (``.name``) are skipped."""
+    """Every folder under ``root`` (``root`` included) that directly contains frame files
+    (:func:`dzc.frames.iter_sessions`), as absolute paths sorted by path.  Folders inside a
+    hidden folder (``.name``) are skipped."""
+    from .frames import iter_sessions
     root = Path(root)
     if not root.exists():
         raise DzcError("no such folder", path=root)
     if not root.is_dir():
         raise DzcError("not a folder (dzc batch wants the root folder of the sessions)", path=root)
-    found = []
-    for dirpath, dirnames, filenames in os.walk(root, followlinks=True):
-        dirnames[:] = sorted(d for d in dirnames if not d.startswith("."))
-        if any(Path(f).suffix.lower() in FRAME_SUFFIXES and not f.startswith(".") for f in filenames):
-            found.append(Path(dirpath).resolve())
-    return sorted(set(found))
+    found = set()
+    for d in iter_sessions(root):
+        if not any(part.startswith(".") for part in d.relative_to(root).parts):
+            found.add(d.resolve())
+    return sorted(found)
 
 
 def inputs_checksum(session_dir: str | os.PathLike, method: str = "stat") -> str:
@@ -92,7 +112,7 @@ def inputs_checksum(session_dir: str | os.PathLike, method: str = "stat") -> str
         raise DzcError(f"unknown checksum method {method!r} (stat or content)")
     files = frame_files(session_dir)
     if not files:
-        raise DzcError("no frame files (*.fits, *.fit, *.fts) in the session folder", path=session_dir)
+        raise DzcError(f"no frame files ({FRAMES_GLOB}) in the session folder", path=session_dir)
     h = hashlib.sha256()
     for p in files:
         try:
@@ -277,15 +297,17 @@ def _catalog_arg(settings: dict):
 class BatchSummary:
     """What a batch did: counts, wall-clock time and one line per session.
 
-    Of the sessions solved in this run (``ok``): ``warned`` lists the paths of those whose
-    result has warnings, ``few_pairs`` those whose σ rests on fewer than
-    :data:`dzc.db.FEW_PAIRS` used pairs (``{path, pairs_used, pairs_total}``).
+    ``claimed``: sessions left to another run that holds a live claim on them (see
+    :meth:`dzc.db.StationDB.claim_session`).  Of the sessions solved in this run (``ok``):
+    ``warned`` lists the paths of those whose result has warnings, ``few_pairs`` those whose
+    σ rests on fewer than :data:`dzc.db.FEW_PAIRS` used pairs (``{path, pairs_used, pairs_total}``).
     """
 
     total: int = 0
     ok: int = 0
     failed: int = 0
     skipped: int = 0
+    claimed: int = 0
     elapsed_s: float = 0.0
     workers: int = 0
     sessions: list[dict] = field(default_factory=list)  # {path, status, error, duration_s, ...}
@@ -293,8 +315,14 @@ class BatchSummary:
     few_pairs: list[dict] = field(default_factory=list)
 
     @property
+    def stored(self) -> int:
+        """Sessions whose current row is in the database: solved or failed in this run, or skipped."""
+        return self.ok + self.failed + self.skipped
+
+    @property
     def remaining(self) -> int:
-        return self.total - self.ok - self.failed - self.skipped
+        """Sessions neither stored nor left to another run (still to do in this run)."""
+        return self.total - self.stored - self.claimed
 
     def add_solved(self, path: str, result: dict, duration_s: float | None = None) -> dict:
         """Count one session solved in this run; returns its :func:`dzc.db.result_quality`."""
@@ -326,6 +354,17 @@ class BatchSummary:
         return out
 
 
+class BatchInterrupted(KeyboardInterrupt):
+    """Ctrl-C during :func:`run_batch`, after the cluster was stopped and this run's claims
+    released.  ``summary`` is the :class:`BatchSummary` so far; ``str()`` is
+    ``"N of M sessions stored in DB (K left to do)"``."""
+
+    def __init__(self, summary: BatchSummary):
+        self.summary = summary
+        super().__init__(f"{summary.stored} of {summary.total} sessions stored in DB "
+                         f"({summary.total - summary.stored} left to do)")
+
+
 class _Progress:
     """Sessions done / failed / remaining.
 
@@ -341,14 +380,17 @@ class _Progress:
     def update(self, s: BatchSummary, line: str, *, failed: bool = False, quiet: bool = False) -> None:
         done = s.ok + s.skipped
         counts = f"done {done}, failed {s.failed}, remaining {s.remaining}"
+        if s.claimed:
+            counts += f", claimed by another run {s.claimed}"
+        n = done + s.failed + s.claimed
         if failed or self.callback is None:
             clear = getattr(self.callback, "clear", None)
             if callable(clear):
                 clear()
             level = logging.WARNING if failed else logging.DEBUG if quiet else logging.INFO
-            log.log(level, f"[{done + s.failed}/{s.total}] {line}  ({counts})")
+            log.log(level, f"[{n}/{s.total}] {line}  ({counts})")
         if self.callback is not None:
-            self.callback(done + s.failed, s.total, counts)
+            self.callback(n, s.total, counts)
 
     def close(self) -> None:
         close = getattr(self.callback, "close", None)
@@ -356,6 +398,83 @@ class _Progress:
             close()
 
 
+# --------------------------------------------------------------------------------------------
+# claims: which run solves which session
+# --------------------------------------------------------------------------------------------
+def run_owner() -> str:
+    """A new batch run's owner id for its claims: ``host:pid:random``."""
+    return f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:8]}"
+
+
+def owner_dead(owner: str) -> bool:
+    """True if the run ``owner`` (``host:pid:random``) ran on this host and its process is
+    gone (killed, crashed): its claims need not expire first.  False when unsure."""
+    parts = owner.rsplit(":", 2)
+    if len(parts) != 3 or parts[0] != socket.gethostname() or not parts[1].isdigit():
+        return False
+    pid = int(parts[1])
+    if pid <= 0:
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    except OSError:  # e.g. another user's process: alive
+        return False
+    return False
+
+
+class _LeaseKeeper:
+    """Renews the claims of one run every ``lease_s / 5`` seconds from a background thread
+    (its own database connection), so that they stay live while a long session runs."""
+
+    def __init__(self, db: str | os.PathLike, owner: str, lease_s: float):
+        self.db, self.owner, self.lease_s = db, owner, float(lease_s)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="dzc-batch-leases", daemon=True)
+
+    def _run(self) -> None:
+        from .db import StationDB
+        try:
+            with StationDB(self.db) as sdb:
+                while not self._stop.wait(self.lease_s / 5):
+                    sdb.renew_leases(self.owner, self.lease_s)
+        except Exception as exc:  # the claims then expire early: another run may redo sessions
+            log.warning(f"batch: cannot renew the claims of this run in {self.db} ({exc})")
+
+    def __enter__(self) -> "_LeaseKeeper":
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._thread.join(timeout=10)
+
+
+def _claim(sdb, s: Path, ck: str, owner: str, sh: str, *, lease_s: float, force: bool,
+           since_utc: str, summary: BatchSummary, prog: _Progress) -> bool:
+    """Claim one session for this run; True if it is ours to solve, else count it as skipped
+    (solved already) or claimed (by another live run)."""
+    outcome, other = sdb.claim_session(str(s), sh, ck, owner, lease_s=lease_s, force=force,
+                                       since_utc=since_utc, owner_dead=owner_dead)
+    if outcome == "claimed":
+        if other is not None:
+            log.info(f"batch: {s}: taking over the claim of run {other} (expired, or its process is gone)")
+        return True
+    if outcome == "done":
+        summary.skipped += 1
+        summary.sessions.append({"path": str(s), "status": "skipped", "error": None})
+        prog.update(summary, f"skipped {s} (already solved with these inputs and settings)", quiet=True)
+    else:
+        summary.claimed += 1
+        summary.sessions.append({"path": str(s), "status": "claimed", "error": None, "owner": other})
+        prog.update(summary, f"claimed by another run: {s} (run {other})", quiet=True)
+    return False
+
+
+# --------------------------------------------------------------------------------------------
+# the cluster
+# --------------------------------------------------------------------------------------------
 def _cores() -> int:
     """Cores this process may use (CPU affinity / container limits where the OS tells)."""
     try:
@@ -364,26 +483,145 @@ def _cores() -> int:
         return os.cpu_count() or 1
 
 
-def _connect(client, workers, scheduler):
-    """(client, cluster-or-None, owned) — a Client to use and whether we must close it."""
-    if client is not None:
-        return client, None, False
-    from distributed import Client, LocalCluster
-    if scheduler is not None:
+@contextlib.contextmanager
+def _sigint_held():
+    """Hold SIGINT back from this thread for the block; a Ctrl-C meanwhile arrives at its end.
+
+    The threads and processes started meanwhile inherit the blocked signal: the workers of a
+    local cluster then do not see the Ctrl-C that a terminal sends to the whole process group
+    (each would print a KeyboardInterrupt traceback); the client stops them instead.
+    """
+    if not hasattr(signal, "pthread_sigmask"):  # pragma: no cover - not POSIX
+        yield
+        return
+    # multiprocessing starts its resource tracker with the first spawned process and UNblocks
+    # SIGINT afterwards: start it before blocking, so that it cannot undo the block
+    from multiprocessing import resource_tracker
+    resource_tracker.ensure_running()
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+
+
+@contextlib.contextmanager
+def _no_sigint():
+    """Ignore further Ctrl-Cs during the block (signal handlers live in the main thread only;
+    elsewhere nothing to do)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    old = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, signal.default_int_handler if old is None else old)
+
+
+#: loggers silenced while stopping after a Ctrl-C (with their children)
+_NOISY_LOGGERS = ("distributed", "tornado", "asyncio", "bokeh")
+
+
+@contextlib.contextmanager
+def _quiet_shutdown():
+    """For stopping after a Ctrl-C: no further Ctrl-C, and no log lines or warnings from
+    distributed, tornado, asyncio or bokeh."""
+    names = [n for n in list(logging.root.manager.loggerDict) if n.split(".")[0] in _NOISY_LOGGERS]
+    loggers = [logging.getLogger(n) for n in {*names, *_NOISY_LOGGERS}]
+    levels = [(lg, lg.level) for lg in loggers]
+    with _no_sigint(), warnings.catch_warnings():
+        warnings.simplefilter("ignore")
         try:
-            # timeout: dask config distributed.comm.timeouts.connect (default 30 s)
-            return Client(scheduler), None, True
-        except (OSError, TimeoutError) as exc:
-            raise DzcError(f"cannot connect to the Dask scheduler ({exc})", path=scheduler) from None
+            for lg in loggers:
+                lg.setLevel(logging.CRITICAL + 1)
+            yield
+        finally:
+            for lg, level in levels:
+                lg.setLevel(level)
+
+
+def _start_local_cluster(workers):
+    """(client, cluster): a new local cluster of ``workers`` processes (default: the cores),
+    one thread each, started with SIGINT held back (:func:`_sigint_held`)."""
+    from distributed import Client, LocalCluster
     n = int(workers) if workers else _cores()
     if n < 1:
         raise DzcError(f"--workers must be at least 1, not {n}")
-    cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
-                           dashboard_address=":0", silence_logs=logging.ERROR)
+    cluster = client = None
+    try:
+        with _sigint_held():
+            cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
+                                   dashboard_address=":0", silence_logs=logging.ERROR)
+            client = Client(cluster)
+    except BaseException:
+        with _quiet_shutdown():
+            _stop_local_workers(cluster)
+            _close(client, cluster, timeout=INTERRUPT_CLOSE_TIMEOUT_S)
+        raise
     log.debug(f"batch: local Dask cluster of {n} worker process(es), dashboard {cluster.dashboard_link}")
-    return Client(cluster), cluster, True
+    return client, cluster
 
 
+def _close(client, cluster, timeout: float | None = None) -> None:
+    """Close a client and a local cluster (either may be None); with ``timeout``, errors of
+    the closing are ignored (stopping after Ctrl-C)."""
+    for obj in (client, cluster):
+        if obj is None:
+            continue
+        if timeout is None:
+            obj.close()
+        else:
+            with contextlib.suppress(Exception):
+                obj.close(timeout=timeout)
+
+
+def _stop_local_workers(cluster) -> None:
+    """SIGTERM the worker processes of our own local cluster (after a Ctrl-C: their sessions
+    are abandoned, and a worker busy in a session would hold up the closing of the cluster for
+    its whole time-out; workers never write the database)."""
+    for nanny in list(getattr(cluster, "workers", {}).values()):
+        pid = getattr(getattr(getattr(nanny, "process", None), "process", None), "pid", None)
+        if pid:
+            with contextlib.suppress(OSError):
+                os.kill(pid, signal.SIGTERM)
+
+
+@contextlib.contextmanager
+def _dask_client(client, workers, scheduler):
+    """The Dask client to use: ``client`` itself, one connected to ``scheduler``, or one of a
+    new local cluster; those two are closed at the end, quickly and quietly after a Ctrl-C."""
+    if client is not None:
+        yield client
+        return
+    cluster = None
+    if scheduler is not None:
+        from distributed import Client
+        try:
+            # timeout: dask config distributed.comm.timeouts.connect (default 30 s)
+            client = Client(scheduler)
+        except (OSError, TimeoutError) as exc:
+            raise DzcError(f"cannot connect to the Dask scheduler ({exc})", path=scheduler) from None
+    else:
+        client, cluster = _start_local_cluster(workers)
+    interrupted = False
+    try:
+        yield client
+    except KeyboardInterrupt:
+        interrupted = True
+        raise
+    finally:
+        if interrupted:
+            with _quiet_shutdown():
+                _stop_local_workers(cluster)
+                _close(client, cluster, timeout=INTERRUPT_CLOSE_TIMEOUT_S)
+        else:
+            _close(client, cluster)
+
+
+# --------------------------------------------------------------------------------------------
+# the client side
+# --------------------------------------------------------------------------------------------
 def _record_from(out: dict, root: Path, settings: dict, sh: str, checksum: str, client_ck: str):
     from .db import SessionRecord
     res = out.get("result")
@@ -397,12 +635,81 @@ def _record_from(out: dict, root: Path, settings: dict, sh: str, checksum: str, 
         duration_s=out.get("duration_s"), worker=out.get("worker"), n_frames=out.get("n_frames"))
 
 
+def _solved_line(s: Path, out: dict, q: dict) -> str:
+    """The progress line of a solved session."""
+    r = out["result"]
+    pairs = f"{'?' if q['pairs_used'] is None else q['pairs_used']}/" \
+            f"{'?' if q['pairs_total'] is None else q['pairs_total']}"
+    return (f"ok {s}  Phi={_fmt(r.get('astronomical_latitude_deg'), '.7f')} deg  "
+            f"Lambda={_fmt(r.get('astronomical_longitude_deg'), '.7f')} deg  "
+            f"xi={_fmt(r.get('xi_arcsec'), '.3f')}\"  eta={_fmt(r.get('eta_arcsec'), '.3f')}\"  "
+            f"pairs {pairs}"
+            + (f", {q['n_warnings']} warning(s)" if q["n_warnings"] else "")
+            + f"  ({out.get('duration_s') or 0:.1f} s)")
+
+
+def _outcome(fut, s: Path, retries: int) -> dict:
+    """The :func:`process_session` dict of a finished future; a failed one for a task that
+    died with its workers or raised after its retries."""
+    from distributed.scheduler import KilledWorker
+    try:
+        return fut.result()
+    except KilledWorker:
+        return {"path": str(s), "status": "failed",
+                "error": f"{s}: the worker processing it died repeatedly (KilledWorker)"}
+    except Exception as exc:  # unexpected, after the retries
+        msg = " ".join(f"{type(exc).__name__}: {exc}".split())
+        return {"path": str(s), "status": "failed", "error": f"{s}: {msg} (after {retries} retries)"}
+
+
+def _solve_on_cluster(cl, sdb, todo, *, root, settings, sh, checksum, solve, retries, frame_parallel,
+                      owner, summary, prog, db) -> None:
+    """Submit the claimed sessions ``todo`` (``[(path, checksum)]``) and record each as it
+    finishes, releasing its claim in the same transaction."""
+    from distributed import as_completed
+    nthreads = sum(cl.nthreads().values()) or 1
+    summary.workers = nthreads
+    fp = (len(todo) < nthreads) if frame_parallel == "auto" else bool(frame_parallel)
+    run = uuid.uuid4().hex[:8]
+    futures = {}
+    try:
+        for s, ck in todo:
+            try:
+                size = sum(p.stat().st_size for p in frame_files(s))
+            except (OSError, DzcError):
+                size = 0  # the worker will report what is wrong
+            key = f"dzc-session-{run}-{hashlib.sha1(str(s).encode()).hexdigest()[:12]}"
+            f = cl.submit(process_session, str(s), settings, solve=solve, checksum=checksum,
+                          frame_parallel=fp, key=key, pure=False, retries=retries,
+                          priority=size)  # biggest sessions first: better load balance
+            futures[f] = (s, ck)
+        log.info(f"batch: {len(todo)} session(s) to solve on {nthreads} worker thread(s); database {db}")
+        for fut in as_completed(list(futures)):
+            s, ck = futures.pop(fut)
+            out = _outcome(fut, s, retries)
+            fut.release()
+            sdb.record_session(_record_from(out, root, settings, sh, checksum, ck), lease_owner=owner)
+            if out["status"] == "ok":
+                line = _solved_line(s, out, summary.add_solved(str(s), out["result"], out.get("duration_s")))
+            else:
+                summary.failed += 1
+                line = f"FAILED {out['error']}"
+                summary.sessions.append({"path": str(s), "status": out["status"],
+                                         "error": out.get("error"), "duration_s": out.get("duration_s")})
+            prog.update(summary, line, failed=out["status"] != "ok")
+    finally:
+        if futures:  # those not recorded (an error, a Ctrl-C): stop them
+            with contextlib.suppress(Exception):
+                cl.cancel(list(futures))
+
+
 def run_batch(root: str | os.PathLike, db: str | os.PathLike, *, client=None, workers: int | None = None,
               scheduler: str | None = None, catalog: str | os.PathLike | None = None,
               plate_model: str = "affine", fill: bool = True, force: bool = False,
               solve: Callable | None = None, retries: int = 2, checksum: str = "stat",
               frame_parallel: bool | str = "auto", progress: Callable | None = None,
-              calibration: dict | None = None, options: dict | None = None) -> BatchSummary:
+              calibration: dict | None = None, options: dict | None = None,
+              lease_s: float | None = None) -> BatchSummary:
     """Solve every session under ``root`` in parallel and record each in the database ``db``.
 
     Parameters
@@ -430,20 +737,24 @@ def run_batch(root: str | os.PathLike, db: str | os.PathLike, *, client=None, wo
         worker threads).
     progress : optional ``progress(done, total, label)`` callback (:mod:`dzc.progress`),
         called after each session; without it, one INFO log line per session.
+    lease_s : how long this run's claims on its sessions last unless renewed (default
+        :data:`dzc.db.LEASE_S`; renewed every ``lease_s / 5`` while the run lives).
 
     Returns a :class:`BatchSummary`.  Raises :class:`DzcError` for a bad root, database or
-    scheduler; a session's own failure is recorded, not raised.
+    scheduler (a session's own failure is recorded, not raised), and :class:`BatchInterrupted`
+    on Ctrl-C.
     """
-    from distributed import as_completed
-    from distributed.scheduler import KilledWorker
-
-    from .db import StationDB
+    from .db import LEASE_S, StationDB
 
     t0 = time.perf_counter()
+    started_utc = _utc_now()
+    lease_s = LEASE_S if lease_s is None else float(lease_s)
     if workers is not None and scheduler is not None:
         raise DzcError("give either --workers or --scheduler, not both")
     if checksum not in CHECKSUM_METHODS:
         raise DzcError(f"unknown checksum method {checksum!r} (stat or content)")
+    if lease_s <= 0:
+        raise DzcError(f"the lease time must be positive, not {lease_s:g} s")
     if solve is None:  # the real solver: refuse a plate model it does not know before starting
         try:
             from .plate import MODELS
@@ -454,96 +765,66 @@ def run_batch(root: str | os.PathLike, db: str | os.PathLike, *, client=None, wo
     root = Path(root)
     sessions = find_sessions(root)
     if not sessions:
-        raise DzcError("no sessions (folders with *.fits, *.fit or *.fts frames) under this folder", path=root)
+        raise DzcError(f"no sessions (folders with {FRAMES_GLOB} frames) under this folder", path=root)
     settings = batch_settings(catalog=catalog, plate_model=plate_model, fill=fill, calibration=calibration,
                               options=options)
     sh = settings_hash(settings)
     summary = BatchSummary(total=len(sessions))
     prog = _Progress(len(sessions), progress)
-
-    with StationDB(db) as sdb:
-        todo = []
-        for s in sessions:
+    owner = run_owner()
+    try:
+        with StationDB(db) as sdb:
             try:
-                ck = inputs_checksum(s, checksum)
-            except DzcError as exc:  # vanished or unreadable since find_sessions
-                todo.append((s, None, str(exc)))
-                continue
-            if not force and sdb.is_done(str(s), sh, ck):
-                summary.skipped += 1
-                summary.sessions.append({"path": str(s), "status": "skipped", "error": None})
-                prog.update(summary, f"skipped {s} (already solved with these inputs and settings)", quiet=True)
-            else:
-                todo.append((s, ck, None))
+                with _LeaseKeeper(db, owner, lease_s):
+                    todo = _claim_all(sdb, sessions, root=root, settings=settings, sh=sh, checksum=checksum,
+                                      owner=owner, lease_s=lease_s, force=force, since_utc=started_utc,
+                                      summary=summary, prog=prog, db=db)
+                    if todo:
+                        with _dask_client(client, workers, scheduler) as cl:
+                            _solve_on_cluster(cl, sdb, todo, root=root, settings=settings, sh=sh,
+                                              checksum=checksum, solve=solve, retries=retries,
+                                              frame_parallel=frame_parallel, owner=owner,
+                                              summary=summary, prog=prog, db=db)
+            finally:
+                _release(sdb, owner)
+    except KeyboardInterrupt:
+        raise BatchInterrupted(summary) from None
+    finally:
+        prog.close()
+        summary.elapsed_s = time.perf_counter() - t0
+    return summary
 
-        for s, ck, err in [t for t in todo if t[1] is None]:
-            out = {"path": str(s), "status": "failed", "error": err}
+
+def _claim_all(sdb, sessions, *, root, settings, sh, checksum, owner, lease_s, force, since_utc,
+               summary, prog, db) -> list[tuple[Path, str]]:
+    """Checksum and claim every session; the unreadable ones are recorded as failed at once.
+    Returns the ``(path, checksum)`` of the sessions this run is to solve."""
+    todo = []
+    for s in sessions:
+        try:
+            ck = inputs_checksum(s, checksum)
+        except DzcError as exc:  # vanished or unreadable since find_sessions
+            out = {"path": str(s), "status": "failed", "error": str(exc)}
             sdb.record_session(_record_from(out, root, settings, sh, checksum, "unreadable"))
             summary.failed += 1
-            summary.sessions.append({"path": str(s), "status": "failed", "error": err})
-            prog.update(summary, f"FAILED {err}", failed=True)
-        todo = [t for t in todo if t[1] is not None]
-        if summary.skipped:
-            log.info(f"batch: {summary.skipped} session(s) skipped: already solved with the same inputs "
-                     f"and settings in {db} (--force to redo)")
+            summary.sessions.append({"path": str(s), "status": "failed", "error": str(exc)})
+            prog.update(summary, f"FAILED {exc}", failed=True)
+            continue
+        if _claim(sdb, s, ck, owner, sh, lease_s=lease_s, force=force, since_utc=since_utc,
+                  summary=summary, prog=prog):
+            todo.append((s, ck))
+    if summary.skipped:
+        log.info(f"batch: {summary.skipped} session(s) skipped: already solved with the same inputs "
+                 f"and settings in {db} (--force to redo)")
+    if summary.claimed:
+        log.info(f"batch: {summary.claimed} session(s) claimed by another run on {db}: left to it")
+    return todo
 
-        if todo:
-            cl, cluster, owned = _connect(client, workers, scheduler)
-            try:
-                nthreads = sum(cl.nthreads().values()) or 1
-                summary.workers = nthreads
-                fp = (len(todo) < nthreads) if frame_parallel == "auto" else bool(frame_parallel)
-                run = uuid.uuid4().hex[:8]
-                futures = {}
-                for s, ck, _ in todo:
-                    try:
-                        size = sum(p.stat().st_size for p in frame_files(s))
-                    except (OSError, DzcError):
-                        size = 0  # the worker will report what is wrong
-                    key = f"dzc-session-{run}-{hashlib.sha1(str(s).encode()).hexdigest()[:12]}"
-                    f = cl.submit(process_session, str(s), settings, solve=solve, checksum=checksum,
-                                  frame_parallel=fp, key=key, pure=False, retries=retries,
-                                  priority=size)  # biggest sessions first: better load balance
-                    futures[f] = (s, ck)
-                log.info(f"batch: {len(todo)} session(s) to solve on {nthreads} worker thread(s); "
-                         f"database {db}")
-                for fut in as_completed(list(futures)):
-                    s, ck = futures.pop(fut)
-                    try:
-                        out = fut.result()
-                    except KilledWorker:
-                        out = {"path": str(s), "status": "failed",
-                               "error": f"{s}: the worker processing it died repeatedly (KilledWorker)"}
-                    except Exception as exc:  # unexpected, after the retries
-                        msg = " ".join(f"{type(exc).__name__}: {exc}".split())
-                        out = {"path": str(s), "status": "failed",
-                               "error": f"{s}: {msg} (after {retries} retries)"}
-                    fut.release()
-                    sdb.record_session(_record_from(out, root, settings, sh, checksum, ck))
-                    if out["status"] == "ok":
-                        r = out["result"]
-                        q = summary.add_solved(str(s), r, out.get("duration_s"))
-                        pairs = f"{'?' if q['pairs_used'] is None else q['pairs_used']}/" \
-                                f"{'?' if q['pairs_total'] is None else q['pairs_total']}"
-                        line = (f"ok {s}  Phi={_fmt(r.get('astronomical_latitude_deg'), '.7f')} deg  "
-                                f"Lambda={_fmt(r.get('astronomical_longitude_deg'), '.7f')} deg  "
-                                f"xi={_fmt(r.get('xi_arcsec'), '.3f')}\"  eta={_fmt(r.get('eta_arcsec'), '.3f')}\"  "
-                                f"pairs {pairs}"
-                                + (f", {q['n_warnings']} warning(s)" if q["n_warnings"] else "")
-                                + f"  ({out.get('duration_s') or 0:.1f} s)")
-                    else:
-                        summary.failed += 1
-                        line = f"FAILED {out['error']}"
-                        summary.sessions.append({"path": str(s), "status": out["status"],
-                                                 "error": out.get("error"), "duration_s": out.get("duration_s")})
-                    prog.update(summary, line, failed=out["status"] != "ok")
-            finally:
-                for f in list(futures):
-                    f.cancel()
-                if owned:
-                    cl.close()
-                    if cluster is not None:
-                        cluster.close()
-    prog.close()
-    summary.elapsed_s = time.perf_counter() - t0
-    return summary
+
+def _release(sdb, owner: str) -> None:
+    """Drop this run's remaining claims (at its end, also after a Ctrl-C or an error)."""
+    try:
+        with _no_sigint():
+            sdb.release_leases(owner)
+    except Exception as exc:  # they expire by themselves
+        log.warning(f"batch: cannot release the claims of this run ({exc}); they expire by themselves")

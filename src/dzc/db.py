@@ -18,13 +18,21 @@ Tables (schema version :data:`SCHEMA_VERSION`, see ``docs/batch.md``):
     (the result's warnings as a JSON list of strings); see :func:`result_quality`.
 ``pairs``, ``frames``
     the per-pair and per-frame lines of the result, referring to their session (deleted with it).
+``leases`` (since schema version 3)
+    one row per (session folder, settings hash) that a ``dzc batch`` run is solving now: the
+    run (``owner``, ``host:pid:random``), when it claimed it and when the claim expires unless
+    renewed (``claimed_utc``, ``expires_utc``).  See :meth:`StationDB.claim_session`.
 
-Writing happens only in :meth:`StationDB.record_session`, one transaction per session, from
-one process (the batch client); readers never see a half-written session.  The file is in WAL
-mode so that ``dzc db show`` can read while a batch writes.
+Session results are written only in :meth:`StationDB.record_session`, one transaction per
+session, by the batch client; readers never see a half-written session.  Several batch runs may
+share one file: a run claims a session (:meth:`StationDB.claim_session`) before solving it, in
+the same transaction that checks that no other live run holds it and that it is not solved yet,
+so every session is solved once.  The file is in WAL mode so that ``dzc db show`` can read while
+a batch writes.
 
 A file of an older schema version is upgraded in place when opened (``ALTER TABLE ... ADD
-COLUMN``, the new columns filled from the stored ``result_json``), in one transaction.
+COLUMN``, the new columns filled from the stored ``result_json``; ``CREATE TABLE leases``), in
+one transaction.
 """
 from __future__ import annotations
 
@@ -35,14 +43,19 @@ import json
 import math
 import os
 import sqlite3
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any, Callable, Iterable
 
 from .errors import DzcError
 
 #: version of the schema written by this module; a file with a newer version is refused
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
+
+#: seconds a batch run's claim (lease) on a session lasts unless renewed (dzc.batch renews it
+#: every LEASE_S / 5 while the run is alive); an expired claim may be taken over by another run
+LEASE_S = 300.0
 
 #: a session whose σ rests on fewer used pairs than this is flagged ("σ from few pairs")
 FEW_PAIRS = 3
@@ -53,6 +66,17 @@ _V2_COLUMNS = [
     ("frames_total", "INTEGER"), ("frames_dropped", "INTEGER"), ("n_warnings", "INTEGER"),
     ("warnings", "TEXT"),
 ]
+
+#: the table of schema version 3: which batch run is solving which session, until when
+_LEASES_TABLE = """
+CREATE TABLE IF NOT EXISTS leases (
+    path TEXT NOT NULL,
+    settings_hash TEXT NOT NULL,
+    owner TEXT NOT NULL,
+    claimed_utc TEXT NOT NULL,
+    expires_utc TEXT NOT NULL,
+    PRIMARY KEY (path, settings_hash)
+)"""
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS schema_version (
@@ -136,7 +160,7 @@ CREATE TABLE IF NOT EXISTS frames (
     tilt_y_arcsec REAL
 );
 CREATE INDEX IF NOT EXISTS frames_session ON frames(session_id);
-"""
+""" + _LEASES_TABLE + ";\n"
 
 #: columns of ``dzc db export --format csv`` and of :meth:`StationDB.sessions` rows (the
 #: columns of schema version 2 are at the end, so the older columns keep their positions)
@@ -182,6 +206,12 @@ class SessionRecord:
     extra: dict = field(default_factory=dict)
 
 
+def utc_iso(t: float) -> str:
+    """A POSIX time as the UTC ISO 8601 text of the database, ``2026-03-02T01:02:03.456789Z``
+    (fixed width, so that the texts sort as the times)."""
+    return time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime(t)) + f".{int(t % 1 * 1e6):06d}Z"
+
+
 def _num(value) -> float | None:
     """A finite float or None (JSON null, NaN and inf are stored as NULL)."""
     if value is None:
@@ -210,8 +240,9 @@ def result_quality(result: dict | None) -> dict:
     """What a result's σ rests on: the schema-2 columns of its session row.
 
     ``pairs_used`` (the result's ``"pairs_used"``, else the pairs marked used),
-    ``pairs_total`` (``len(result["pairs"])``), ``frames_total`` (``len(result["frames"])``),
-    ``frames_dropped`` (frames whose ``status`` is not ``"ok"``), ``warnings`` (list of
+    ``pairs_total`` (``len(result["pairs"])``), ``frames_total`` (``len(result["frames"])`` plus
+    the damaged files of ``result["frames_skipped"]``), ``frames_dropped`` (frames whose
+    ``status`` is not ``"ok"``, plus the skipped ones), ``warnings`` (list of
     strings), ``n_warnings``, ``sigma_arcsec`` (the pooled σ, if the result has one).
     A value the result does not give is None; everything is None for ``result=None``.
     """
@@ -222,6 +253,8 @@ def result_quality(result: dict | None) -> dict:
     frames = result.get("frames")
     pairs = pairs if isinstance(pairs, list) else None
     frames = frames if isinstance(frames, list) else None
+    skipped = result.get("frames_skipped")
+    n_skipped = len(skipped) if isinstance(skipped, list) else 0
     used = _int(result.get("pairs_used"))
     if used is None and pairs is not None:
         used = sum(1 for p in pairs if isinstance(p, dict) and p.get("used", True))
@@ -236,8 +269,8 @@ def result_quality(result: dict | None) -> dict:
         sigma_arcsec=_num(result.get("sigma_arcsec")),
         pairs_used=used,
         pairs_total=None if pairs is None else len(pairs),
-        frames_total=None if frames is None else len(frames),
-        frames_dropped=None if frames is None else sum(
+        frames_total=None if frames is None else len(frames) + n_skipped,
+        frames_dropped=None if frames is None else n_skipped + sum(
             1 for f in frames if not isinstance(f, dict) or f.get("status") != "ok"),
         n_warnings=None if warnings is None else len(warnings),
         warnings=warnings,
@@ -361,6 +394,8 @@ class StationDB:
                         except (TypeError, ValueError):
                             continue  # unreadable: the new columns stay NULL
                         c.execute(f"UPDATE sessions SET {sets} WHERE id = ?", (*_quality_params(res), sid))
+                if version < 3:
+                    c.execute(_LEASES_TABLE)
                 if version < SCHEMA_VERSION:
                     c.execute("UPDATE schema_version SET version = ?", (SCHEMA_VERSION,))
         except sqlite3.Error as exc:
@@ -444,11 +479,13 @@ class StationDB:
         return out
 
     # -- writing ------------------------------------------------------------------------------
-    def record_session(self, rec: SessionRecord) -> int:
+    def record_session(self, rec: SessionRecord, *, lease_owner: str | None = None) -> int:
         """Write one finished (ok or failed) session in ONE transaction; returns its row id.
 
         An existing row for the same (path, settings hash) is replaced together with its pairs
         and frames.  Either everything of the session is in the file or nothing is.
+        ``lease_owner``: the run that claimed the session; its claim is released in the same
+        transaction (so there is no moment with neither a claim nor a result).
         """
         if rec.status not in ("ok", "failed"):
             raise ValueError(f"status must be 'ok' or 'failed', not {rec.status!r}")
@@ -456,7 +493,11 @@ class StationDB:
         if rec.status == "ok" and not isinstance(res, dict):
             raise ValueError("an ok session needs its result dictionary")
         with self._transaction():
-            return self._write(rec, res)
+            sid = self._write(rec, res)
+            if lease_owner is not None:
+                self.conn.execute("DELETE FROM leases WHERE path = ? AND settings_hash = ? AND owner = ?",
+                                  (rec.path, rec.settings_hash, lease_owner))
+            return sid
 
     def _write(self, rec: SessionRecord, res: dict | None) -> int:
         c = self.conn
@@ -528,6 +569,64 @@ class StationDB:
             ],
         )
         return sid
+
+    # -- claims (leases) of the sessions being solved -----------------------------------------
+    def claim_session(self, path: str, settings_hash: str, inputs_checksum: str, owner: str, *,
+                      lease_s: float = LEASE_S, force: bool = False, since_utc: str | None = None,
+                      owner_dead: Callable[[str], bool] | None = None) -> tuple[str, str | None]:
+        """Claim a session for the batch run ``owner`` for ``lease_s`` seconds, in ONE write
+        transaction that first checks that it is not solved yet and that no other live run
+        holds it.  Returns ``(outcome, other run)``:
+
+        * ``("done", None)``: a row for these inputs exists that counts as done: ``ok`` (unless
+          ``force``), or ``ok``/``failed`` and finished at or after ``since_utc`` (the start of
+          this run: another run just did it);
+        * ``("busy", owner)``: another run holds a claim that has not expired (and
+          ``owner_dead(owner)``, if given, is not True: e.g. a run known to have died);
+        * ``("claimed", None)``: claimed; ``("claimed", owner)``: claimed, taking over the
+          expired claim of that run (it crashed or hung).
+
+        Timestamps are UTC ISO 8601 strings (:func:`utc_iso`), compared as text.
+        """
+        now = time.time()
+        c = self.conn
+        with self._transaction():
+            row = c.execute("SELECT status, inputs_checksum, finished_utc FROM sessions "
+                            "WHERE path = ? AND settings_hash = ?", (path, settings_hash)).fetchone()
+            if row is not None and row["inputs_checksum"] == inputs_checksum and (
+                    (row["status"] == "ok" and not force)
+                    or (since_utc is not None and (row["finished_utc"] or "") >= since_utc)):
+                return "done", None
+            lease = c.execute("SELECT owner, expires_utc FROM leases WHERE path = ? AND settings_hash = ?",
+                              (path, settings_hash)).fetchone()
+            if (lease is not None and lease["owner"] != owner and lease["expires_utc"] > utc_iso(now)
+                    and not (owner_dead is not None and owner_dead(lease["owner"]))):
+                return "busy", lease["owner"]
+            c.execute("INSERT OR REPLACE INTO leases (path, settings_hash, owner, claimed_utc, expires_utc) "
+                      "VALUES (?, ?, ?, ?, ?)", (path, settings_hash, owner, utc_iso(now), utc_iso(now + lease_s)))
+        taken_from = lease["owner"] if lease is not None and lease["owner"] != owner else None
+        return "claimed", taken_from
+
+    def renew_leases(self, owner: str, lease_s: float = LEASE_S) -> int:
+        """Extend every claim of the run ``owner`` to ``lease_s`` seconds from now; returns how many."""
+        with self._transaction():
+            return self.conn.execute("UPDATE leases SET expires_utc = ? WHERE owner = ?",
+                                     (utc_iso(time.time() + lease_s), owner)).rowcount
+
+    def release_leases(self, owner: str) -> int:
+        """Drop every claim of the run ``owner`` (at its end, or when it is interrupted); returns how many."""
+        with self._transaction():
+            return self.conn.execute("DELETE FROM leases WHERE owner = ?", (owner,)).rowcount
+
+    def leases(self, *, live: bool = True) -> list[dict]:
+        """The claims (``path``, ``settings_hash``, ``owner``, ``claimed_utc``, ``expires_utc``),
+        by path; ``live=True``: only those not expired."""
+        sql = "SELECT path, settings_hash, owner, claimed_utc, expires_utc FROM leases"
+        args: tuple = ()
+        if live:
+            sql += " WHERE expires_utc > ?"
+            args = (utc_iso(time.time()),)
+        return [dict(r) for r in self.conn.execute(sql + " ORDER BY path", args)]
 
     # -- export -------------------------------------------------------------------------------
     def export_csv(self, *, latest: bool = True, status: str | None = None) -> str:

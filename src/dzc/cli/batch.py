@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import logging
+import sys
 
 from ..errors import DzcError
 
@@ -9,17 +10,22 @@ log = logging.getLogger("dzc")
 
 #: exit code when the batch ran to the end but some sessions failed (they are in the database)
 EXIT_SOME_FAILED = 3
+#: exit code after Ctrl-C (128 + SIGINT, as a shell reports it)
+EXIT_INTERRUPTED = 130
 
 
 def register(sub) -> None:
     p = sub.add_parser(
         "batch", help="solve every session under a folder on a Dask cluster into a station database",
-        description="Solve every session (a folder containing *.fits / *.fit / *.fts frames; nested "
-        "folders allowed) under ROOT in parallel on a Dask distributed cluster, and record each "
-        "finished session in the station database (SQLite) in one transaction. A re-run skips "
-        "sessions already solved with the same inputs and settings; failed sessions are recorded "
-        "with their error and retried on the next run. Exit code 0: all sessions ok; "
-        f"{EXIT_SOME_FAILED}: the batch completed but some sessions failed; 2: error.")
+        description="Solve every session (a folder containing frames: *.fits, *.fit, *.fts, *.fits.fz, "
+        "*.fz, as dzc solve takes them; nested folders allowed) under ROOT in parallel on a Dask "
+        "distributed cluster, and record each finished session in the station database (SQLite) in "
+        "one transaction. A re-run skips sessions already solved with the same inputs and settings; "
+        "failed sessions are recorded with their error and retried on the next run. Runs sharing a "
+        "database claim each session before solving it: a session claimed by another live run is "
+        "left to it. Exit code 0: all sessions ok (or left to another run); "
+        f"{EXIT_SOME_FAILED}: the batch completed but some sessions failed; 2: error; "
+        f"{EXIT_INTERRUPTED}: interrupted (Ctrl-C; what was finished is stored).")
     p.add_argument("root", metavar="ROOT", help="folder holding the sessions")
     p.add_argument("--db", required=True, metavar="FILE", help="station database (created if missing)")
     g = p.add_mutually_exclusive_group()
@@ -46,7 +52,7 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    from ..batch import run_batch
+    from ..batch import BatchInterrupted, run_batch
     from ..progress import ProgressBar, terminal_progress
     from .solve import calibration_kwargs, session_kwargs
 
@@ -66,13 +72,27 @@ def run(args) -> int:
                       force=args.force, retries=args.retries, checksum=args.checksum,
                       frame_parallel=fp, progress=progress, calibration=calibration_kwargs(args) or None,
                       options=session_kwargs(args) or None)
+    except BatchInterrupted as exc:  # the cluster is stopped, this run's claims released
+        _ignore_further_interrupts()
+        print(f"dzc: interrupted: {exc}", file=sys.stderr)
+        return EXIT_INTERRUPTED
     finally:
         if progress is not None:
             progress.close()
     solved = s.ok + s.failed
     rate = f", {60.0 * solved / s.elapsed_s:.1f} sessions/min" if solved and s.elapsed_s > 0 else ""
-    log.info(f"batch: {s.ok} ok, {s.failed} failed, {s.skipped} skipped of {s.total} session(s) "
+    claimed = f", {s.claimed} claimed by another run" if s.claimed else ""
+    log.info(f"batch: {s.ok} ok, {s.failed} failed, {s.skipped} skipped{claimed} of {s.total} session(s) "
              f"in {s.elapsed_s:.1f} s{rate} -> {args.db}")
     for line in s.quality_lines(args.db):  # "no confident wrong answer": say what the σ's rest on
         log.warning(f"batch: {line}")
     return EXIT_SOME_FAILED if s.failed else 0
+
+
+def _ignore_further_interrupts() -> None:
+    """dzc is exiting after a Ctrl-C: more Ctrl-Cs (an impatient user) must not turn the exit
+    into a traceback or a death by SIGINT instead of exit code 130."""
+    import signal
+    import threading
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGINT, signal.SIG_IGN)

@@ -30,8 +30,7 @@ def register(sub) -> None:
 
 
 def _no_action(parser) -> int:
-    parser.print_help(sys.stderr)
-    raise DzcError("dzc db needs an action: show or export")
+    raise DzcError("dzc db needs an action: show or export (see 'dzc db --help')")
 
 
 def run_show(args) -> int:
@@ -40,6 +39,7 @@ def run_show(args) -> int:
     with StationDB(args.db, create=False) as db:
         rows = db.sessions(latest=not args.all, status="failed" if args.failed else None)
         counts = db.counts()
+        claims = db.leases(live=True)
     sys.stdout.write(format_table(rows))
     if args.warnings:
         text = format_warnings(rows)
@@ -52,12 +52,18 @@ def run_show(args) -> int:
                  f"{few} with σ from few pairs (< {FEW_PAIRS} pairs used))")
     print(f"{len(rows)} session row(s) shown{notes}; database: {counts['stations']} station(s), "
           f"{counts['ok']} ok, {counts['failed']} failed session row(s)")
+    if claims:  # a dzc batch is working on the database now
+        runs = sorted({c["owner"] for c in claims})
+        print(f"{len(claims)} session(s) being solved now by {len(runs)} dzc batch run(s) "
+              f"({', '.join(runs)}; claims expire {max(c['expires_utc'] for c in claims)} unless renewed)")
     return 0
 
 
 def run_export(args) -> int:
+    from .._io import check_output
     from ..db import export
 
+    check_output(args.output, option="--output", inputs=[args.db], create=False)
     text = export(args.db, args.format, args.output, latest=not args.all)
     if args.output is None:
         sys.stdout.write(text)
