@@ -116,31 +116,151 @@ class FrameInfo:
 
 
 # --------------------------------------------------------------------------- header parsing
+#
+# Angles (docs/frames.md, "Angles"): a number of degrees, or up to three fields D [M [S]] with
+#   - an optional hemisphere letter N/S/E/W (any case) before or after the number, spaced or not;
+#   - or a sign (+, -, or the Unicode minus U+2212) before the number;
+#   - fields separated by spaces, by colons, or by marks: d/° (degrees), m/'/′ (minutes),
+#     s/"/″/'' (seconds);
+#   - a decimal part on the last field only; minutes and seconds < 60.
+# The "s" rule: a letter S/s attached to the seconds number is the seconds mark only when the
+# value uses the letter marks d/m ('34d18m57.6s'), and then only in the case of those marks
+# ('34D18M57.6S' too; '34d18m57.6S' is refused as ambiguous).  Everywhere else a final S is the
+# hemisphere: '34 18 57.6 S', '34 18 57.6S', '34:18:57.6s', '34°18′57.6″S', '34d18m57.6s S'.
 
-_SEXA = re.compile(r"^\s*([+-]?)\s*(\d+(?:\.\d*)?)(?:[\s:dD°]+(\d+(?:\.\d*)?))?(?:[\s:'mM]+(\d+(?:\.\d*)?))?[\s\"sS]*([NSEWnsew]?)\s*$")
+_DEG_MARKS = "dD°º"
+_MIN_MARKS = "mM′'"
+_SEC_MARKS = "sS″\""
+#: hemisphere letter → (the coordinate it belongs to, its sign)
+_HEMISPHERES = {"N": ("lat", 1), "S": ("lat", -1), "E": ("lon", 1), "W": ("lon", -1)}
+_FIELD = re.compile(r"\d+(?:\.\d*)?|\.\d+")
+_DECIMAL = re.compile(r"[+-]?[ \t]*(?:\d+(?:\.\d*)?|\.\d+)(?:[eE][+-]?\d+)?")
+_ANGLE_FORMS = ("degrees (34.316, -109.121) or D M S: '34 18 57.6 S', '-34:18:57.6', '34d18m57.6s', "
+                "'34 18.96S', 'W109 07'")
+_KIND_NAMES = {"lat": "latitude", "lon": "longitude"}
 
 
-def parse_angle_deg(value, *, keyword: str = "angle", path=None) -> float:
+def _angle_kind(keyword: str) -> str | None:
+    k = keyword.upper()
+    if k in ("SITELAT", "OBSGEO-B", "LATITUDE", "LAT"):
+        return "lat"
+    if k in ("SITELONG", "OBSGEO-L", "LONGITUDE", "LONG", "LON"):
+        return "lon"
+    return None
+
+
+def _parse_sexagesimal(text: str, value, keyword: str, path, kind: str | None) -> float:
+    """The sexagesimal grammar above; ``text`` is stripped, U+2212 already replaced by '-'."""
+    def bad(why: str = ""):
+        return FrameError(f"{keyword} = {value!r} is not an angle{' (' + why + ')' if why else ''}: write {_ANGLE_FORMS}", path)
+
+    s, n = text, len(text)
+
+    def skip_ws(i: int) -> int:
+        while i < n and s[i].isspace():
+            i += 1
+        return i
+
+    i = 0
+    hemis: list[str] = []
+    if i < n and s[i].upper() in _HEMISPHERES and not (i + 1 < n and s[i + 1].isalpha()):
+        hemis.append(s[i].upper())
+        i = skip_ws(i + 1)
+    sign = ""
+    if i < n and s[i] in "+-":
+        sign = s[i]
+        i = skip_ws(i + 1)
+    fields: list[str] = []
+    letter_marks: list[str] = []   # the d/m letter marks used before the seconds
+    for k in range(3):
+        m = _FIELD.match(s, i)
+        if m is None:
+            raise bad()
+        fields.append(m.group())
+        i = m.end()
+        mark = None
+        if k == 2 and s.startswith("''", i):
+            mark = "''"
+        elif i < n and s[i] in (_DEG_MARKS, _MIN_MARKS, _SEC_MARKS)[k]:
+            mark = s[i]
+            if k == 2 and mark in "sS":
+                if not letter_marks:
+                    mark = None            # no d/m marks: an attached S is the hemisphere
+                elif any(c.isupper() != mark.isupper() for c in letter_marks):
+                    raise FrameError(f"{keyword} = {value!r} is ambiguous: is the final {mark!r} the seconds mark or the "
+                                     f"hemisphere? Write the marks in one case and the hemisphere apart "
+                                     f"('34d18m57.6s S')", path)
+        if mark is not None:
+            i += len(mark)
+            if mark in "dDmM":
+                letter_marks.append(mark)
+        j = skip_ws(i)
+        colon = j < n and s[j] == ":"
+        if colon:
+            if mark is not None:
+                raise bad("a mark and a colon")
+            j = skip_ws(j + 1)
+        if k < 2 and (colon or mark is not None or j > i) and _FIELD.match(s, j):
+            i = j
+            continue
+        if colon:
+            raise bad("nothing after the colon")
+        i = j
+        break
+    if i < n and s[i].upper() in _HEMISPHERES:
+        hemis.append(s[i].upper())
+        i = skip_ws(i + 1)
+    if i != n:
+        raise bad()
+    if any("." in f for f in fields[:-1]):
+        raise bad("only the last field may have a decimal part")
+    if len(hemis) > 1:
+        raise FrameError(f"{keyword} = {value!r} has two hemisphere letters ({hemis[0]} and {hemis[1]})", path)
+    negative = sign == "-"
+    if hemis:
+        h = hemis[0]
+        h_kind, h_sign = _HEMISPHERES[h]
+        if kind is not None and h_kind != kind:
+            raise FrameError(f"{keyword} = {value!r}: {h} is a {_KIND_NAMES[h_kind]} hemisphere but {keyword} is a "
+                             f"{_KIND_NAMES[kind]} (use {'N or S' if kind == 'lat' else 'E or W'})", path)
+        if sign == "-" or (sign == "+" and h_sign < 0):
+            raise FrameError(f"{keyword} = {value!r} is ambiguous: both the sign {sign} and the hemisphere {h} "
+                             "(write one of them)", path)
+        negative = h_sign < 0
+    vals = [float(f) for f in fields]
+    if any(v >= 60.0 for v in vals[1:]):
+        raise FrameError(f"{keyword} = {value!r}: minutes and seconds must be < 60", path)
+    out = vals[0] + sum(v / 60.0 ** (k + 1) for k, v in enumerate(vals[1:]))
+    return -out if negative else out
+
+
+def parse_angle_deg(value, *, keyword: str = "angle", path=None, kind: str | None = "auto") -> float:
     """Degrees from a FITS value: a number, or a sexagesimal string ('+52 23 13.2', '52:23:13.2',
-    '13 22 10 W').  A trailing S or W makes the value negative."""
+    '13 22 10 W', 'S 34 18 57.6', '34d18m57.6s', '109°07′W'; the accepted forms are in
+    docs/frames.md, "Angles").  A hemisphere letter S or W makes the value negative.
+
+    ``kind``: ``'lat'`` (only N/S accepted), ``'lon'`` (only E/W), None (any), or ``'auto'``
+    (from ``keyword``: SITELAT/OBSGEO-B are latitudes, SITELONG/OBSGEO-L longitudes, else None).
+    Raises :class:`FrameError` (naming ``keyword`` and the value) for anything ambiguous: a sign
+    together with a hemisphere (other than '+' with N or E), a hemisphere that does not fit
+    ``kind``, two hemisphere letters, minutes or seconds >= 60, and garbage.
+    """
+    if kind == "auto":
+        kind = _angle_kind(keyword)
+    if kind not in (None, "lat", "lon"):
+        raise ValueError(f"kind must be 'lat', 'lon' or None, not {kind!r}")
     if isinstance(value, bool):
         raise FrameError(f"{keyword} must be a number of degrees, not a boolean", path)
     if isinstance(value, (int, float, np.integer, np.floating)):
         out = float(value)
     elif isinstance(value, str):
-        text = value.strip()
-        try:
-            out = float(text)
-        except ValueError:
-            m = _SEXA.match(text)
-            if not m:
-                raise FrameError(f"{keyword} = {value!r} is neither degrees nor sexagesimal 'D M S'", path) from None
-            sign, d, mnt, sec, hemi = m.groups()
-            out = float(d) + float(mnt or 0) / 60.0 + float(sec or 0) / 3600.0
-            if (mnt is not None and float(mnt) >= 60) or (sec is not None and float(sec) >= 60):
-                raise FrameError(f"{keyword} = {value!r}: minutes and seconds must be < 60", path)
-            if sign == "-" or hemi.upper() in ("S", "W"):
-                out = -out
+        text = value.strip().replace("\u2212", "-")
+        if not text:
+            raise FrameError(f"{keyword} is empty: write {_ANGLE_FORMS}", path)
+        if _DECIMAL.fullmatch(text):
+            out = float(text.replace(" ", "").replace("\t", ""))
+        else:
+            out = _parse_sexagesimal(text, value, keyword, path, kind)
     else:
         raise FrameError(f"{keyword} must be a number of degrees, got {type(value).__name__}", path)
     if not math.isfinite(out):
@@ -172,24 +292,42 @@ def _number(header, key, path, *, required=True, lo=None, hi=None, lo_open=False
     return val
 
 
+#: DATE-OBS / DATE-AVG: ISO 8601 date and time of day (docs/frames.md, "Time stamps")
+_ISOT = re.compile(r"(\d{4})-(\d{2})-(\d{2})(?:[Tt]| +)(\d{2}):(\d{2}):(\d{2})(\.\d*)?"
+                   r"\s*(?:([Zz])|([+-])(\d{2})(?::?(\d{2}))?)?")
+_ISO_FORM = "YYYY-MM-DDThh:mm:ss[.sss]"
+
+
 def _time(header, key, path) -> Time:
     val = header[key]
     if not isinstance(val, str) or not val.strip():
-        raise FrameError(f"header keyword {key} = {val!r} is not an ISO 8601 date-time string", path)
+        raise FrameError(f"header keyword {key} = {val!r} is not an ISO 8601 date-time string ({_ISO_FORM})", path)
     text = val.strip()
-    if text.endswith("Z"):
-        text = text[:-1]
+    m = _ISOT.fullmatch(text)
+    if m is None:
+        if re.fullmatch(r"\d{4}-\d{2}-\d{2}", text):
+            raise FrameError(f"header keyword {key} = {val!r} has no time of day (need {_ISO_FORM})", path)
+        if re.fullmatch(r"\d{4}-\d{2}-\d{2}[Tt ]\d{2}:\d{2}", text):
+            raise FrameError(f"header keyword {key} = {val!r} has no seconds (need {_ISO_FORM})", path)
+        raise FrameError(f"header keyword {key} = {val!r} is not an ISO 8601 date-time ({_ISO_FORM}, UTC)", path)
+    y, mo, d, hh, mm, ss, frac, z, osign, oh, om = m.groups()
+    iso = f"{y}-{mo}-{d}T{hh}:{mm}:{ss}{frac if frac and frac != '.' else ''}"
     try:
         with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            t = Time(text, format="isot", scale="utc")
-    except ValueError:
-        try:
-            t = Time(text, format="fits", scale="utc")
-        except ValueError:
-            raise FrameError(f"header keyword {key} = {val!r} is not an ISO 8601 date-time (YYYY-MM-DDThh:mm:ss[.s])", path) from None
-    if "T" not in text:
-        raise FrameError(f"header keyword {key} = {val!r} has no time of day (need YYYY-MM-DDThh:mm:ss)", path)
+            warnings.simplefilter("ignore")   # ERFA's "dubious year" and the like
+            t = Time(iso, format="isot", scale="utc")
+    except Exception:   # noqa: BLE001 - ERFA's "bad day", "bad hour", ...
+        raise FrameError(f"header keyword {key} = {val!r} is not a valid date and time of day", path) from None
+    if int(ss) >= 60 and (int(ss) > 60 or t.isot[11:19] != f"{hh}:{mm}:60"):   # astropy rolls such over
+        raise FrameError(f"header keyword {key} = {val!r} is not a valid date and time of day "
+                         f"({hh}:{mm}:{ss} is no leap second)", path)
+    if osign is not None and (int(oh) != 0 or int(om or 0) != 0):
+        from astropy import units as u
+
+        off_s = (1 if osign == "+" else -1) * (int(oh) * 3600 + int(om or 0) * 60)
+        utc = (t - off_s * u.s).isot
+        raise FrameError(f"header keyword {key} = {val!r} has the UTC offset {osign}{oh}:{om or '00'}: dzc needs UTC "
+                         f"time stamps ({key} = '{utc}' is the same instant)", path)
     return t
 
 
@@ -203,8 +341,8 @@ def _site(header, path) -> tuple[float, float, float, list[str]]:
     for key in (lat_key, lon_key):
         if key not in header:
             raise FrameError(f"missing header keyword {key} ({lat_key} and {lon_key} go together)", path)
-    lat = parse_angle_deg(header[lat_key], keyword=lat_key, path=path)
-    lon = parse_angle_deg(header[lon_key], keyword=lon_key, path=path)
+    lat = parse_angle_deg(header[lat_key], keyword=lat_key, path=path, kind="lat")
+    lon = parse_angle_deg(header[lon_key], keyword=lon_key, path=path, kind="lon")
     if not -90.0 <= lat <= 90.0:
         raise FrameError(f"header keyword {lat_key} = {lat:g} is out of range [-90, 90]", path)
     if not -180.0 <= lon <= 360.0:
@@ -231,35 +369,162 @@ def normalize_lon_deg(lon_deg):
 
 
 def _image_hdu(hdul, path) -> int:
+    # the primary HDU first, without touching the HDUs after it (a damaged tail must not stop a
+    # frame whose image is in the primary HDU)
+    if hdul[0].header.get("NAXIS", 0) > 0:
+        return 0
     for i, hdu in enumerate(hdul):
         if isinstance(hdu, (fits.PrimaryHDU, fits.ImageHDU, fits.CompImageHDU)) and hdu.header.get("NAXIS", 0) > 0:
             return i
     raise FrameError("no image: neither the primary HDU nor an image extension holds data", path)
 
 
-def _open(path, memmap: bool = False):
-    path = Path(path)
-    if not path.exists():
-        raise FrameError("file not found", path)
-    if path.is_dir():
-        raise FrameError("is a folder, not a FITS file", path)
+#: the FITS pixel types (BITPIX): 8-bit unsigned, 16/32/64-bit signed integers, 32/64-bit floats
+FITS_BITPIX = (8, 16, 32, 64, -32, -64)
+
+
+def _one_line(text: str, limit: int = 160) -> str:
+    text = " ".join(str(text).split())
+    return text if len(text) <= limit else text[: limit - 1] + "…"
+
+
+def _reason(exc: BaseException | None, caught=()) -> str:
+    """astropy's words for a failure, on one line: the exception, then the warnings it issued
+    before (e.g. "File may have been truncated")."""
+    parts: list[str] = []
+    if exc is not None:
+        msg = _one_line(str(exc), 120)
+        if isinstance(exc, (KeyError, IndexError, AttributeError)) or not msg:
+            msg = f"{type(exc).__name__}: {msg}" if msg else type(exc).__name__
+        parts.append(msg)
+    for w in caught:
+        if issubclass(w.category, ResourceWarning):
+            continue
+        msg = _one_line(w.message, 100)
+        if msg and msg not in parts:
+            parts.append(msg)
+    return _one_line("; ".join(parts[:3]), 240)
+
+
+def _header_hint(path: Path, size: int) -> str | None:
+    """Plain words for the usual ways a FITS file fails to open: it does not begin with SIMPLE,
+    or its primary header has no END card (cut inside the header)."""
     try:
-        return fits.open(path, memmap=memmap, do_not_scale_image_data=True, lazy_load_hdus=True)
-    except (OSError, ValueError, TypeError) as exc:
-        raise FrameError(f"not a readable FITS file ({' '.join(str(exc).split())[:120]})", path) from None
+        with open(path, "rb") as fh:
+            head = fh.read(min(size, 2880 * 200))
+    except OSError:
+        return None
+    if not re.match(rb"SIMPLE {2}=\s*T", head):
+        return "it does not begin with the card SIMPLE = T"
+    if not any(head[i:i + 8] == b"END     " for i in range(0, len(head) - 79, 80)):
+        return f"its header has no END card in the file's {size} bytes (a truncated or damaged header)"
+    return None
+
+
+class _Opened:
+    """``with _Opened(path, memmap) as hdul``: a frame's HDU list, with astropy's warnings (and
+    numpy's floating-point warnings) recorded in ``.caught`` instead of printed, the file closed
+    on the way out whatever happens, and an unreadable file turned into a one-line FrameError."""
+
+    def __init__(self, path, memmap: bool = False):
+        self.path = Path(path)
+        self.memmap = memmap
+        self.caught: list = []
+        self.size = 0
+        self._fh = self._hdul = None
+
+    def __enter__(self):
+        path = self.path
+        if not path.exists():
+            raise FrameError("file not found", path)
+        if path.is_dir():
+            raise FrameError("is a folder, not a FITS file", path)
+        self._warn = warnings.catch_warnings(record=True)
+        self.caught = self._warn.__enter__()
+        warnings.simplefilter("always")
+        self._np = np.errstate(all="ignore")
+        self._np.__enter__()
+        try:
+            self.size = path.stat().st_size
+            if self.size == 0:
+                raise FrameError("empty file (0 bytes)", path)
+            if self.size < 2880:
+                raise FrameError(f"not a FITS file: {self.size} bytes, less than one FITS header block (2880 bytes)", path)
+            self._fh = open(path, "rb")
+            self._hdul = fits.open(self._fh, memmap=self.memmap, do_not_scale_image_data=True, lazy_load_hdus=True)
+        except FrameError:
+            self._close()
+            raise
+        except Exception as exc:   # noqa: BLE001 - whatever astropy makes of a damaged file
+            self._close()
+            hint = _header_hint(path, self.size)
+            raise FrameError(f"not a readable FITS file: {hint}" if hint else
+                             f"not a readable FITS file ({_reason(exc, self.caught)})", path) from None
+        return self._hdul
+
+    def _close(self):
+        try:
+            if self._hdul is not None:
+                self._hdul.close()
+        except Exception:   # noqa: BLE001
+            pass
+        if self._fh is not None:
+            self._fh.close()
+        self._np.__exit__(None, None, None)
+        self._warn.__exit__(None, None, None)
+
+    def __exit__(self, *exc):
+        self._close()
+        return False
+
+
+def _check_pixels(hdu, path, size: int) -> None:
+    """Refuse an image HDU whose pixel type is not a FITS one or whose data the file does not
+    hold in full (a truncated file)."""
+    hdr = hdu.header
+    bitpix = hdr.get("BITPIX")
+    if isinstance(bitpix, bool) or bitpix not in FITS_BITPIX:
+        raise FrameError(f"BITPIX = {bitpix!r} is not a FITS pixel type ({', '.join(map(str, FITS_BITPIX))})", path)
+    loc = (hdu.fileinfo() or {}).get("datLoc")
+    if loc is None:
+        return
+    if isinstance(hdu, fits.CompImageHDU):
+        span = (hdu.fileinfo() or {}).get("datSpan") or 0
+        if span and size <= loc + span - 2880:   # the compressed data, up to the padding of their last block
+            raise FrameError(f"truncated: the file has {size} bytes, its compressed image data end near byte {loc + span}", path)
+        return
+    nbytes = abs(int(bitpix)) // 8
+    for k in range(1, int(hdr.get("NAXIS", 0)) + 1):
+        nbytes *= int(hdr.get(f"NAXIS{k}", 0))
+    if size < loc + nbytes:
+        raise FrameError(f"truncated: the file has {size} bytes, its image data end at byte {loc + nbytes}", path)
+
+
+def _header_int(header, key, path) -> int:
+    v = header.get("Z" + key, header.get(key, 0))
+    if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
+        raise FrameError(f"header keyword {key} = {v!r} is not an integer", path)
+    return int(v)
 
 
 def frame_info_from_header(header: fits.Header, path, hdu_index: int = 0) -> FrameInfo:
     """Check a header against the frame contract and return its :class:`FrameInfo`."""
     path = Path(path)
     notes: list[str] = []
-    naxis = header.get("ZNAXIS", header.get("NAXIS", 0))
+    naxis = _header_int(header, "NAXIS", path)
     if naxis != 2:
         raise FrameError(f"image must be 2-D, has NAXIS = {naxis}", path)
-    n1 = int(header.get("ZNAXIS1", header.get("NAXIS1", 0)))
-    n2 = int(header.get("ZNAXIS2", header.get("NAXIS2", 0)))
+    n1 = _header_int(header, "NAXIS1", path)
+    n2 = _header_int(header, "NAXIS2", path)
     if n1 < 2 or n2 < 2:
         raise FrameError(f"image is {n1} x {n2} pixels: too small", path)
+    bitpix = header.get("ZBITPIX", header.get("BITPIX"))
+    if bitpix is not None and (isinstance(bitpix, bool) or bitpix not in FITS_BITPIX):
+        raise FrameError(f"BITPIX = {bitpix!r} is not a FITS pixel type ({', '.join(map(str, FITS_BITPIX))})", path)
+    _number(header, "BZERO", path, required=False)
+    if _number(header, "BSCALE", path, required=False, default=1.0) == 0.0:
+        raise FrameError("header keyword BSCALE = 0: every pixel would read 0", path)
+
     if "TIMESYS" in header:
         ts = str(header["TIMESYS"]).strip().upper()
         if ts != "UTC":
@@ -304,64 +569,82 @@ def frame_info_from_header(header: fits.Header, path, hdu_index: int = 0) -> Fra
 
 
 def read_frame_info(path) -> FrameInfo:
-    """Read and check one frame's header (no pixels). Raises :class:`FrameError`."""
-    hdul = _open(path)
-    try:
+    """Read and check one frame's header (no pixels; the file's length is checked against the
+    data the header announces).  Raises :class:`FrameError` (one line, astropy's warnings not
+    printed but put into the message)."""
+    opened = _Opened(path)
+    with opened as hdul:
         try:
             idx = _image_hdu(hdul, path)
-            header = hdul[idx].header.copy()
-        except (OSError, ValueError, TypeError) as exc:  # truncated / corrupt
-            raise FrameError(f"damaged FITS file ({' '.join(str(exc).split())[:120]})", path) from None
-        if idx > 0:  # keywords may sit in the primary header
-            for card in hdul[0].header.cards:
-                if card.keyword and card.keyword not in header and card.keyword not in ("SIMPLE", "EXTEND", "NAXIS", "BITPIX", "COMMENT", "HISTORY", ""):
-                    header[card.keyword] = card.value
-        return frame_info_from_header(header, path, idx)
-    finally:
-        hdul.close()
+            hdu = hdul[idx]
+            header = hdu.header.copy()
+            if idx > 0:  # keywords may sit in the primary header
+                for card in hdul[0].header.cards:
+                    if card.keyword and card.keyword not in header and card.keyword not in ("SIMPLE", "EXTEND", "NAXIS", "BITPIX", "COMMENT", "HISTORY", ""):
+                        header[card.keyword] = card.value
+            info = frame_info_from_header(header, path, idx)
+            _check_pixels(hdu, path, opened.size)
+        except FrameError:
+            raise
+        except Exception as exc:  # noqa: BLE001 - truncated / corrupt: astropy's reason, on one line
+            raise FrameError(f"damaged FITS header ({_reason(exc, opened.caught)})", path) from None
+        return info
 
 
 def read_frame_data(path, info: FrameInfo | None = None) -> np.ndarray:
     """The pixels of a frame as a 2-D array ``data[y, x]``.
 
     Unsigned 16-bit frames (BITPIX 16 with BZERO 32768, BSCALE 1) come back as ``uint16`` without
-    a float copy; everything else as ``float32`` with BZERO/BSCALE applied.  NaNs are kept.
+    a float copy; everything else as ``float32`` with BZERO/BSCALE applied.  NaNs are kept;
+    infinite pixels (and float64 values beyond float32's range) become NaN.  A damaged frame (a
+    truncated file, a pixel type that is not FITS's, data that cannot be decoded) raises
+    :class:`FrameError`, with astropy's warnings in the message rather than on stderr.
     """
-    hdul = _open(path, memmap=True)   # the pixels are converted straight from the mapped file
-    try:
-        idx = info.hdu_index if info is not None else _image_hdu(hdul, path)
-        hdu = hdul[idx]
+    opened = _Opened(path, memmap=True)   # the pixels are converted straight from the mapped file
+    with opened as hdul:
         try:
-            raw = hdu.data
-        except (OSError, ValueError, TypeError) as exc:
-            raise FrameError(f"cannot read the image data ({' '.join(str(exc).split())[:120]})", path) from None
-        if raw is None or raw.ndim != 2:
-            raise FrameError(f"image must be 2-D, has shape {None if raw is None else raw.shape}", path)
-        hdr = hdu.header
-        bzero = float(hdr.get("BZERO", 0.0))
-        bscale = float(hdr.get("BSCALE", 1.0))
-        if isinstance(hdu, fits.CompImageHDU) and raw.dtype.kind == "f":
-            # astropy versions that decompress to scaled floats despite do_not_scale_image_data
-            # (integer data come back raw, as from an uncompressed HDU: scaled below)
-            bzero, bscale = 0.0, 1.0
-        if raw.dtype.kind == "i" and raw.dtype.itemsize == 2 and bzero == 32768.0 and bscale == 1.0:
-            # unsigned 16 bit: flip the sign bit while converting to native byte order (one pass)
-            out = np.empty(raw.shape, np.uint16)
-            np.bitwise_xor(raw.view(raw.dtype.str.replace("i", "u")), np.uint16(0x8000), out=out)
-            return out
-        if raw.dtype.kind == "u" and bzero == 0.0 and bscale == 1.0:
-            return np.array(raw, dtype=raw.dtype.newbyteorder("="), order="C")
-        out = raw.astype(np.float32)
-        if bscale != 1.0:
-            out *= np.float32(bscale)
-        if bzero != 0.0:
-            out += np.float32(bzero)
-        blank = hdr.get("BLANK")
-        if blank is not None and raw.dtype.kind in "iu":
-            out[raw == blank] = np.nan
+            return _pixels(hdul, info, path, opened.size)
+        except FrameError:
+            raise
+        except Exception as exc:  # noqa: BLE001 - whatever astropy or numpy make of damaged data
+            raise FrameError(f"cannot read the image data ({_reason(exc, opened.caught)})", path) from None
+
+
+def _pixels(hdul, info: FrameInfo | None, path, size: int) -> np.ndarray:
+    idx = info.hdu_index if info is not None else _image_hdu(hdul, path)
+    hdu = hdul[idx]
+    _check_pixels(hdu, path, size)
+    raw = hdu.data
+    if raw is None or raw.ndim != 2:
+        raise FrameError(f"image must be 2-D, has shape {None if raw is None else raw.shape}", path)
+    if raw.dtype.kind not in "uif":
+        raise FrameError(f"pixels of type {raw.dtype} are not FITS image pixels", path)
+    hdr = hdu.header
+    bzero = _number(hdr, "BZERO", path, required=False, default=0.0)
+    bscale = _number(hdr, "BSCALE", path, required=False, default=1.0)
+    if isinstance(hdu, fits.CompImageHDU) and raw.dtype.kind == "f":
+        # astropy versions that decompress to scaled floats despite do_not_scale_image_data
+        # (integer data come back raw, as from an uncompressed HDU: scaled below)
+        bzero, bscale = 0.0, 1.0
+    if raw.dtype.kind == "i" and raw.dtype.itemsize == 2 and bzero == 32768.0 and bscale == 1.0:
+        # unsigned 16 bit: flip the sign bit while converting to native byte order (one pass)
+        out = np.empty(raw.shape, np.uint16)
+        np.bitwise_xor(raw.view(raw.dtype.str.replace("i", "u")), np.uint16(0x8000), out=out)
         return out
-    finally:
-        hdul.close()
+    if raw.dtype.kind == "u" and bzero == 0.0 and bscale == 1.0:
+        return np.array(raw, dtype=raw.dtype.newbyteorder("="), order="C")
+    out = raw.astype(np.float32)
+    if bscale != 1.0:
+        out *= np.float32(bscale)
+    if bzero != 0.0:
+        out += np.float32(bzero)
+    blank = hdr.get("BLANK")
+    if isinstance(blank, (int, np.integer)) and not isinstance(blank, bool) and raw.dtype.kind in "iu":
+        out[raw == blank] = np.nan
+    inf = np.isinf(out)
+    if inf.any():   # an infinite pixel is no measurement (float64 nonsense, overflowing BSCALE)
+        out[inf] = np.nan
+    return out
 
 
 def read_frame(path) -> tuple[FrameInfo, np.ndarray]:
@@ -478,11 +761,15 @@ def find_opposite_pairs(rotations_deg: Sequence[float | None], times_s: Sequence
 
 @dataclass
 class Session:
-    """The frames of one station (sorted by mid-exposure epoch) and their opposite pairs."""
+    """The frames of one station (sorted by mid-exposure epoch) and their opposite pairs.
+
+    ``skipped``: the files of the folder that could not be used as frames, each with its reason
+    (a damaged file, a header that fails the frame contract); each is also in ``warnings``."""
 
     frames: list[FrameInfo]
     pairs: list[tuple[int, int]]
     warnings: list[str] = field(default_factory=list)
+    skipped: list[tuple[Path, str]] = field(default_factory=list)
 
     @property
     def paths(self) -> list[Path]:
@@ -490,6 +777,26 @@ class Session:
 
     def __len__(self) -> int:
         return len(self.frames)
+
+
+def skipped_note(path, reason: str) -> str:
+    """The warning that lists a skipped frame: ``"frame_003.fits: skipped: <reason>"``."""
+    return f"{Path(path).name}: skipped: {reason}"
+
+
+def skipped_summary(skipped: Sequence[tuple[Path, str]], n_total: int) -> str:
+    """One line on the skipped frames: how many, and the first reasons (with the frames that
+    share each); when all were skipped for one reason, that reason."""
+    groups: dict[str, list[str]] = {}
+    for p, why in skipped:
+        groups.setdefault(why, []).append(Path(p).name)
+    head = f"{len(skipped)} of {n_total} frame{'s' if n_total != 1 else ''} skipped"
+    if len(groups) == 1 and len(skipped) > 1:
+        (why, names), = groups.items()
+        return f"{head}, all for the same reason: {why} ({names[0]} … {names[-1]})"
+    items = [f"{names[0]}{f' and {len(names) - 1} more' if len(names) > 1 else ''}: {why}"
+             for why, names in list(groups.items())[:3]]
+    return f"{head} ({'; '.join(items)}{'; …' if len(groups) > 3 else ''})"
 
 
 def list_frame_files(source) -> list[Path]:
@@ -571,13 +878,20 @@ def sessions_of(session: Session, *, max_gap_s: float = MAX_GAP_S, site_tol_m: f
         t0 = frames[0].t_mid
         pairs = find_opposite_pairs([f.rotation_deg for f in frames], [(f.t_mid - t0).sec for f in frames])
         names = {f.name for f in frames}
-        notes = [w for w in session.warnings if w.split(":", 1)[0] in names or ":" not in w]
-        out.append((Session(frames=frames, pairs=pairs, warnings=notes), why))
+        # the frames skipped while reading belong to no part: every part lists them
+        skip_notes = {skipped_note(p, r) for p, r in session.skipped}
+        notes = [w for w in session.warnings if w in skip_notes or w.split(":", 1)[0] in names or ":" not in w]
+        out.append((Session(frames=frames, pairs=pairs, warnings=notes, skipped=list(session.skipped)), why))
     return out
 
 
 def read_session(source, *, require_pairs: bool = False, split: bool = False) -> Session:
     """Read and check the headers of a session: a folder of frames, or a list of files.
+
+    A frame that cannot be used (an empty, truncated or corrupt file, a pixel type that is not
+    FITS's, a header that fails the frame contract) is skipped: it is listed with its reason in
+    ``Session.skipped`` and ``Session.warnings``.  When no frame is left the session is refused
+    with one line that gives the first reasons (a single frame given: its own FrameError).
 
     Frames are sorted by mid-exposure epoch.  Two frames with the same epoch are an error (a
     copied file).  With ``require_pairs`` a session without an opposite pair is an error.
@@ -585,7 +899,20 @@ def read_session(source, *, require_pairs: bool = False, split: bool = False) ->
     a site that moves is no error here.
     """
     paths = list_frame_files(source)
-    frames = [read_frame_info(p) for p in paths]
+    where = Path(source) if isinstance(source, (str, os.PathLike)) else paths[0].parent
+    frames: list[FrameInfo] = []
+    skipped: list[tuple[Path, str]] = []
+    errors: list[FrameError] = []
+    for p in paths:
+        try:
+            frames.append(read_frame_info(p))
+        except FrameError as exc:
+            skipped.append((p, exc.message))
+            errors.append(exc)
+    if not frames:
+        if len(paths) == 1:
+            raise errors[0]
+        raise SessionError(f"no usable frame: {skipped_summary(skipped, len(paths))}", where)
     frames.sort(key=lambda f: (f.t_mid.jd1, f.t_mid.jd2, f.name))
     check_consistent(frames, site=not split)
     for a, b in zip(frames, frames[1:]):
@@ -594,20 +921,34 @@ def read_session(source, *, require_pairs: bool = False, split: bool = False) ->
     t0 = frames[0].t_mid
     times = [(f.t_mid - t0).sec for f in frames]
     pairs = find_opposite_pairs([f.rotation_deg for f in frames], times)
-    notes = [f"{f.name}: {w}" for f in frames for w in f.warnings]
+    notes = [skipped_note(p, why) for p, why in skipped]
+    notes += [f"{f.name}: {w}" for f in frames for w in f.warnings]
     missing_rot = [f.name for f in frames if f.rotation_deg is None]
     if missing_rot:
         notes.append(f"no ROTATANG in {len(missing_rot)} frame(s) ({', '.join(missing_rot[:3])}{'…' if len(missing_rot) > 3 else ''}): they cannot be paired")
     if require_pairs and not pairs:
-        where = Path(source) if isinstance(source, (str, os.PathLike)) else frames[0].path.parent
-        raise SessionError("no opposite pair: no two frames whose ROTATANG differ by 180 deg (+-2)", where)
-    return Session(frames=frames, pairs=pairs, warnings=notes)
+        also = f"; {skipped_summary(skipped, len(paths))}" if skipped else ""
+        raise SessionError(f"no opposite pair: no two frames whose ROTATANG differ by 180 deg (+-2){also}", where)
+    return Session(frames=frames, pairs=pairs, warnings=notes, skipped=skipped)
 
 
 def iter_sessions(root) -> Iterable[Path]:
-    """Folders under ``root`` (itself included) that directly contain frame files."""
+    """Folders under ``root`` (itself included) that directly contain frame files, in name
+    order.  Hidden folders (``.name``) are not entered; folders reached through a symbolic link
+    are (a survey often links its nights together), each real folder once, so a link loop
+    ends."""
     root = Path(root)
-    for dirpath, dirnames, filenames in os.walk(root):
-        dirnames.sort()
+    seen: set[tuple[int, int]] = set()
+    for dirpath, dirnames, filenames in os.walk(root, followlinks=True):
+        try:
+            st = os.stat(dirpath)
+        except OSError:
+            dirnames[:] = []
+            continue
+        if (st.st_dev, st.st_ino) in seen:      # a link back to a folder already walked
+            dirnames[:] = []
+            continue
+        seen.add((st.st_dev, st.st_ino))
+        dirnames[:] = sorted(d for d in dirnames if not d.startswith("."))
         if any(not n.startswith(".") and n.lower().endswith(FRAME_SUFFIXES) for n in filenames):
             yield Path(dirpath)

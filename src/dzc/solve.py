@@ -967,10 +967,13 @@ def _no_pair_error(works, plates, session) -> SolveError:
            for k, w in enumerate(works)]
     bad = [(nm, st[9:] if st.startswith("dropped: ") else st) for nm, st in bad if st != "ok"]
     where = session.frames[0].path.parent
+    skipped = getattr(session, "skipped", [])
+    also = (f"; {len(skipped)} more skipped while reading, e.g. {Path(skipped[0][0]).name}: {skipped[0][1]}"
+            if skipped else "")
     if bad:
         return SolveError(f"no opposite pair could be solved: {len(bad)} of {len(works)} frames dropped, "
-                          f"e.g. {bad[0][0]}: {bad[0][1]}", where)
-    return SolveError("no opposite pair could be solved", where)
+                          f"e.g. {bad[0][0]}: {bad[0][1]}{also}", where)
+    return SolveError(f"no opposite pair could be solved{also}", where)
 
 
 def _pair_arrays(rows: list[dict]):
@@ -1189,7 +1192,8 @@ def _solve_part(source, session: Session, works: list[FrameWork], settings: Solv
         "eta_arcsec": eta,
         "pairs_used": n_used,
         "frames_used": len(ok_frames),
-        "frames_dropped": len(works) - len(ok_frames),
+        "frames_dropped": len(works) - len(ok_frames) + len(session.skipped),
+        "frames_skipped": [{"file": Path(f).name, "reason": why} for f, why in session.skipped],
         "tilt": {"source": "header" if not uncorrected else ("header and assumed level" if len(uncorrected) < len(pair_rows) else "assumed level"),
                  "assume_level_arcsec": assume, "pairs_corrected": len(pair_rows) - len(uncorrected),
                  "check": check.to_dict()},
