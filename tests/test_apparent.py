@@ -3,6 +3,7 @@ given zenith, frames and conventions."""
 from __future__ import annotations
 
 import warnings
+import zlib
 
 import astropy.units as u
 import numpy as np
@@ -73,7 +74,7 @@ def test_agrees_with_astropy_near_zenith(astropy_same_eop, site, t_iso, atm):
     eo = astropy_same_eop
     t = Time(t_iso, scale="utc")
     zra, zdec = zenith_radec_deg(t, site.lat_deg, site.lon_deg, eo, site.height_m)
-    s = _stars_near(zra, zdec, 40, np.random.default_rng(abs(hash(t_iso)) % 2**32))
+    s = _stars_near(zra, zdec, 40, np.random.default_rng(zlib.crc32(t_iso.encode())))
     ap = ApparentPlaces(t, site, eo)
     v = ap.directions_itrs(s)
     assert v.shape == (40, 3) and np.allclose(np.linalg.norm(v, axis=1), 1.0)

@@ -1,5 +1,6 @@
 """Plate solution (dzc.plate): exact recovery, robust fitting, conventions, WCS, errors."""
 import math
+import zlib
 
 import numpy as np
 import pytest
@@ -38,7 +39,7 @@ def _stars(rng, A, k1, center, n=150, noise_arcsec=0.0):
 @pytest.mark.parametrize("model", ["similarity", "affine", "affine+radial"])
 @pytest.mark.parametrize("flip", [1, -1])
 def test_exact_recovery_noise_free(model, flip):
-    rng = np.random.default_rng(hash((model, flip)) % 2**32)
+    rng = np.random.default_rng(zlib.crc32(f"{model}/{flip}".encode()))
     center = radec_to_dir(rng.uniform(0, 360), rng.uniform(-80, 80))
     A, k1 = _truth(model, rng, flip)
     xy, dirs = _stars(rng, A, k1, center)
