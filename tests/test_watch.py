@@ -116,11 +116,22 @@ def test_watch_frames_copied_one_by_one(tmp_path):
     solver = StandInSolver()
     updates, frames_taken = [], []
     poll = 0.05
-    copier = threading.Thread(target=_copy_one_by_one, args=(src, live, 2 * poll))
+    # event-driven: the copier writes frame k+1 only once the watcher has taken frame k, so the
+    # sequence of solutions does not depend on how busy the machine is
+    taken = {k: threading.Event() for k in range(1, len(src) + 1)}
+
+    def on_frame(p, n, k):
+        frames_taken.append((p.name, n, k))
+        taken[n].set()
+
+    def wait_taken(k):
+        assert taken[k].wait(60), f"frame {k} was not taken within 60 s"
+
+    copier = threading.Thread(target=_copy_one_by_one, args=(src, live, 2 * poll), kwargs={"wait_after": wait_taken})
     copier.start()
     try:
-        summary = watch(live, out=out, poll_s=poll, idle_s=1.0, target_sigma_arcsec=0.2, solve=solver,
-                        on_update=updates.append, on_frame=lambda p, n, k: frames_taken.append((p.name, n, k)))
+        summary = watch(live, out=out, poll_s=poll, idle_s=3.0, target_sigma_arcsec=0.2, solve=solver,
+                        on_update=updates.append, on_frame=on_frame)
     finally:
         copier.join()
     assert summary.reason == "idle"
@@ -156,21 +167,38 @@ def test_watch_stop_event_and_bad_folder(tmp_path):
         watch(tmp_path / "missing", solve=StandInSolver())
 
 
-def test_watch_keeps_going_when_a_solution_fails(tmp_path):
+def test_watch_keeps_going_when_a_solution_fails(tmp_path, caplog):
+    """The first solution (5 frames, 1 pair) fails; the watch logs it, writes no result, goes
+    on, and solves again when the sixth frame (the second pair) arrives.  The sixth frame is
+    written only after the failure (event-driven), so the error handler is really reached."""
+    src = _write_frames(tmp_path / "src", n=6)
     live = tmp_path / "live"
-    _write_frames(live, n=6)
-
-    calls = []
+    live.mkdir()
+    for p in src[:5]:
+        shutil.copy(p, live / p.name)
+    calls, failed = [], threading.Event()
+    out = live / "result.json"
 
     def failing(paths, **kw):
         calls.append(len(paths))
         if len(paths) == 5:
+            failed.set()
             raise DzcError("too few stars identified", path=paths[-1])
         return StandInSolver()(paths, **kw)
 
-    summary = watch(live, poll_s=0.02, idle_s=0.3, solve=failing)
-    # all six frames appear at once (one solution with both pairs)
-    assert calls == [6] and summary.n_pairs == 2 and summary.result is not None
+    def sixth():
+        assert failed.wait(60)
+        assert not out.exists()          # the failed solution wrote nothing
+        shutil.copy(src[5], live / src[5].name)
+
+    t = threading.Thread(target=sixth)
+    t.start()
+    with caplog.at_level("WARNING", logger="dzc"):
+        summary = watch(live, out=out, poll_s=0.02, idle_s=2.0, solve=failing)
+    t.join()
+    assert calls == [5, 6] and summary.n_pairs == 2 and summary.result is not None
+    assert "solution not updated" in caplog.text and "too few stars identified" in caplog.text
+    assert json.loads(out.read_text())["pairs_used"] == 2
 
 
 def test_cli_watch_idle(tmp_path, capsys, monkeypatch):
