@@ -784,8 +784,10 @@ def blind_identify(
         After the circle about the frame centre, 8 circles shifted by this × R are tried
         (0 = only the central one).
     time_limit_s : float
-        Give up (``ok=False``) after about this much search time (the index's build or load does
-        not count; solved frames take 0.02-0.3 s, so the limit only bounds hopeless frames).
+        Give up (``ok=False``) after about this much search time, counted as this thread's CPU
+        time, so that the answer does not depend on how busy the machine is; the index's build
+        or load and the first call's compilation of the lookup kernel do not count (solved
+        frames take 0.02-0.3 s, so the limit only bounds hopeless frames).
     cache_dir : path, optional
         Where the index is cached (default ``$DZC_CACHE_DIR`` or ``~/.cache/dzc``).
 
@@ -817,7 +819,6 @@ def blind_identify(
     if index is None:
         radius = index_radius_for_field_deg(short_deg if fov_deg is None else fov_deg)
         index = BlindIndex.open(cat, radius_deg=radius, cache_dir=cache_dir)
-    t_search = time.perf_counter()   # the time limit is the search's (not the index's build or load)
     R = math.radians(index.radius_deg)
     if index.radius_deg > 0.5 * short_deg * 1.001:
         raise SolveError(f"blind_identify: the index radius {index.radius_deg}° does not fit the "
@@ -859,8 +860,12 @@ def blind_identify(
     n_used = 0
     last_reason = "no pattern hit was confirmed by the stars around it"
     timed_out = False
+    first = hits_of_circle(shifts[0])   # compiles the lookup kernel on a process' first call
+    # the limit is the search's CPU time (not the index's build or load, nor the compilation):
+    # wall-clock time would make a frame's identification depend on the machine's load
+    t_search = time.thread_time()
     for ic, shift in enumerate(shifts):
-        bright, combos, hits = hits_of_circle(shift)
+        bright, combos, hits = first if ic == 0 else hits_of_circle(shift)
         if ic == 0:
             n_used = len(bright)
             if len(bright) < 4:
@@ -869,7 +874,7 @@ def blind_identify(
         if hits is None or not len(hits):
             continue
         for h in range(len(hits)):
-            if time.perf_counter() - t_search > time_limit_s:
+            if time.thread_time() - t_search > time_limit_s:
                 last_reason = f"time limit of {time_limit_s:g} s reached"
                 timed_out = True
                 break
