@@ -86,9 +86,26 @@ def _add_verbosity(p: argparse.ArgumentParser) -> None:
                 _add_verbosity(child)
 
 
+class _StderrHandler(logging.StreamHandler):
+    """A handler that writes to whatever ``sys.stderr`` is when a message is logged, not to the
+    stream of the moment it was made (a notebook's or a test's captured stream is replaced or
+    closed later; processes forked from this one inherit the handler)."""
+
+    def __init__(self):
+        super().__init__(sys.stderr)
+
+    @property
+    def stream(self):
+        return sys.stderr
+
+    @stream.setter
+    def stream(self, value):  # StreamHandler.__init__ assigns it
+        pass
+
+
 def _setup_logging(args) -> None:
     level = logging.WARNING if args.quiet else logging.DEBUG if args.verbose else logging.INFO
-    handler = logging.StreamHandler(sys.stderr)
+    handler = _StderrHandler()
     handler.setFormatter(logging.Formatter("%(message)s" if not args.verbose else "%(levelname)s %(name)s: %(message)s"))
     root = logging.getLogger("dzc")
     root.handlers[:] = [handler]
