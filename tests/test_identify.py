@@ -1,14 +1,18 @@
 """Local star identification (dzc.identify) on synthetic skies: any rotation, either parity,
 30 % spurious detections, half the stars lost to cloud, approximate centre off by up to the
-field size, ±5 % scale error; refusal of random data; bad input."""
+field size, ±5 % scale error; refusal of random data; bad input.
+
+The skies are projected with astropy.wcs (a TAN projection with a CD matrix), and the sphere
+geometry (directions, tangent axes, angles) is written here in closed form: nothing of
+dzc.plate's own projection, so a mistake shared by dzc.plate and dzc.identify would show."""
 import math
 
 import numpy as np
 import pytest
+from astropy.wcs import WCS
 
 from dzc.errors import SolveError
 from dzc.identify import identify
-from dzc.plate import RAD2ARCSEC, angle_between_rad, gnomonic, radec_to_dir, tangent_basis
 
 
 def _rotate(axis, v, ang):
@@ -16,32 +20,70 @@ def _rotate(axis, v, ang):
     return v * math.cos(ang) + np.cross(axis, v) * math.sin(ang) + axis * (axis @ v) * (1 - math.cos(ang))
 
 
+def _vec(ra_deg, dec_deg):
+    """Unit vectors (…, 3) of RA/Dec (deg): (cos δ cos α, cos δ sin α, sin δ)."""
+    a, d = np.radians(ra_deg), np.radians(dec_deg)
+    return np.stack([np.cos(d) * np.cos(a), np.cos(d) * np.sin(a), np.sin(d)], axis=-1)
+
+
+def _radec(v):
+    v = np.asarray(v, float)
+    return (np.degrees(np.arctan2(v[..., 1], v[..., 0])) % 360.0,
+            np.degrees(np.arctan2(v[..., 2], np.hypot(v[..., 0], v[..., 1]))))
+
+
+def _east_north(v):
+    """Unit vectors towards increasing RA (east) and Dec (north) at the direction v (not a pole)."""
+    ra, dec = (np.radians(x) for x in _radec(v))
+    return (np.array([-math.sin(ra), math.cos(ra), 0.0]),
+            np.array([-math.sin(dec) * math.cos(ra), -math.sin(dec) * math.sin(ra), math.cos(dec)]))
+
+
+def _angle(a, b):
+    return float(np.arctan2(np.linalg.norm(np.cross(a, b)), np.dot(a, b)))
+
+
+def wcs_pixels(dirs, center, A, cpx):
+    """Pixels (origin 0) of the directions through astropy's TAN WCS: CRVAL the tangent point,
+    CRPIX the centre pixel (FITS: + 1), CD = A (rad/px → deg/px), i.e. (ξ east, η north) =
+    A·(pixel − centre)."""
+    w = WCS(naxis=2)
+    w.wcs.ctype = ["RA---TAN", "DEC--TAN"]
+    w.wcs.crval = list(_radec(center))
+    w.wcs.crpix = list(np.asarray(cpx, float) + 1.0)
+    w.wcs.cd = np.degrees(A)
+    w.wcs.set()
+    ra, dec = _radec(dirs)
+    return np.column_stack(w.all_world2pix(ra, dec, 0))
+
+
 def make_sky(rng, *, nx=1024, ny=1024, scale_arcsec=10.0, offset_fields=0.0, spurious=0.0, lost=0.0,
              n_ref=3000, n_img_max=200, rot_deg=None, parity=None, noise_px=0.1):
     """A synthetic frame: reference stars uniform in a cone around the approximate centre
-    (magnitudes with log N ∝ 0.4 m), the image of the brightest of them in the field, cloud
-    losses, spurious detections (mostly faint, a few bright hot pixels)."""
+    (magnitudes with log N ∝ 0.4 m), the image of the brightest of them in the field (astropy's
+    TAN WCS), cloud losses, spurious detections (mostly faint, a few bright hot pixels)."""
     s = math.radians(scale_arcsec / 3600)
     field = max(nx, ny) * s
-    c_true = radec_to_dir(rng.uniform(0, 360), rng.uniform(-75, 80))
-    _, e1, e2 = tangent_basis(c_true)
+    c_true = _vec(rng.uniform(0, 360), rng.uniform(-75, 80))
+    e1, e2 = _east_north(c_true)
     ph = rng.uniform(0, 2 * math.pi)
     offset = offset_fields * field
     c_apx = _rotate(math.cos(ph) * e1 + math.sin(ph) * e2, c_true, offset)
     R = (offset + 0.5 * math.hypot(nx, ny) * s) * 1.3
     cosr = rng.uniform(math.cos(R), 1, n_ref)
     phi = rng.uniform(0, 2 * math.pi, n_ref)
-    _, a1, a2 = tangent_basis(c_apx)
+    a1, a2 = _east_north(c_apx)
     sinr = np.sqrt(1 - cosr**2)
     dirs = cosr[:, None] * c_apx + sinr[:, None] * (np.cos(phi)[:, None] * a1 + np.sin(phi)[:, None] * a2)
     mag = 10 + 2.5 * np.log10(rng.uniform(0, 1, n_ref))
     th = math.radians(rng.uniform(0, 360) if rot_deg is None else rot_deg)
     par = int(rng.choice([1, -1])) if parity is None else parity
     A = s * np.array([[math.cos(th), -math.sin(th)], [math.sin(th), math.cos(th)]]) @ np.diag([1.0, -par])
-    zeta, front = gnomonic(dirs, c_true)
     cpx = np.array([(nx - 1) / 2, (ny - 1) / 2])
-    xy = np.linalg.solve(A, np.nan_to_num(zeta).T).T + cpx
-    inside = front & (xy[:, 0] >= 0) & (xy[:, 0] <= nx - 1) & (xy[:, 1] >= 0) & (xy[:, 1] <= ny - 1)
+    front = dirs @ c_true > 1e-9
+    xy = np.where(front[:, None], wcs_pixels(dirs, c_true, A, cpx), np.nan)
+    with np.errstate(invalid="ignore"):
+        inside = front & (xy[:, 0] >= 0) & (xy[:, 0] <= nx - 1) & (xy[:, 1] >= 0) & (xy[:, 1] <= ny - 1)
     idx = np.flatnonzero(inside)
     idx = idx[np.argsort(mag[idx])][:n_img_max]
     if lost:
@@ -56,6 +98,23 @@ def make_sky(rng, *, nx=1024, ny=1024, scale_arcsec=10.0, offset_fields=0.0, spu
     return dict(xy=np.vstack([pos, sp])[perm], flux=np.concatenate([flux, spf])[perm],
                 truth=np.concatenate([idx, -np.ones(nsp, int)])[perm], dirs=dirs, mag=mag, c_apx=c_apx,
                 c_true=c_true, scale=s, cpx=cpx, shape=(ny, nx), parity=par, A=A, field=field, offset=offset)
+
+
+def test_wcs_sky_is_a_gnomonic_projection_with_east_along_the_first_cd_row():
+    """The sky generator's conventions, checked in closed form: a star 100″ east of the tangent
+    point (increasing RA) lands where A⁻¹·(ξ, η) = A⁻¹·(tan 100″, 0) says; one 100″ north
+    at A⁻¹·(0, tan 100″); pixel origin 0 at the centre pixel."""
+    s = math.radians(10.0 / 3600)
+    th = math.radians(30.0)
+    A = s * np.array([[math.cos(th), -math.sin(th)], [math.sin(th), math.cos(th)]]) @ np.diag([1.0, -1.0])
+    c = _vec(123.0, 41.0)
+    e, n = _east_north(c)
+    d = math.radians(100.0 / 3600)
+    dirs = np.array([c, math.cos(d) * c + math.sin(d) * e, math.cos(d) * c + math.sin(d) * n])
+    cpx = np.array([511.5, 511.5])
+    xy = wcs_pixels(dirs, c, A, cpx)
+    want = cpx + np.linalg.solve(A, np.array([[0.0, 0.0], [math.tan(d), 0.0], [0.0, math.tan(d)]]).T).T
+    assert np.abs(xy - want).max() < 1e-6
 
 
 def _identify(sky, scale_factor=1.0, max_offset=None, **kw):
@@ -91,7 +150,7 @@ def test_identifies_hard_cases(seed, offset, spurious, lost, scale_factor):
     assert abs((tf.rotation_deg - rot_true + 180) % 360 - 180) < 0.05
     assert tf.scale_arcsec_per_px == pytest.approx(10.0, rel=1e-3)
     # the direction of the centre pixel is found to a fraction of a pixel
-    assert float(angle_between_rad(tf.center_dir, sky["c_true"])) < 0.2 * sky["scale"]
+    assert _angle(tf.center_dir, sky["c_true"]) < 0.2 * sky["scale"]
     assert len(set(res.ref_idx.tolist())) == res.n_matched  # one-to-one
 
 
@@ -178,4 +237,4 @@ def test_property_any_rotation_parity_offset(rot, parity, offset, spurious, lost
     assert res.transform.parity == parity
     wrong = int(np.count_nonzero(sky["truth"][res.img_idx] != res.ref_idx))
     assert wrong <= max(1, 0.02 * res.n_matched)
-    assert float(angle_between_rad(res.transform.center_dir, sky["c_true"])) < 0.2 * sky["scale"]
+    assert _angle(res.transform.center_dir, sky["c_true"]) < 0.2 * sky["scale"]

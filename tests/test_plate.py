@@ -1,17 +1,68 @@
-"""Plate solution (dzc.plate): exact recovery, robust fitting, conventions, WCS, errors."""
+"""Plate solution (dzc.plate): exact recovery, robust fitting, conventions, WCS, errors.
+
+The star directions are made with astropy.wcs (a TAN projection with a CD matrix) and closed-form
+sphere geometry written here, not with dzc.plate's own gnomonic projection, so a mistake shared
+by the projection and the fit would show."""
 import math
 import zlib
 
 import numpy as np
 import pytest
+from astropy.wcs import WCS
 
 from dzc.errors import SolveError
-from dzc.plate import (RAD2ARCSEC, angle_between_rad, dir_to_radec, fit_plate, gnomonic,
-                       gnomonic_inverse, radec_to_dir, tangent_basis)
+from dzc.plate import RAD2ARCSEC, fit_plate
 
 SHAPE = (600, 800)  # (ny, nx)
 CPX = np.array([(SHAPE[1] - 1) / 2, (SHAPE[0] - 1) / 2])
 S = math.radians(20.0 / 3600)  # 20"/px
+
+
+def _vec(ra_deg, dec_deg):
+    """Unit vectors (…, 3) of RA/Dec (deg): (cos δ cos α, cos δ sin α, sin δ)."""
+    a, d = np.radians(ra_deg), np.radians(dec_deg)
+    return np.stack([np.cos(d) * np.cos(a), np.cos(d) * np.sin(a), np.sin(d)], axis=-1)
+
+
+def _radec(v):
+    v = np.asarray(v, float)
+    return (np.degrees(np.arctan2(v[..., 1], v[..., 0])) % 360.0,
+            np.degrees(np.arctan2(v[..., 2], np.hypot(v[..., 0], v[..., 1]))))
+
+
+def _east_north(v):
+    """Unit vectors towards increasing RA (east) and Dec (north) at the direction v."""
+    ra, dec = (np.radians(x) for x in _radec(v))
+    return (np.array([-math.sin(ra), math.cos(ra), 0.0]),
+            np.array([-math.sin(dec) * math.cos(ra), -math.sin(dec) * math.sin(ra), math.cos(dec)]))
+
+
+def _angle(a, b):
+    """Angle (rad) between unit vectors (…, 3)."""
+    return np.arctan2(np.linalg.norm(np.cross(a, b), axis=-1), np.sum(np.asarray(a) * b, axis=-1))
+
+
+def _tan_wcs(center, cd_rad, crpix0):
+    """astropy's TAN WCS about ``center``: (ξ east, η north) = cd·(pixel − crpix0), radians;
+    crpix0 in pixels of origin 0 (FITS CRPIX = crpix0 + 1)."""
+    w = WCS(naxis=2)
+    w.wcs.ctype = ["RA---TAN", "DEC--TAN"]
+    w.wcs.crval = list(_radec(center))
+    w.wcs.crpix = list(np.asarray(crpix0, float) + 1.0)
+    w.wcs.cd = np.degrees(cd_rad)
+    w.wcs.set()
+    return w
+
+
+def _sky_dirs(w, pixels):
+    ra, dec = w.all_pix2world(pixels[:, 0], pixels[:, 1], 0)
+    return _vec(ra, dec)
+
+
+def _tan_inverse(z, center):
+    """Directions of the standard coordinates z (N, 2; ξ east, η north; radians) about center,
+    through astropy's TAN projection (CD = the identity in radians)."""
+    return _sky_dirs(_tan_wcs(center, np.eye(2), (0.0, 0.0)), np.asarray(z, float))
 
 
 def _rot(th):
@@ -29,38 +80,56 @@ def _truth(model, rng, flip=1):
 
 
 def _stars(rng, A, k1, center, n=150, noise_arcsec=0.0):
+    """Stars at random pixels and their directions by astropy's TAN WCS with CD = A, the radial
+    term k1 moving each pixel radially by k1·r² before the projection, noise in (ξ, η)."""
     xy = rng.uniform([0, 0], [SHAPE[1] - 1, SHAPE[0] - 1], (n, 2))
     d = xy - CPX
-    z = (d * (1 + k1 * np.sum(d * d, axis=1))[:, None]) @ A.T
-    z = z + rng.normal(0, noise_arcsec / RAD2ARCSEC, z.shape)
-    return xy, gnomonic_inverse(z, center)
+    d = d * (1 + k1 * np.sum(d * d, axis=1))[:, None]
+    noise = rng.normal(0, noise_arcsec / RAD2ARCSEC, (n, 2))
+    d = d + np.linalg.solve(A, noise.T).T
+    return xy, _sky_dirs(_tan_wcs(center, A, CPX), CPX + d)
+
+
+def test_sky_generator_conventions_in_closed_form():
+    """The generator, checked against closed-form gnomonic geometry: the pixel A⁻¹·(tan 50″, 0)
+    from the centre is 50″ east of the tangent point (towards increasing RA), A⁻¹·(0, tan 50″)
+    50″ north, and the centre pixel is the tangent point."""
+    A = S * _rot(0.7) @ np.diag([1.0, -1.0])
+    c = _vec(200.0, -30.0)
+    e, n = _east_north(c)
+    t = math.tan(math.radians(50.0 / 3600))
+    px = CPX + np.linalg.solve(A, np.array([[0.0, 0.0], [t, 0.0], [0.0, t]]).T).T
+    got = _sky_dirs(_tan_wcs(c, A, CPX), px)
+    d = math.radians(50.0 / 3600)
+    want = np.array([c, math.cos(d) * c + math.sin(d) * e, math.cos(d) * c + math.sin(d) * n])
+    assert float(np.max(_angle(got, want))) * RAD2ARCSEC < 1e-6
 
 
 @pytest.mark.parametrize("model", ["similarity", "affine", "affine+radial"])
 @pytest.mark.parametrize("flip", [1, -1])
 def test_exact_recovery_noise_free(model, flip):
     rng = np.random.default_rng(zlib.crc32(f"{model}/{flip}".encode()))
-    center = radec_to_dir(rng.uniform(0, 360), rng.uniform(-80, 80))
+    center = _vec(rng.uniform(0, 360), rng.uniform(-80, 80))
     A, k1 = _truth(model, rng, flip)
     xy, dirs = _stars(rng, A, k1, center)
     # start far from the truth: the tangent point must be iterated to the centre's direction
-    sol = fit_plate(xy, dirs, model=model, shape=SHAPE, tangent=radec_to_dir(*dir_to_radec(center)) + [0.01, 0, 0])
+    sol = fit_plate(xy, dirs, model=model, shape=SHAPE, tangent=center + [0.01, 0, 0])
     assert sol.inliers.all()
     assert sol.rms_arcsec < 1e-6
     assert np.allclose(sol.linear_matrix, A, rtol=0, atol=1e-12 * S)
     assert sol.radial_k1_px2 == pytest.approx(k1, abs=1e-15)
-    assert float(angle_between_rad(sol.tangent, center)) * RAD2ARCSEC < 1e-6
-    assert float(angle_between_rad(sol.center_dir, center)) * RAD2ARCSEC < 1e-6
+    assert float(_angle(sol.tangent, center)) * RAD2ARCSEC < 1e-6
+    assert float(_angle(sol.center_dir, center)) * RAD2ARCSEC < 1e-6
     assert sol.scale_arcsec_per_px == pytest.approx(math.sqrt(abs(np.linalg.det(A))) * RAD2ARCSEC, rel=1e-10)
     # round trips
     assert np.abs(sol.dir_to_pixel(dirs) - xy).max() < 1e-6
-    assert float(np.max(angle_between_rad(sol.pixel_to_dir(xy), dirs))) * RAD2ARCSEC < 1e-6
+    assert float(np.max(_angle(sol.pixel_to_dir(xy), dirs))) * RAD2ARCSEC < 1e-6
 
 
 def test_orientation_conventions():
     """North up (+y = north) and east left (+x = west): parity +1, rotation 0; mirrored: −1."""
     rng = np.random.default_rng(3)
-    center = radec_to_dir(10.0, 20.0)
+    center = _vec(10.0, 20.0)
     for A, parity, rot in [
         (S * np.array([[-1.0, 0.0], [0.0, 1.0]]), 1, 0.0),      # east left, north up
         (S * np.array([[1.0, 0.0], [0.0, 1.0]]), -1, 0.0),      # east right: mirrored
@@ -72,26 +141,26 @@ def test_orientation_conventions():
         assert sol.parity == parity
         assert (sol.rotation_deg - rot + 180) % 360 - 180 == pytest.approx(0.0, abs=1e-8)
         # +x of the image at the centre: RA increases (east) iff A[0, 0] > 0
-        ra0, _ = dir_to_radec(sol.pixel_to_dir(CPX[None])[0])
-        ra1, _ = dir_to_radec(sol.pixel_to_dir((CPX + [10, 0])[None])[0])
+        ra0, _ = _radec(sol.pixel_to_dir(CPX[None])[0])
+        ra1, _ = _radec(sol.pixel_to_dir((CPX + [10, 0])[None])[0])
         assert np.sign(((ra1 - ra0 + 180) % 360) - 180) == np.sign(A[0, 0]) or A[0, 0] == 0
 
 
 @pytest.mark.parametrize("robust", ["clip", "huber"])
 def test_outliers_removed(robust):
     rng = np.random.default_rng(7)
-    center = radec_to_dir(200.0, -30.0)
+    center = _vec(200.0, -30.0)
     A, k1 = _truth("affine", rng)
     xy, dirs = _stars(rng, A, k1, center, n=120, noise_arcsec=0.2)
     bad = rng.choice(len(xy), 8, replace=False)
-    z, _ = gnomonic(dirs, center)
-    z[bad] += rng.normal(0, 20.0, (8, 2)) / RAD2ARCSEC + np.sign(rng.normal(size=(8, 2))) * 5.0 / RAD2ARCSEC
-    dirs = gnomonic_inverse(z, center)
+    shift = rng.normal(0, 20.0, (8, 2)) / RAD2ARCSEC + np.sign(rng.normal(size=(8, 2))) * 5.0 / RAD2ARCSEC
+    for k, dz in zip(bad, shift):   # move the star by dz in (ξ, η) about itself (tangent plane at it)
+        dirs[k] = _tan_inverse(dz[None], dirs[k])[0]
     sol = fit_plate(xy, dirs, model="affine", shape=SHAPE, robust=robust)
     assert not sol.inliers[bad].any()
     assert np.count_nonzero(sol.inliers) >= 120 - 8 - 4
     assert 0.15 < sol.rms_arcsec < 0.3
-    assert float(angle_between_rad(sol.center_dir, center)) * RAD2ARCSEC < 0.1
+    assert float(_angle(sol.center_dir, center)) * RAD2ARCSEC < 0.1
     # without robustness the outliers spoil the fit
     plain = fit_plate(xy, dirs, model="affine", shape=SHAPE, robust=None)
     assert plain.inliers.all() and plain.rms_arcsec > 1.0
@@ -100,7 +169,7 @@ def test_outliers_removed(robust):
 def test_weights_and_covariance_are_honest():
     """With correct weights sigma0 ≈ 1 and the scatter of the centre matches param_cov."""
     rng = np.random.default_rng(11)
-    center = radec_to_dir(80.0, 45.0)
+    center = _vec(80.0, 45.0)
     A, k1 = _truth("affine+radial", rng)
     xy0 = rng.uniform([0, 0], [SHAPE[1] - 1, SHAPE[0] - 1], (80, 2))
     sig = rng.uniform(0.1, 0.5, len(xy0))  # arcsec per coordinate
@@ -109,10 +178,10 @@ def test_weights_and_covariance_are_honest():
     offs, s0, covs = [], [], []
     for _ in range(60):
         z = z0 + rng.normal(0, 1, z0.shape) * sig[:, None] / RAD2ARCSEC
-        sol = fit_plate(xy0, gnomonic_inverse(z, center), weights=1 / sig**2, model="affine+radial",
+        sol = fit_plate(xy0, _tan_inverse(z, center), weights=1 / sig**2, model="affine+radial",
                         shape=SHAPE, robust=None, tangent=center)
         c = sol.center_dir
-        _, e1, e2 = tangent_basis(center)
+        e1, e2 = _east_north(center)
         offs.append([c @ e1, c @ e2])
         s0.append(sol.sigma0)
         covs.append(sol.pixel_to_standard_cov(CPX[None])[0])
@@ -124,7 +193,7 @@ def test_weights_and_covariance_are_honest():
 
 def test_jacobians_match_finite_differences():
     rng = np.random.default_rng(5)
-    center = radec_to_dir(300.0, 60.0)
+    center = _vec(300.0, 60.0)
     A, k1 = _truth("affine+radial", rng)
     xy, dirs = _stars(rng, A, k1, center, n=60, noise_arcsec=0.1)
     sol = fit_plate(xy, dirs, model="affine+radial", shape=SHAPE)
@@ -154,7 +223,7 @@ def test_wcs_round_trip(model, tmp_path):
     from astropy.wcs import WCS
 
     rng = np.random.default_rng(9)
-    center = radec_to_dir(359.9, 12.0)  # RA wraps at 0/360
+    center = _vec(359.9, 12.0)  # RA wraps at 0/360
     A, k1 = _truth(model, rng)
     if model == "affine+radial":
         k1 = 5e-8
@@ -165,12 +234,12 @@ def test_wcs_round_trip(model, tmp_path):
     path = tmp_path / "w.fits"
     fits.PrimaryHDU(np.zeros(SHAPE, np.float32), header=w.to_header(relax=True)).writeto(path)
     w2 = WCS(fits.getheader(path))
-    ra, dec = dir_to_radec(dirs)
+    ra, dec = _radec(dirs)
     for ww in (w, w2):
         px = np.column_stack(ww.all_world2pix(ra, dec, 0))
         assert np.abs(px - xy).max() < 1e-4
         wra, wdec = ww.all_pix2world(xy[:, 0], xy[:, 1], 0)
-        sep = angle_between_rad(radec_to_dir(wra, wdec), dirs) * RAD2ARCSEC
+        sep = _angle(_vec(wra, wdec), dirs) * RAD2ARCSEC
         assert sep.max() < 1e-3
     # the WCS reference pixel is the frame centre in FITS (1-based) pixels
     assert np.allclose(w2.wcs.crpix, CPX + 1, atol=1e-6)
@@ -179,7 +248,7 @@ def test_wcs_round_trip(model, tmp_path):
 
 def test_bad_input():
     rng = np.random.default_rng(1)
-    center = radec_to_dir(1.0, 2.0)
+    center = _vec(1.0, 2.0)
     xy, dirs = _stars(rng, S * np.eye(2), 0.0, center, n=10)
     with pytest.raises(SolveError, match="shape"):
         fit_plate(xy[:, :1], dirs)

@@ -311,12 +311,58 @@ def test_rigorous_predict_exact_and_axis_from_plates():
     assert err.max() == pytest.approx(0.765 * F_PX * np.radians(tilt / 3600), rel=0.05)
 
 
-def test_rigorous_refraction_consistent():
-    """With refraction in the 'truth', the predictor with the same R0 is exact to < 1e-3 px."""
-    from dzc.trajectory import _refract
+def _astropy_refracted(dirs, lat_deg, lon_deg, pressure_hpa, temperature_c, relative_humidity=0.0, wl_um=0.55):
+    """Observed (refracted) ITRS directions of the geometric directions ``dirs`` at a site whose
+    zenith is the geodetic normal at (lat, lon): astropy's AltAz without → with an atmosphere
+    (ERFA's refco/atioq inside astropy, not dzc's code).  Returns (observed dirs, R arcsec)."""
+    import warnings
 
+    import astropy.units as u
+    from astropy.coordinates import AltAz, EarthLocation, SkyCoord
+    from astropy.time import Time
+
+    E, N, U = _enu(lat_deg, lon_deg)
+    alt = np.degrees(np.arcsin(np.clip(dirs @ U, -1, 1)))
+    az = np.degrees(np.arctan2(dirs @ E, dirs @ N))
+    loc = EarthLocation.from_geodetic(lon_deg * u.deg, lat_deg * u.deg, 0 * u.m)
+    t = Time("2024-03-01T20:00:00", scale="utc")
+    geo = AltAz(obstime=t, location=loc)
+    obs = AltAz(obstime=t, location=loc, pressure=pressure_hpa * u.hPa, temperature=temperature_c * u.deg_C,
+                relative_humidity=relative_humidity, obswl=wl_um * u.um)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")      # no IERS download: the rotation cancels AltAz -> AltAz
+        c = SkyCoord(az=az * u.deg, alt=alt * u.deg, frame=geo).transform_to(obs)
+    a, z = c.alt.rad[:, None], c.az.rad[:, None]
+    out = np.cos(a) * (np.sin(z) * E + np.cos(z) * N) + np.sin(a) * U
+    return out, (c.alt.deg - alt) * 3600
+
+
+def _saastamoinen_arcsec(zd_rad, pressure_hpa, temperature_c, relative_humidity=0.0):
+    """Closed form near the zenith (Saastamoinen 1972): R = 16.271″ tan z (P − 0.156 e)/T,
+    e the water-vapour pressure (Magnus formula over water)."""
+    e = relative_humidity * 6.1094 * np.exp(17.625 * temperature_c / (temperature_c + 243.04))
+    return 16.271 * np.tan(zd_rad) * (pressure_hpa - 0.156 * e) / (273.15 + temperature_c)
+
+
+def test_refraction_constant_against_astropy_and_a_closed_form():
+    """R0 of ``R = R0 tan z`` against astropy's refraction near the zenith (its A of A tan z +
+    B tan³ z, from ERFA) to 0.15 % (measured ≤ 0.05 %), and against Saastamoinen's closed form
+    16.271″·P/T to 0.1 % (measured 0.006 %: the module's 16.27″ is that formula, rounded)."""
+    zd = np.radians([0.5, 1.0, 2.0, 3.0])
+    for p, t, rh in [(900.0, 0.0, 0.0), (1013.25, 10.0, 0.0), (700.0, -15.0, 0.0), (1040.0, 30.0, 0.0)]:
+        r0 = refraction_constant_arcsec(p, t)
+        dirs = np.cos(zd)[:, None] * _enu(34.3, 109.1)[2] + np.sin(zd)[:, None] * _enu(34.3, 109.1)[1]
+        _, r_astropy = _astropy_refracted(dirs, 34.3, 109.1, p, t, rh)
+        np.testing.assert_allclose(r0 * np.tan(zd), r_astropy, rtol=1.5e-3)
+        np.testing.assert_allclose(r0 * np.tan(zd), _saastamoinen_arcsec(zd, p, t, rh), rtol=1e-3)
+
+
+def test_rigorous_refraction_consistent():
+    """With astropy's refraction in the 'truth' (not dzc's), the predictor with dzc's R0 is
+    exact to < 1e-3 px (measured 1.6e-4 px); without refraction it is off by 0.01–0.2 px
+    (measured 0.044 px)."""
     axis, cam0, U = _instrument(tilt_arcsec=(0, 0))
-    r0 = np.radians(refraction_constant_arcsec(900.0, 0.0) / 3600)
+    r0_arcsec = refraction_constant_arcsec(900.0, 0.0)
     cam1 = cam0.turned(axis, 45.0)
     rng = np.random.default_rng(8)
     E = np.cross([0, 0, 1.0], U)
@@ -326,10 +372,13 @@ def test_rigorous_refraction_consistent():
     s0 = U + off[:, :1] * E + off[:, 1:] * N
     s0 /= np.linalg.norm(s0, axis=1)[:, None]
     s1 = s0 @ Rotation.from_rotvec([0, 0, -EARTH_ROTATION_RATE_RAD_PER_S * 60]).as_matrix().T
-    xy0 = cam0.dir_to_pixel(_refract(s0, U, r0, 1.0))
-    xy1 = cam1.dir_to_pixel(_refract(s1, U, r0, 1.0))
+    o0, r_0 = _astropy_refracted(s0, 34.3, 109.1, 900.0, 0.0)
+    o1, _ = _astropy_refracted(s1, 34.3, 109.1, 900.0, 0.0)
+    assert 0.5 < r_0.max() < 2.0          # ~ 53″ tan z at z ≤ 2°: lifted towards the zenith
+    xy0 = cam0.dir_to_pixel(o0)
+    xy1 = cam1.dir_to_pixel(o1)
     good = rigorous_predict(cam0, xy0, 0.0, 45.0, 0.0, 60.0, axis,
-                            refraction_arcsec=np.degrees(r0) * 3600, zenith_itrs=U)
+                            refraction_arcsec=r0_arcsec, zenith_itrs=U)
     bad = rigorous_predict(cam0, xy0, 0.0, 45.0, 0.0, 60.0, axis)
     assert np.abs(good - xy1).max() < 1e-3
     assert 0.01 < np.abs(bad - xy1).max() < 0.2

@@ -1,5 +1,8 @@
 """The pair's fixed point, the tilt correction and the session mean, on camera models whose
-answers are known (written here, independent of dzc.simulate and dzc.plate)."""
+answers are known (written here, independent of dzc.simulate and dzc.plate).  The test camera's
+local east/north/up axes and its tiltmeter readings are closed forms written here (geodetic
+formulas, the encoder's azimuths), checked against astropy's EarthLocation/AltAz — not
+dzc.zenith's own ``local_en`` or ``sky_axes``."""
 import math
 
 import numpy as np
@@ -7,32 +10,58 @@ import pytest
 
 from dzc.zenith import (
     ARCSEC_PER_RAD, axis_covariance, axis_point, deflection_arcsec, honest_factor, joint_adjustment,
-    lonlat_deg, local_en, pair_tilt_vector, plumb_line, session_mean, sky_axes, unit, vector_from_lonlat_deg,
+    lonlat_deg, pair_tilt_vector, plumb_line, session_mean, sky_axes,
 )
+
+
+def _unit(v):
+    v = np.asarray(v, float)
+    return v / np.linalg.norm(v, axis=-1, keepdims=True)
+
+
+def enu(lon_deg, lat_deg):
+    """Closed-form local east, north, up (ITRS unit vectors) at geodetic (lon, lat): the up is
+    the ellipsoid normal (cosφ cosλ, cosφ sinλ, sinφ), east (−sinλ, cosλ, 0),
+    north (−sinφ cosλ, −sinφ sinλ, cosφ)."""
+    la, lo = math.radians(lat_deg), math.radians(lon_deg)
+    E = np.array([-math.sin(lo), math.cos(lo), 0.0])
+    N = np.array([-math.sin(la) * math.cos(lo), -math.sin(la) * math.sin(lo), math.cos(la)])
+    U = np.array([math.cos(la) * math.cos(lo), math.cos(la) * math.sin(lo), math.sin(la)])
+    return E, N, U
+
+
+def horizontal(E, N, az_deg):
+    """The horizontal direction at azimuth az (from north through east)."""
+    a = math.radians(az_deg)
+    return math.sin(a) * E + math.cos(a) * N
 
 
 def rot(axis, ang):
     """Right-handed rotation matrix about ``axis`` by ``ang`` (rad)."""
-    a = unit(axis)
+    a = _unit(axis)
     K = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
     return np.eye(3) + math.sin(ang) * K + (1 - math.cos(ang)) * K @ K
 
 
 class Camera:
     """A gnomonic camera at the plumb line (lon, lat), rotation axis tilted by (tilt_e, tilt_n)
-    arcsec, optical axis off the rotation axis, principal point off centre, given parity."""
+    arcsec, optical axis off the rotation axis, principal point off centre, given parity.
+
+    At turn 0 image +x points (on the sky, at the zenith) to azimuth az0 + 90°, and +y to
+    azimuth az0 (parity +1: ey = up × ex, 90° before ex in azimuth) or az0 + 180° (parity −1).
+    A turn θ clockwise from above (north through east) adds θ to both azimuths."""
 
     def __init__(self, lon=10.0, lat=45.0, tilt_e=3.0, tilt_n=-2.0, off_arcmin=(4.0, -3.0), f_px=1e4, pp=(520.0, 505.0),
                  az0_deg=20.0, parity=1):
-        self.U = vector_from_lonlat_deg(lon, lat)
-        E, N = local_en(self.U)
-        self.E, self.N = E, N
-        self.A = unit(self.U + (tilt_e * E + tilt_n * N) / ARCSEC_PER_RAD)
+        self.E, self.N, self.U = enu(lon, lat)
+        E, N = self.E, self.N
+        self.tilt_en = (tilt_e, tilt_n)
+        self.az0, self.parity = az0_deg, parity
+        self.A = _unit(self.U + (tilt_e * E + tilt_n * N) / ARCSEC_PER_RAD)
         # camera at turn 0: optical axis off A, sensor axes at azimuth az0
-        o = unit(self.A + (off_arcmin[0] * E + off_arcmin[1] * N) / 60 / 180 * math.pi)
-        az = math.radians(az0_deg)
-        ex = math.cos(az) * E - math.sin(az) * N
-        ex = unit(ex - (ex @ o) * o)
+        o = _unit(self.A + (off_arcmin[0] * E + off_arcmin[1] * N) / 60 / 180 * math.pi)
+        ex = horizontal(E, N, az0_deg + 90.0)
+        ex = _unit(ex - (ex @ o) * o)
         ey = parity * np.cross(o, ex)
         self.frame0 = np.stack([ex, ey, o])
         self.f, self.pp = f_px, np.asarray(pp)
@@ -49,7 +78,7 @@ class Camera:
             X = (xy[:, 0] - self.pp[0]) / self.f
             Y = (xy[:, 1] - self.pp[1]) / self.f
             v = X[:, None] * F[0] + Y[:, None] * F[1] + F[2]
-            return unit(v)
+            return _unit(v)
         return m
 
     def dir_to_pixel(self, theta_deg, v):
@@ -57,11 +86,58 @@ class Camera:
         w = v @ F[2]
         return np.stack([self.pp[0] + self.f * (v @ F[0]) / w, self.pp[1] + self.f * (v @ F[1]) / w], -1)
 
+    def sensor_azimuths(self, theta_deg):
+        """Azimuths (deg, north through east) of the sky directions of image +x and +y at turn θ."""
+        az_x = self.az0 + 90.0 + theta_deg
+        return az_x, az_x - 90.0 * self.parity
+
+    def sky_xy(self, theta_deg):
+        """Closed-form sky directions of image +x, +y (horizontal at the site, from the azimuths)."""
+        az_x, az_y = self.sensor_azimuths(theta_deg)
+        return horizontal(self.E, self.N, az_x), horizontal(self.E, self.N, az_y)
+
     def tilt_reading(self, theta_deg, zero=(0.7, -1.1)):
-        """TILTX/Y = component of (A − U) along the sky direction of image +x/+y, plus a zero offset."""
-        ex, ey = sky_axes(self.pixel_to_dir(theta_deg), self.dir_to_pixel(theta_deg, self.A))
-        t = (self.A - self.U) * ARCSEC_PER_RAD
-        return (t @ ex + zero[0], t @ ey + zero[1])
+        """TILTX/Y = component of (A − U) along the sky direction of image +x/+y, plus a zero offset:
+        t_E sin(az) + t_N cos(az) with the azimuths of +x, +y (docs/frames.md, TILTX/TILTY)."""
+        te, tn = self.tilt_en
+        out = []
+        for az, z in zip(self.sensor_azimuths(theta_deg), zero):
+            a = math.radians(az)
+            out.append(te * math.sin(a) + tn * math.cos(a) + z)
+        return tuple(out)
+
+
+def test_local_axes_match_astropy_altaz():
+    """The closed-form east/north/up are astropy's AltAz directions az = 90°, az = 0°, alt = 90° at
+    the geodetic site, and the azimuths of ``horizontal`` are astropy's (north through east)."""
+    import astropy.units as u
+    from astropy.coordinates import ITRS, AltAz, EarthLocation, SkyCoord
+    from astropy.time import Time
+
+    t = Time("2024-03-01T20:00:00", scale="utc")
+    for lon, lat in [(10.0, 45.0), (-109.1, -34.3), (24.4, 60.2)]:
+        loc = EarthLocation.from_geodetic(lon * u.deg, lat * u.deg, 100 * u.m)
+        az = np.array([90.0, 0.0, 0.0, 137.0])
+        alt = np.array([0.0, 0.0, 90.0, 0.0])
+        c = SkyCoord(az=az * u.deg, alt=alt * u.deg, frame=AltAz(obstime=t, location=loc))
+        v = c.transform_to(ITRS(obstime=t, location=loc)).cartesian.xyz.value.T
+        v = _unit(v)
+        E, N, U = enu(lon, lat)
+        for got, want in zip(v, [E, N, U, horizontal(E, N, 137.0)]):
+            assert np.linalg.norm(got - want) * ARCSEC_PER_RAD < 1e-3, (lon, lat, got, want)
+
+
+@pytest.mark.parametrize("parity", [1, -1])
+@pytest.mark.parametrize("theta", [0.0, 45.0, 135.0, 290.0])
+def test_sky_axes_are_the_sensor_azimuths(parity, theta):
+    """dzc.zenith.sky_axes at the axis pixel gives the sky directions of image +x, +y that the
+    encoder's azimuths give: the same azimuths, to the camera's 5′ optical-axis offset (sky_axes'
+    vectors are tangent at the axis A, 3.6″ from the zenith: compare in the plane normal to A)."""
+    cam = Camera(parity=parity)
+    ex, ey = sky_axes(cam.pixel_to_dir(theta), cam.dir_to_pixel(theta, cam.A))
+    for got, want in zip((ex, ey), cam.sky_xy(theta)):
+        want = _unit(want - (want @ cam.A) * cam.A)
+        assert np.linalg.norm(got - want) < 2e-6, (got, want)     # measured 6e-7 rad (0.12″)
 
 
 @pytest.mark.parametrize("parity", [1, -1])
@@ -100,8 +176,13 @@ def test_tilt_sign():
     ex, ey = sky_axes(m, p)
     t = pair_tilt_vector((2.0 + 0.5, 0.5), (-2.0 + 0.5, 0.5), ex, ey)
     u = plumb_line(cam.A, t)
-    assert (u - cam.A) @ ex * ARCSEC_PER_RAD == pytest.approx(-2.0, abs=1e-6)
-    assert abs((u - cam.A) @ ey) * ARCSEC_PER_RAD < 1e-6
+    # +x at turn 0 points to azimuth az0 + 90° = 110°: the plumb line is 2" towards azimuth 290°
+    wx, wy = cam.sky_xy(0.0)
+    assert cam.sensor_azimuths(0.0)[0] == 110.0
+    assert (u - cam.A) @ wx * ARCSEC_PER_RAD == pytest.approx(-2.0, abs=1e-5)
+    assert abs((u - cam.A) @ wy) * ARCSEC_PER_RAD < 1e-5
+    assert (u - cam.A) @ cam.E * ARCSEC_PER_RAD == pytest.approx(-2.0 * math.sin(math.radians(110.0)), abs=1e-5)
+    assert (u - cam.A) @ cam.N * ARCSEC_PER_RAD == pytest.approx(-2.0 * math.cos(math.radians(110.0)), abs=1e-5)
 
 
 def test_axis_covariance_half_for_opposite():
