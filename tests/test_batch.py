@@ -36,14 +36,56 @@ cloudpickle.register_pickle_by_value(sys.modules[__name__])
 # --------------------------------------------------------------------------------------------
 # a deterministic stand-in for solve_session
 # --------------------------------------------------------------------------------------------
+def wait_until(cond, timeout_s: float, poll_s: float = 0.02) -> bool:
+    """Poll ``cond()`` until it is true (True) or ``timeout_s`` passed (False): the tests wait
+    for events (a file, a database row, a lease), never for a fixed time."""
+    deadline = time.monotonic() + timeout_s
+    while not cond():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(poll_s)
+    return True
+
+
+def _in_dask_worker() -> bool:
+    try:
+        from distributed import get_worker
+        get_worker()
+    except (ImportError, ValueError):
+        return False
+    return True
+
+
+#: how long a held session waits for its release (generous: a shared 2-core machine)
+HOLD_S = 300.0
+
+
 def fake_solve(path, *, catalog=None, plate_model="affine", fill=True, executor=None, workers=None):
     """Result dict from the session's files; ``ctl.json`` in the folder steers it:
-    ``sleep_s``, ``fail`` (SolveError message), ``crash`` (RuntimeError), ``pidfile``."""
+    ``hold`` (a path relative to the session folder: wait until that file exists, at most
+    :data:`HOLD_S`), ``victim`` (the first session of the survey to start leaves ``running.PID.pid``
+    and waits there to be killed; a re-run finds ``victim.lock`` beside the sessions taken and goes
+    on), ``kill_worker`` (SIGKILL its own Dask worker process), ``fail`` (SolveError message),
+    ``crash`` (RuntimeError), ``pidfile``."""
     d = Path(path)
     ctl = json.loads((d / "ctl.json").read_text()) if (d / "ctl.json").exists() else {}
     if ctl.get("pidfile"):
         (d / f"running.{os.getpid()}.pid").write_text(str(os.getpid()))
-    time.sleep(ctl.get("sleep_s", 0.0))
+    if ctl.get("victim"):
+        try:
+            fd = os.open(d.parent / "victim.lock", os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+        except FileExistsError:
+            pass
+        else:
+            os.close(fd)
+            (d / f"running.{os.getpid()}.pid").write_text(str(os.getpid()))
+            wait_until(lambda: False, HOLD_S, poll_s=0.1)  # killed here; if not, the test fails on it
+    if ctl.get("hold"):
+        release = d / ctl["hold"]
+        if not wait_until(release.exists, HOLD_S):
+            raise RuntimeError(f"{release} never appeared")
+    if ctl.get("kill_worker") and _in_dask_worker():  # never the test process itself
+        os.kill(os.getpid(), signal.SIGKILL)
     if ctl.get("fail"):
         raise SolveError(ctl["fail"], path=d)
     if ctl.get("crash"):
@@ -235,9 +277,10 @@ def test_process_session_records_dzc_errors(tmp_path):
 def test_batch_resume_and_failures(tmp_path, client):
     root = tmp_path / "survey"
     for i, st in enumerate(["ST1", "ST1", "ST2", "ST3"]):
-        make_fake_session(root / st / f"s{i}", size=100 + 10 * i, ctl={"sleep_s": 0.2})
+        make_fake_session(root / st / f"s{i}", size=100 + 10 * i)
     make_fake_session(root / "BAD" / "s9", ctl={"fail": "no opposite pair"})
     db = tmp_path / "stations.sqlite"
+    worker_pids = set(client.run(os.getpid).values())
     seen = []
     summ = run_batch(root, db, client=client, solve=fake_solve,
                      progress=lambda d, t, label: seen.append((d, t, label)))
@@ -261,8 +304,11 @@ def test_batch_resume_and_failures(tmp_path, client):
         full = s.result(r["s2"]["session_id"])
         assert full["frames"][0]["file"] == "f00.fits"
         assert full["workers"] == 1 and full["used_executor"] is False  # no process pool in a worker
-    # both worker processes took part (the worker column is host:pid)
-    assert len({r[f"s{i}"]["worker"] for i in range(4)}) == 2
+    # the sessions ran in the cluster's worker processes (the worker column is host:pid); which
+    # worker took which session is the scheduler's business, not asserted
+    for i in range(4):
+        host, pid = r[f"s{i}"]["worker"].rsplit(":", 1)
+        assert host == socket.gethostname() and int(pid) in worker_pids and int(pid) != os.getpid()
 
     # re-run: the 4 solved sessions are skipped, the failed one is retried (and fails again)
     before = {k: v["finished_utc"] for k, v in r.items()}
@@ -311,25 +357,27 @@ def test_frame_parallel_executor_when_few_sessions(tmp_path, client):
 
 
 def test_worker_killed_mid_session(tmp_path, client):
-    """SIGKILL the worker process running a session: Dask reruns it elsewhere, all sessions ok."""
+    """SIGKILL the worker process running a session: Dask reruns it elsewhere, all sessions ok.
+    The first session to start waits in its worker until it is killed (``victim``), so the kill
+    lands inside the session however fast or slow the machine is."""
     root = tmp_path / "survey"
     for i in range(4):
-        make_fake_session(root / f"s{i}", size=100 + i, ctl={"sleep_s": 1.5, "pidfile": True})
+        make_fake_session(root / f"s{i}", size=100 + i, ctl={"victim": True})
     db = tmp_path / "db.sqlite"
     worker_pids = set(client.run(os.getpid).values())
     killed = []
 
+    def kill_the_victim():
+        for pidfile in root.glob("s*/running.*.pid"):
+            pid = int(pidfile.read_text() or 0)
+            if pid in worker_pids:
+                os.kill(pid, signal.SIGKILL)
+                killed.append((pidfile.parent.name, pid))
+                return True
+        return False
+
     def killer():
-        deadline = time.time() + 30
-        while time.time() < deadline and not killed:
-            for pidfile in root.glob("s*/running.*.pid"):
-                pid = int(pidfile.read_text())
-                if pid in worker_pids:
-                    time.sleep(0.3)  # well inside the session
-                    os.kill(pid, signal.SIGKILL)
-                    killed.append((pidfile.parent.name, pid))
-                    return
-            time.sleep(0.05)
+        wait_until(kill_the_victim, 120, poll_s=0.05)
 
     t = threading.Thread(target=killer)
     t.start()
@@ -363,9 +411,13 @@ CLIENT_SCRIPT = textwrap.dedent("""
 
 
 def test_client_killed_loses_nothing(tmp_path, cluster, client):
+    """The client dies hard after the second stored session while s0 is still running (held in
+    its worker until a ``release`` file appears, created after the client died; one held session
+    blocks one of the two workers, so the other always gets to two stored sessions): both stored
+    sessions are complete, the next run does the other two."""
     root = tmp_path / "survey"
     for i in range(4):
-        make_fake_session(root / f"s{i}", size=100 + i, ctl={"sleep_s": 0.3 * (i + 1)})
+        make_fake_session(root / f"s{i}", size=100 + i, ctl={"hold": "release"} if i == 0 else None)
     db = tmp_path / "db.sqlite"
     script = CLIENT_SCRIPT.format(testdir=str(Path(__file__).parent), root=str(root), db=str(db),
                                   address=cluster.scheduler_address)
@@ -375,8 +427,11 @@ def test_client_killed_loses_nothing(tmp_path, cluster, client):
     assert con.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
     n_sessions = con.execute("SELECT COUNT(*) FROM sessions").fetchone()[0]
     n_frames = con.execute("SELECT COUNT(*) FROM frames").fetchone()[0]
+    stored = {r[0] for r in con.execute("SELECT path FROM sessions")}
     con.close()
+    assert str((root / "s0").resolve()) not in stored  # still held in its worker when the client died
     assert n_sessions == 2 and n_frames == 8  # both finished sessions, complete
+    (root / "s0" / "release").write_text("")  # let the abandoned task of the dead client end
     summ = run_batch(root, db, client=client, solve=fake_solve)
     assert (summ.skipped, summ.ok, summ.failed) == (2, 2, 0)
     assert all(r["status"] == "ok" for r in rows(db).values()) and len(rows(db)) == 4
@@ -413,11 +468,12 @@ def solver_calls(root: Path) -> dict[str, int]:
 
 def test_two_runs_at_once_solve_each_session_once(tmp_path, cluster, client):
     """Two batch runs (two clients, as two processes would have) started together on one root
-    and one database: every session is solved exactly once; a later run solves nothing."""
+    and one database: every session is solved exactly once; a later run solves nothing.  The
+    sessions wait (``hold``) until all six are claimed, so both runs are surely working at once."""
     from distributed import Client
     root = tmp_path / "survey"
     for i in range(6):
-        make_fake_session(root / f"s{i}", size=100 + i, ctl={"sleep_s": 0.3})
+        make_fake_session(root / f"s{i}", size=100 + i, ctl={"hold": "../release"})
     db = tmp_path / "db.sqlite"
     StationDB(db).close()
     barrier = threading.Barrier(2)
@@ -434,9 +490,15 @@ def test_two_runs_at_once_solve_each_session_once(tmp_path, cluster, client):
         threads = [threading.Thread(target=one_run, args=(c,)) for c in (c1, c2)]
         for t in threads:
             t.start()
+        try:
+            with StationDB(db) as s:
+                all_claimed = wait_until(lambda: len(s.leases(live=True)) == 6, 120)
+        finally:
+            (root / "release").write_text("")
         for t in threads:
             t.join(timeout=300)
     assert not errors, errors
+    assert all_claimed
     assert solver_calls(root) == {f"s{i}": 1 for i in range(6)}
     assert sum(x.ok for x in summaries) == 6 and all(x.failed == 0 for x in summaries)
     assert all(x.ok + x.skipped + x.claimed == 6 and x.remaining == 0 for x in summaries)
@@ -501,23 +563,34 @@ def test_expired_or_dead_runs_claims_are_taken_over(tmp_path, client):
 
 
 def test_claims_are_renewed_while_the_run_works(tmp_path, client):
+    """A 1 s lease on a session that runs until released: the claim outlives its first expiry
+    (renewed every lease/5 by the run), and is gone after the run."""
+    from dzc.db import utc_iso
     root = tmp_path / "r"
-    make_fake_session(root / "slow", ctl={"sleep_s": 5.0})
+    make_fake_session(root / "slow", ctl={"hold": "release"})
     db = tmp_path / "db.sqlite"
     StationDB(db).close()
     out = {}
     t = threading.Thread(target=lambda: out.setdefault(
         "s", run_batch(root, db, client=client, solve=counting_solve, lease_s=1.0)))
     t.start()
-    with StationDB(db) as s:
-        deadline = time.time() + 60
-        while not s.leases(live=False) and time.time() < deadline:  # claimed (the session starts after)
-            time.sleep(0.02)
-        time.sleep(2.5)  # 2.5 lease times: without renewal the claim would have expired
-        live = s.leases(live=True)
-    t.join(timeout=120)
-    assert [Path(x["path"]).name for x in live] == ["slow"]
-    assert out["s"].ok == 1
+    seen = {}
+    try:
+        with StationDB(db) as s:
+            assert wait_until(lambda: s.leases(live=False), 60), "the session was never claimed"
+            first_expiry = s.leases(live=False)[0]["expires_utc"]
+
+            def renewed_after_first_expiry():
+                if utc_iso(time.time()) <= first_expiry:   # the first lease has not run out yet
+                    return False
+                seen["live"] = s.leases(live=True)
+                return any(x["expires_utc"] > first_expiry for x in seen["live"])
+            assert wait_until(renewed_after_first_expiry, 60), "the claim was not renewed"
+    finally:
+        (root / "slow" / "release").write_text("")
+        t.join(timeout=120)
+    assert [Path(x["path"]).name for x in seen["live"]] == ["slow"]
+    assert out["s"].ok == 1 and solver_calls(root) == {"slow": 1}
     with StationDB(db) as s:
         assert s.leases(live=False) == []
 
@@ -526,8 +599,8 @@ def test_interrupt_releases_claims_and_says_what_is_stored(tmp_path, client):
     """Ctrl-C (a KeyboardInterrupt in the client) after the first stored session: BatchInterrupted
     with the counts; this run's claims released; the next run does the rest."""
     root = tmp_path / "r"
-    for i in range(3):
-        make_fake_session(root / f"s{i}", size=100 + i, ctl={"sleep_s": 0.5 * i})
+    for i in range(3):  # s2 is still running at the Ctrl-C (held until its release file appears)
+        make_fake_session(root / f"s{i}", size=100 + i, ctl={"hold": "release"} if i == 2 else None)
 
     def ctrl_c(done, total, label):
         raise KeyboardInterrupt
@@ -538,6 +611,8 @@ def test_interrupt_releases_claims_and_says_what_is_stored(tmp_path, client):
     assert isinstance(ei.value, KeyboardInterrupt) and ei.value.summary.ok == 1
     with StationDB(db) as s:
         assert s.leases(live=False) == [] and s.counts()["sessions"] == 1
+        assert str((root / "s2").resolve()) not in {r["path"] for r in s.sessions()}
+    (root / "s2" / "release").write_text("")
     summ = run_batch(root, db, client=client, solve=fake_solve)  # the client still works
     assert (summ.skipped, summ.ok) == (1, 2)
 
@@ -599,23 +674,27 @@ def test_cli_ctrl_c_stops_quietly(tmp_path):
     root = tmp_path / "survey"
     make_fake_session(root / "s0", size=500)                       # the biggest: runs first, quickly
     for i in range(1, 4):
-        make_fake_session(root / f"s{i}", ctl={"sleep_s": 300})  # still running at the Ctrl-C
+        make_fake_session(root / f"s{i}", ctl={"hold": "never"})  # still running at the Ctrl-C
     db = tmp_path / "db.sqlite"
     script = INTERRUPT_SCRIPT.format(testdir=str(Path(__file__).parent), root=str(root), db=str(db))
     p = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                          text=True, start_new_session=True)
-    try:
-        deadline = time.time() + 300
-        stored = 0
-        while time.time() < deadline and p.poll() is None and not stored:
-            time.sleep(0.2)
+    def stored_or_exited():
+        if p.poll() is not None:
+            return True
+        try:
+            con = sqlite3.connect(db, timeout=30)
             try:
-                con = sqlite3.connect(db, timeout=30)
-                stored = con.execute("SELECT COUNT(*) FROM sessions").fetchone()[0]
+                return con.execute("SELECT COUNT(*) FROM sessions").fetchone()[0] > 0
+            finally:
                 con.close()
-            except sqlite3.Error:  # not created yet
-                pass
-        assert stored, p.communicate(timeout=60) if p.poll() is not None else "no session stored in time"
+        except sqlite3.Error:  # not created yet
+            return False
+
+    try:
+        wait_until(stored_or_exited, 300, poll_s=0.2)
+        assert p.poll() is None, p.communicate(timeout=60)
+        assert stored_or_exited(), "no session stored in time"
         os.killpg(p.pid, signal.SIGINT)
         out, err = p.communicate(timeout=180)
     finally:
@@ -630,9 +709,7 @@ def test_cli_ctrl_c_stops_quietly(tmp_path):
     with StationDB(db) as s:
         assert s.leases(live=False) == []               # this run's claims were released
         assert [Path(r["path"]).name for r in s.sessions()] == ["s0"]
-    deadline = time.time() + 60                          # the workers were stopped, not orphaned
-    while _group_alive(p.pid) and time.time() < deadline:
-        time.sleep(0.2)
+    wait_until(lambda: not _group_alive(p.pid), 60, poll_s=0.2)   # the workers were stopped, not orphaned
     alive = _group_alive(p.pid)
     if alive:
         os.killpg(p.pid, signal.SIGKILL)
@@ -653,6 +730,120 @@ def test_cli_errors(tmp_path, capsys):
     assert "folder of the station database does not exist" in capsys.readouterr().err
     with pytest.raises(SystemExit):  # argparse: mutually exclusive
         main(["batch", str(tmp_path / "r"), "--db", db, "--workers", "1", "--scheduler", "tcp://h:1"])
+
+
+# --------------------------------------------------------------------------------------------
+# the options of dzc batch through the CLI (fake solver; --scheduler: the module's cluster)
+# --------------------------------------------------------------------------------------------
+@pytest.fixture()
+def cli_solver(monkeypatch):
+    """``use(solve)``: ``dzc batch`` (dzc.cli.main) then runs ``run_batch`` with that solver."""
+    import dzc.batch
+    real = dzc.batch.run_batch
+
+    def use(solve):
+        monkeypatch.setattr(dzc.batch, "run_batch", lambda *a, **k: real(*a, solve=solve, **k))
+    return use
+
+
+def test_cli_checksum_content_sees_an_edit_that_keeps_size_and_mtime(tmp_path, client, cluster, capsys,
+                                                                   cli_solver):
+    """A frame rewritten with other bytes of the same size, its mtime put back: ``--checksum stat``
+    (the default) cannot see it and skips the session; ``--checksum content`` re-solves it."""
+    from dzc.cli import main
+    cli_solver(counting_solve)
+    seen = {}
+    for method in ("stat", "content"):
+        root = tmp_path / method
+        s = make_fake_session(root / "s")
+        db = tmp_path / f"{method}.sqlite"
+        argv = ["batch", str(root), "--db", str(db), "--scheduler", cluster.scheduler_address, "--checksum", method]
+        assert main(argv) == 0
+        first = rows(db)["s"]["inputs_checksum"]
+        f = s / "f01.fits"
+        st = f.stat()
+        f.write_bytes(b"Y" * st.st_size)                         # other bytes, the same size ...
+        os.utime(f, ns=(st.st_atime_ns, st.st_mtime_ns))         # ... and the old mtime
+        assert (f.stat().st_size, f.stat().st_mtime_ns) == (st.st_size, st.st_mtime_ns)
+        capsys.readouterr()
+        assert main(argv) == 0
+        seen[method] = solver_calls(root)["s"], capsys.readouterr().err, first, rows(db)["s"]
+    calls, err, first, row = seen["stat"]
+    assert calls == 1 and "batch: 0 ok, 0 failed, 1 skipped of 1 session(s)" in err
+    assert first.startswith("stat:") and row["inputs_checksum"] == first and row["checksum_method"] == "stat"
+    calls, err, first, row = seen["content"]
+    assert calls == 2 and "batch: 1 ok, 0 failed, 0 skipped of 1 session(s)" in err
+    assert first.startswith("content:") and row["inputs_checksum"] != first and row["checksum_method"] == "content"
+    assert row["inputs_checksum"] == inputs_checksum(tmp_path / "content" / "s", "content")
+
+
+def test_cli_retries_reruns_a_crashing_session(tmp_path, client, cluster, capsys, cli_solver):
+    """``--retries N``: a session whose solver raises an unexpected exception runs N + 1 times,
+    then is stored as failed saying so (exit 3); a negative N is refused before any work."""
+    from dzc.cli import main
+    cli_solver(counting_solve)
+    for n in (0, 2):
+        root = tmp_path / f"r{n}"
+        make_fake_session(root / "crash", ctl={"crash": True})
+        db = tmp_path / f"r{n}.sqlite"
+        assert main(["batch", str(root), "--db", str(db), "--scheduler", cluster.scheduler_address,
+                     "--retries", str(n)]) == 3
+        assert solver_calls(root) == {"crash": n + 1}
+        row = rows(db)["crash"]
+        assert row["status"] == "failed" and row["error"].endswith(f"RuntimeError: boom (after {n} retries)")
+    capsys.readouterr()
+    assert main(["batch", str(tmp_path / "r0"), "--db", str(tmp_path / "x.sqlite"), "--retries", "-1"]) == 2
+    assert capsys.readouterr().err == "dzc: error: --retries must be 0 or more, not -1\n"
+    assert not (tmp_path / "x.sqlite").exists()
+
+
+def test_cli_frame_parallel_yes_and_no(tmp_path, client, cluster, cli_solver):
+    """``--frame-parallel``: auto runs a session's frames as cluster tasks (the solver gets an
+    executor) only with fewer sessions than worker threads; ``yes`` / ``no`` force it either way."""
+    from dzc.cli import main
+    cli_solver(fake_solve)
+    assert sum(client.nthreads().values()) == 2
+    one = tmp_path / "one"
+    make_fake_session(one / "s")
+    two = tmp_path / "two"
+    make_fake_session(two / "a")
+    make_fake_session(two / "b", size=120)
+
+    def executors(root, mode):
+        db = tmp_path / f"{root.name}-{mode}.sqlite"
+        assert main(["batch", str(root), "--db", str(db), "--scheduler", cluster.scheduler_address,
+                     "--frame-parallel", mode]) == 0
+        with StationDB(db) as s:
+            res = [s.result(r["session_id"]) for r in s.sessions()]
+        return sorted((r["used_executor"], r["workers"]) for r in res)
+
+    assert executors(one, "auto") == [(True, None)]            # 1 session < 2 worker threads
+    assert executors(one, "no") == [(False, 1)]                # sequential frames, no pool of its own
+    assert executors(two, "auto") == [(False, 1), (False, 1)]  # 2 sessions: one per worker
+    assert executors(two, "yes") == [(True, None), (True, None)]
+
+
+@pytest.mark.timeout(300)
+def test_cli_killed_worker_is_recorded_as_failed(tmp_path, capsys, cli_solver):
+    """The KilledWorker branch: the solver kills its own worker process; with Dask's
+    ``allowed-failures`` at 0 the scheduler gives the task up at once, and ``dzc batch`` (its own
+    local cluster, ``--retries 0``) stores the session as failed with the reason, exit 3."""
+    import dask
+    from dzc.cli import main
+    cli_solver(fake_solve)
+    root = tmp_path / "r"
+    s = make_fake_session(root / "doomed", ctl={"kill_worker": True})
+    db = tmp_path / "db.sqlite"
+    with dask.config.set({"distributed.scheduler.allowed-failures": 0}):
+        rc = main(["batch", str(root), "--db", str(db), "--workers", "1", "--retries", "0",
+                   "--frame-parallel", "no"])
+    err = capsys.readouterr().err
+    assert rc == 3, err
+    row = rows(db)["doomed"]
+    assert row["status"] == "failed" and row["astronomical_latitude_deg"] is None
+    assert row["error"] == f"{s.resolve()}: the worker processing it died repeatedly (KilledWorker)"
+    assert "FAILED" in err and "died repeatedly (KilledWorker)" in err
+    assert "batch: 0 ok, 1 failed, 0 skipped of 1 session(s)" in err
 
 
 # --------------------------------------------------------------------------------------------
@@ -693,7 +884,7 @@ def marked_solve(path, **kwargs):
         return solve_session(path, **kwargs)
     os.close(fd)
     (Path(path) / f"running.{os.getpid()}.pid").write_text(str(os.getpid()))
-    time.sleep(60)   # killed here; the retry on another worker finds the lock taken
+    wait_until(lambda: False, HOLD_S, poll_s=0.1)   # killed here; the retry on another worker finds the lock taken
     return solve_session(path, **kwargs)
 
 
@@ -715,17 +906,18 @@ def check_against_truth(db, truth, tol_arcsec=1.0):
             full = s.result(r["session_id"])
             assert len(full["frames"]) == 4 and full["settings"]["plate_model"] == "affine"
         c = s.counts()
-        assert c["frames"] == 16 and c["stations"] == 4
+        assert c["frames"] == 4 * len(truth) and c["stations"] == len(truth)
 
 
 def test_real_solver_four_sessions_resume(tmp_path, client, survey):
     root, truth = survey
     db = tmp_path / "stations.sqlite"
+    worker_pids = set(client.run(os.getpid).values())
     summ = run_batch(root, db, client=client)
     assert (summ.ok, summ.failed, summ.skipped) == (4, 0, 0), summ.sessions
     check_against_truth(db, truth)
-    with StationDB(db) as s:
-        assert len({r["worker"] for r in s.sessions()}) == 2  # both worker processes solved
+    with StationDB(db) as s:  # solved in the cluster's workers (which one took which is not asserted)
+        assert {int(r["worker"].rsplit(":", 1)[1]) for r in s.sessions()} <= worker_pids
     summ2 = run_batch(root, db, client=client)
     assert (summ2.ok, summ2.failed, summ2.skipped) == (0, 0, 4)
     # the GIS export has the four stations at their geodetic positions
@@ -743,16 +935,17 @@ def test_real_solver_worker_killed_mid_session(tmp_path, client, survey):
     worker_pids = set(client.run(os.getpid).values())
     killed = []
 
+    def kill_the_victim():
+        for pidfile in root.glob("*/night1/running.*.pid"):
+            pid = int(pidfile.read_text() or 0)
+            if pid in worker_pids:
+                os.kill(pid, signal.SIGKILL)
+                killed.append((pidfile.parent.parent.name, pid))
+                return True
+        return False
+
     def killer():
-        deadline = time.time() + 60
-        while time.time() < deadline and not killed:
-            for pidfile in root.glob("*/night1/running.*.pid"):
-                pid = int(pidfile.read_text())
-                if pid in worker_pids:
-                    os.kill(pid, signal.SIGKILL)
-                    killed.append((pidfile.parent.parent.name, pid))
-                    return
-            time.sleep(0.02)
+        wait_until(kill_the_victim, 120)
 
     t = threading.Thread(target=killer)
     t.start()
@@ -818,3 +1011,29 @@ def test_cli_batch_on_a_scheduler(tmp_path, cluster, survey, capsys):
     assert main(["batch", str(r2), "--db", db, "--scheduler", cluster.scheduler_address]) == 0
     with StationDB(db) as s:
         assert [r["status"] for r in s.sessions() if r["station"] == "HANNOVER"] == ["ok"]
+
+
+@pytest.mark.timeout(600)
+def test_cli_batch_default_local_cluster_end_to_end(tmp_path, survey, capsys):
+    """``dzc batch ROOT --db X`` as a user types it: no --scheduler, no --workers (dzc's own
+    LocalCluster, one worker process per core), the real solver, two small sessions; -v shows
+    the cluster's debug line; the workers are gone when the command returns."""
+    import shutil
+
+    import psutil
+    from dzc.batch import _cores
+    from dzc.cli import main
+    root, truth = survey
+    r2 = tmp_path / "r"
+    for name in ("XIAN", "RIGA"):
+        shutil.copytree(root / name, r2 / name)
+    db = tmp_path / "stations.sqlite"
+    assert main(["batch", str(r2), "--db", str(db), "-v"]) == 0
+    err = capsys.readouterr().err
+    assert f"DEBUG dzc.batch: batch: local Dask cluster of {_cores()} worker process(es)" in err
+    assert "batch: 2 ok, 0 failed, 0 skipped of 2 session(s)" in err
+    check_against_truth(db, {k: truth[k] for k in ("XIAN", "RIGA")})
+    with StationDB(db) as s:
+        pids = {int(r["worker"].rsplit(":", 1)[1]) for r in s.sessions()}
+    assert pids and os.getpid() not in pids     # solved in worker processes, not in the client
+    assert wait_until(lambda: not any(psutil.pid_exists(p) for p in pids), 60), "workers left running"

@@ -43,13 +43,25 @@ def test_demo_end_to_end(tmp_path, capsys):
 
 
 def test_demo_folder_is_reused_only_when_it_is_a_demo(tmp_path):
+    """A folder an earlier demo wrote (it has the marker) is taken again, not empty; the same
+    folder without the marker is somebody else's: refused, and left as it was."""
     from dzc.cli.demo import MARKER, _prepare
+    from dzc.errors import DzcError
 
     out = tmp_path / "d"
-    _prepare(out)                      # new
+    _prepare(out)                      # new: created and marked
+    assert [p.name for p in out.iterdir()] == [MARKER] and "dzc demo" in (out / MARKER).read_text()
     (out / "result.json").write_text("{}")
-    _prepare(out)                      # its own: reused
-    assert (out / MARKER).exists()
+    _prepare(out)                      # its own, not empty: taken again (no error), nothing removed
+    assert sorted(p.name for p in out.iterdir()) == sorted([MARKER, "result.json"])
+    (out / MARKER).unlink()
+    with pytest.raises(DzcError, match="is not empty and is not a dzc demo folder"):
+        _prepare(out)
+    assert [p.name for p in out.iterdir()] == ["result.json"] and (out / "result.json").read_text() == "{}"
+    empty = tmp_path / "e"
+    empty.mkdir()
+    _prepare(empty)                    # an empty folder may be used
+    assert [p.name for p in empty.iterdir()] == [MARKER]
 
 
 @pytest.mark.parametrize("setup, args, message", [

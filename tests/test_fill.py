@@ -339,5 +339,28 @@ def test_read_star_csv_ok_and_lon_shift(tmp_path):
     assert read_star_csv(s).ids.dtype.kind == "U"
 
 
-def test_errors_are_dzc_errors():
-    assert issubclass(FrameError, DzcError) and issubclass(SolveError, DzcError)
+def test_fill_failures_are_caught_as_one_line_dzc_errors(tmp_path, capsys):
+    """What the callers rely on: dzc solve's filling and the CLI catch ``DzcError`` and print its
+    ``str()``.  A bad star list and a failed filling are caught as DzcError, each one line
+    (``<file>: <cause>`` when there is a file), and ``dzc fill`` reports them in that line,
+    exit 2 (not an internal error, exit 1)."""
+    bad = tmp_path / "bad.csv"
+    bad.write_text("catalog_id,x,y\n1,2,x3\n")
+    with pytest.raises(DzcError) as ei:
+        read_star_csv(bad)
+    assert type(ei.value) is FrameError and ei.value.path == str(bad)
+    assert str(ei.value) == f"{bad}: line 2: y = 'x3' is not a number"
+    t = {"ids": np.arange(3), "xy": np.zeros((3, 2))}
+    with pytest.raises(DzcError) as ei:
+        fill_frame(t, [], (100, 100))
+    assert type(ei.value) is SolveError and ei.value.path is None
+    assert str(ei.value) == "filling needs at least one neighbour frame"
+    assert str(SolveError("two\nlines", path="f.csv")) == "f.csv: two lines"
+    good = tmp_path / "good.csv"
+    good.write_text("catalog_id,x,y\n1,2,3\n2,4,5\n3,6,7\n")
+    rc = main(["fill", str(bad), "--neighbor", str(good), "--size", "100,100", "--out", str(tmp_path / "o.csv")])
+    assert rc == 2 and capsys.readouterr().err == f"dzc: error: {bad}: line 2: y = 'x3' is not a number\n"
+    rc = main(["fill", str(good), "--neighbor", str(good), "--neighbor", str(good), "--neighbor", str(good),
+               "--size", "100,100", "--out", str(tmp_path / "o.csv")])
+    assert rc == 2 and capsys.readouterr().err == "dzc: error: give at most two --neighbor lists, got 3\n"
+    assert not (tmp_path / "o.csv").exists()

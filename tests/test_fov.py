@@ -123,6 +123,24 @@ def test_console_script():
 
 
 def test_verbosity_options_after_the_command(capsys):
-    """-q / -v work before and after the sub-command."""
-    assert main(["fov", "--pixels", "4096", "--pixel-size-um", "9", "--focal-length-mm", "600", "--latitude", "34", "-q", "--json"]) == 0
-    assert main(["-v", "fov", "--pixels", "4096", "--pixel-size-um", "9", "--focal-length-mm", "600", "--latitude", "34", "--json"]) == 0
+    """-q / -v work before and after the sub-command: they set the level of dzc's messages
+    (WARNING / DEBUG; INFO without either) and leave the command's output alone."""
+    import logging
+
+    args = ["--pixels", "4096", "--pixel-size-um", "9", "--focal-length-mm", "600", "--latitude", "34", "--json"]
+    lg = logging.getLogger("dzc")
+    saved = lg.handlers[:], lg.level, lg.propagate
+    levels, outputs = {}, set()
+    try:
+        for name, argv in (("none", ["fov", *args]), ("q after", ["fov", *args, "-q"]), ("q before", ["-q", "fov", *args]),
+                           ("v after", ["fov", *args, "-v"]), ("v before", ["-v", "fov", *args])):
+            assert main(argv) == 0, name
+            cap = capsys.readouterr()
+            assert cap.err == "", name
+            outputs.add(cap.out)
+            levels[name] = lg.level
+    finally:
+        lg.handlers[:], lg.level, lg.propagate = saved
+    assert levels == {"none": logging.INFO, "q after": logging.WARNING, "q before": logging.WARNING,
+                      "v after": logging.DEBUG, "v before": logging.DEBUG}
+    assert len(outputs) == 1 and json.loads(outputs.pop())["window_lat_deg"] > 0

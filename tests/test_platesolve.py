@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from dzc.cli import main
-from dzc.errors import DzcError, FrameError, SolveError
+from dzc.errors import FrameError, SolveError
 
 REALSKY = Path(__file__).resolve().parents[2] / "shared" / "realsky"
 #: approximate pointings of the frame centres from ../shared/realsky/README.md (±1°, even degrees)
@@ -114,9 +114,11 @@ def test_cli_json_and_wcs_round_trip(tmp_path, capsys):
                "--json", "--write-wcs", str(out)])
     assert rc == 0
     res = json.loads(capsys.readouterr().out)
-    for key in ("ra_deg", "dec_deg", "scale_arcsec_per_px", "rotation_deg", "parity", "stars_matched", "rms_arcsec"):
-        assert key in res
-    assert res["pixel_origin"] == 0 and res["parity"] in (1, -1)
+    # the values, not just the keys: the hint's field, the frames' scale, a good fit
+    assert _sep_deg(res["ra_deg"], res["dec_deg"], 356, 58) < 2.0
+    assert res["scale_arcsec_per_px"] == pytest.approx(40.3, rel=0.03) and -180 <= res["rotation_deg"] <= 360
+    assert res["stars_matched"] >= 20 and 0 < res["rms_arcsec"] < 0.3 * res["scale_arcsec_per_px"]
+    assert res["pixel_origin"] == 0 and res["parity"] in (1, -1) and res["wcs_file"] == str(out)
     assert any("DATE-OBS" in w for w in res["warnings"])
     w = WCS(fits.getheader(out))
     assert w.has_celestial
@@ -129,7 +131,10 @@ def test_cli_json_and_wcs_round_trip(tmp_path, capsys):
                "--plate-model", "affine"])
     assert rc == 0
     text = capsys.readouterr().out
-    assert "centre RA, Dec" in text and "parity" in text
+    import re
+    m = re.search(r"^centre RA, Dec \(ICRS\)\s+(\S+)\s+(\S+) deg", text, re.M)
+    assert m and _sep_deg(float(m[1]), float(m[2]), res["ra_deg"], res["dec_deg"]) * 3600 < 5.0  # affine: ~1"
+    assert re.search(rf"^parity\s+{res['parity']:+d} ", text, re.M) and re.search(r"^plate model\s+affine$", text, re.M)
 
 
 def _write(path, data, **cards):
@@ -179,11 +184,17 @@ def test_bad_arguments_and_missing_file(tmp_path, capsys):
 
 @needs_realsky
 def test_wrong_hint_is_refused_not_wrong(catalog):
-    """A hint 41° away (beyond --max-offset-deg) must be refused, never give a wrong answer."""
+    """A hint 41° away (beyond --max-offset-deg) must be refused, never give a wrong answer: the
+    identification about the hint fails (its false-match probability is too high), the frame
+    named; the right hint solves the same frame."""
     from dzc.cli.platesolve import platesolve
 
-    with pytest.raises(DzcError):
-        platesolve(REALSKY / "esa_Alt40_Azi-45.fits", 172 + 40, 58 - 30, fov_deg=FOV_DEG, catalog=catalog)
+    frame = REALSKY / "esa_Alt40_Azi-45.fits"
+    with pytest.raises(SolveError, match=r"star identification failed: false-match probability .* too high") as ei:
+        platesolve(frame, 172 + 40, 58 - 30, fov_deg=FOV_DEG, catalog=catalog)
+    assert ei.value.path == str(frame)
+    res = platesolve(frame, 172, 58, fov_deg=FOV_DEG, catalog=catalog)[0]
+    assert _sep_deg(res["ra_deg"], res["dec_deg"], 172, 58) < 2.0
 
 
 def test_write_wcs_into_missing_folder_fails_early(tmp_path, capsys):

@@ -5,7 +5,6 @@ import base64
 import json
 import math
 import re
-import time
 from html.parser import HTMLParser
 from pathlib import Path
 
@@ -129,9 +128,7 @@ def _scan(text: str) -> _Scan:
 def test_report_self_contained_with_every_figure(tmp_path):
     res = make_result()
     out = tmp_path / "sub" / "report.html"
-    t0 = time.perf_counter()
     write_report(res, out, png_dir=tmp_path / "png", study=STUDY)
-    elapsed = time.perf_counter() - t0
     text = out.read_text(encoding="utf-8")
     scan = _scan(text)
     expected = {"pairs", "pairs_time", "stars_per_frame", "star_fields", "residuals", "tilt", "filled", "study"}
@@ -150,7 +147,7 @@ def test_report_self_contained_with_every_figure(tmp_path):
     assert "+1.080″" in text and "+0.594″" in text
     assert "frame f07.fits: 20 stars filled" in text
     assert "7 of 8 opposite pairs" in text
-    assert elapsed < 6.0  # < 2 s on an idle machine; generous for a shared CI box
+    # (how fast the report is written is a benchmark's business, not a test's: no wall clock here)
 
 
 def test_report_without_optional_sections(tmp_path):

@@ -1142,12 +1142,53 @@ def extract(data, *, gain_e_per_adu=None, saturation_adu=None, threshold_sigma: 
     stars = stars[inside]
     if not keep_suspect:
         stars = stars[(stars["flags"] & FLAG_SUSPECT) == 0]
+    elif masks is not None:
+        stars = np.concatenate([stars, _defect_rows(arr, g, *masks)])
     stars = stars[np.argsort(-stars["flux"], kind="stable")]
     stars = _drop_duplicates(stars, 0.5 * fwhm)
     if max_stars is not None:
         stars = stars[: int(max_stars)]
     log.debug("extract: %d stars, fwhm %.2f px, noise %.2f ADU, saturation %s", stars.size, fwhm, g.noise, sat)
     return (stars, info) if return_info else stars
+
+
+def _defect_rows(arr, g: _Grid, my, mx) -> np.ndarray:
+    """Rows for ``keep_suspect`` of the pixels masked as defects before measuring (hot pixels,
+    cosmic-ray hits, small saturated clusters): one row per connected group (8-connectivity),
+    at its flux-weighted centre (origin 0), with FLAG_SUSPECT; ``flux`` = the group's sum above
+    the local background, ``peak`` its brightest pixel, ``npix`` its pixels, no width, and a
+    position σ of a uniform pixel (1/√12 px)."""
+    from scipy import ndimage
+
+    my, mx = np.asarray(my, np.intp), np.asarray(mx, np.intp)
+    if not my.size:
+        return np.zeros(0, STAR_DTYPE)
+    y0, x0 = int(my.min()), int(mx.min())
+    box = np.zeros((int(my.max()) - y0 + 1, int(mx.max()) - x0 + 1), bool)
+    box[my - y0, mx - x0] = True
+    lab, n = ndimage.label(box, structure=np.ones((3, 3), bool))
+    ly, lx = np.nonzero(lab)
+    ids = lab[ly, lx]
+    yy, xx = ly + y0, lx + x0
+    iy = np.clip(np.searchsorted(g.ycent, yy), 0, len(g.ycent) - 1)
+    ix = np.clip(np.searchsorted(g.xcent, xx), 0, len(g.xcent) - 1)
+    val = np.nan_to_num(arr[yy, xx].astype(np.float64) - g.level[iy, ix])
+    w = np.maximum(val, 0.0) + 1e-9
+    cnt = np.bincount(ids, minlength=n + 1)[1:]
+    sw = np.bincount(ids, w, minlength=n + 1)[1:]
+    out = np.zeros(n, STAR_DTYPE)
+    out["x_px"] = np.bincount(ids, w * xx, minlength=n + 1)[1:] / sw
+    out["y_px"] = np.bincount(ids, w * yy, minlength=n + 1)[1:] / sw
+    out["sigma_x_px"] = out["sigma_y_px"] = 1.0 / math.sqrt(12.0)
+    out["flux"] = np.bincount(ids, val, minlength=n + 1)[1:]
+    peak = np.full(n + 1, -np.inf)
+    np.maximum.at(peak, ids, val)
+    out["peak"] = peak[1:]
+    rms = np.bincount(ids, g.rms[iy, ix], minlength=n + 1)[1:] / cnt
+    out["snr"] = out["flux"] / np.maximum(rms * np.sqrt(cnt), 1e-12)
+    out["npix"] = cnt
+    out["flags"] = FLAG_SUSPECT
+    return out
 
 
 def _redetect(arr, g: _Grid, r, threshold_sigma, ys, xs, keep, suspect, sus_idx, sat, gain, sigma, h):

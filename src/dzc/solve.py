@@ -1122,13 +1122,20 @@ def _solve_part(source, session: Session, works: list[FrameWork], settings: Solv
         plates, pair_rows, pairs_ij, mean = _plates_and_pairs(works, session, settings, [], eop, use_tilt=False)
     assert mean is not None
     uncorrected = [r for r in pair_rows if not r["tilt_available"]]
-    systematic = float(assume) if (uncorrected and assume is not None) else 0.0
-    if uncorrected and assume is not None:
-        warnings.append(f"{len(uncorrected)} of {len(pair_rows)} pairs are not tilt-corrected: σ includes the assumed "
-                        f"level of {assume:g}\" per axis")
     t_stage2 = time.perf_counter()
     used = mean.used
     rows_used = [r for r, u in zip(pair_rows, used) if u]
+    # the assumed level counts in σ when a pair that is used lacks the tilt correction (an
+    # uncorrected pair rejected as an outlier does not make the others' σ larger)
+    uncorrected_used = [r for r in rows_used if not r["tilt_available"]]
+    systematic = float(assume) if (uncorrected_used and assume is not None) else 0.0
+    if uncorrected and assume is not None:
+        if uncorrected_used:
+            warnings.append(f"{len(uncorrected_used)} of {len(rows_used)} pairs used are not tilt-corrected: σ "
+                            f"includes the assumed level of {assume:g}\" per axis")
+        else:
+            warnings.append(f"{len(uncorrected)} of {len(pair_rows)} pairs are not tilt-corrected and were rejected "
+                            "as outliers: σ does not include the assumed level")
     unc = _uncertainty(rows_used, mean, settings, systematic)
     n_used = mean.n_used
     if n_used < 3:

@@ -99,7 +99,9 @@ def frame_epoch_jyear(header, path, warnings: list) -> tuple[float, str]:
                     raise FrameError(f"header keyword {key} = {header[key]!r} is not an ISO 8601 time", path) from None
             if key == "DATE-OBS" and "EXPTIME" in header:
                 exp = _header_float(header, "EXPTIME", path) if header["EXPTIME"] != 0 else 0.0
-                t = t + (exp or 0.0) / 2.0 / 86400.0
+                from astropy import units as u
+
+                t = t + (exp or 0.0) / 2.0 * u.s
             return float(t.tdb.jyear), key
     warnings.append(f"no DATE-OBS in the header: catalogue positions at J{DEFAULT_EPOCH_JYEAR:.1f} "
                     "(give --epoch-jyear for proper motions to the frame's epoch)")
