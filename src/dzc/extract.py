@@ -994,7 +994,8 @@ def extract(data, *, gain_e_per_adu=None, saturation_adu=None, threshold_sigma: 
     fwhm_px : the stars' FWHM; default: measured on the brightest stars.
     max_stars : return at most this many (the brightest).
     mask : boolean array, True = bad pixel (ignored like NaN).
-    keep_suspect : keep hot-pixel / cosmic-ray suspects (flagged FLAG_SUSPECT) instead of dropping them.
+    keep_suspect : keep hot-pixel / cosmic-ray suspects (flagged FLAG_SUSPECT) instead of dropping them,
+        and list the defect pixels masked before measuring (one row per connected group).
     background_cell_px : background cell size.
     return_info : also return an :class:`ExtractInfo` (noise, FWHM, saturation, gain used).
 
