@@ -1,5 +1,6 @@
-"""Apparent places vs astropy's independent chain (≤ 1 mas near the zenith), refraction about a
-given zenith, frames and conventions."""
+"""Apparent places vs astropy's independent chain (≤ 0.005 mas near the zenith for ordinary stars;
+a Barnard-like star differs by the light-time term astropy leaves out), refraction about a given
+zenith, frames and conventions."""
 from __future__ import annotations
 
 import warnings
@@ -8,6 +9,7 @@ import zlib
 import astropy.units as u
 import numpy as np
 import pytest
+from astropy.constants import c as c_light
 from astropy.time import Time
 
 from dzc.apparent import (ApparentPlaces, Atmosphere, Site, local_frame, lonlat_deg, refract,
@@ -93,12 +95,28 @@ def test_agrees_with_astropy_near_zenith(astropy_same_eop, site, t_iso, atm):
         aa = c.transform_to(AltAz(obstime=t, location=loc, pressure=atm.pressure_hpa * u.hPa,
                                   temperature=atm.temperature_c * u.deg_C,
                                   relative_humidity=atm.relative_humidity, obswl=atm.wavelength_um * u.um))
-    assert _angle_mas(v, w).max() <= 1.0
     e, n, up = local_frame(site.lat_deg, site.lon_deg)
     alt, az = aa.alt.rad[:, None], aa.az.rad[:, None]
     wa = np.cos(alt) * (np.sin(az) * e + np.cos(az) * n) + np.sin(alt) * up
     vr = refract(v, up, atm)
-    assert _angle_mas(vr, wa).max() <= 1.0
+    d_plain, d_refr = _angle_mas(v, w), _angle_mas(vr, wa)
+    # the Barnard-like star 0 (10.4"/yr): erfa.pmpx moves it to the epoch at which its light passed
+    # the barycentre (the Rømer delay, up to 499 s: (p·E_bary)/c), astropy's apply_space_motion to
+    # the epoch itself, so the two differ by that delay times its proper motion (0.08-0.15 mas in
+    # these cases); what remains is the chains' real difference
+    from astropy.coordinates import get_body_barycentric
+
+    ra0, dec0 = np.radians(s["ra_deg"][0]), np.radians(s["dec_deg"][0])
+    p0 = np.array([np.cos(dec0) * np.cos(ra0), np.cos(dec0) * np.sin(ra0), np.sin(dec0)])
+    earth_au = get_body_barycentric("earth", t).xyz.to_value(u.au)
+    romer_mas = abs(p0 @ earth_au) * (u.au / c_light).to_value(u.yr) * np.hypot(s["pmra_masyr"][0], s["pmdec_masyr"][0])
+    print(f"\n{t_iso}: ordinary stars max {d_plain[1:].max():.5f} mas (refracted {d_refr[1:].max():.5f}); "
+          f"fast star {d_plain[0]:.4f} mas, minus its Rømer term {abs(d_plain[0] - romer_mas):.5f} mas")
+    # measured over the 5 cases: ordinary stars ≤ 0.0019 mas (both); fast star ≤ 0.149 mas, ≤ 0.0023 mas
+    # beyond its Rømer term (docs/apparent.md, "Accuracy"); limits ~2.5x (was 1 mas for all)
+    assert d_plain[1:].max() <= 0.005 and d_refr[1:].max() <= 0.005, (d_plain[1:].max(), d_refr[1:].max())
+    assert d_plain[0] <= 0.3 and d_refr[0] <= 0.3, (d_plain[0], d_refr[0])
+    assert abs(d_plain[0] - romer_mas) <= 0.005 and abs(d_refr[0] - romer_mas) <= 0.005, (d_plain[0], romer_mas)
     # refraction itself is of the expected size (~ A tan z, a few arcsec at 3 deg)
     zd = np.arccos(np.clip(vr @ up, -1, 1))
     a, _ = refraction_coefficients(atm)

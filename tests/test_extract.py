@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import math
+import re
 
 import numpy as np
 import pytest
@@ -67,10 +68,144 @@ def test_centroid_accuracy_and_origin():
             sig.append((m["sigma_x_px"], m["sigma_y_px"]))
     errs = np.array(errs)
     sig = np.array(sig)
-    # errors consistent with the stated uncertainties (a few hundredths of a pixel here)
-    assert np.all(np.abs(errs) < 5 * sig + 0.002)
-    assert np.sqrt(np.mean((errs / sig) ** 2)) < 1.6
-    assert np.max(sig) < 0.03
+    # errors consistent with the stated uncertainties (~0.01 px here); 48 values: RMS(error/σ) 1.01
+    # measured (± 0.10), largest |error/σ| 2.4, largest σ 0.0103 px (were: 1.6, 5σ + 0.002 px, 0.03 px).
+    # The statistics with many stars and the Cramér-Rao bound: test_centroid_error_at_the_cramer_rao_bound
+    assert np.all(np.abs(errs) < 4 * sig)
+    assert np.sqrt(np.mean((errs / sig) ** 2)) < 1.35
+    assert np.max(sig) < 0.015
+
+
+# ------------------------------------------------------------ centroid statistics (CRB, bias)
+# Many isolated stars of known sub-pixel position, rendered here (not by dzc's simulator): a
+# pixel-integrated Gaussian PSF (FWHM 3 px), sky 1000 ADU, gain 2 e/ADU, read noise 4 ADU, Poisson
+# + Gaussian noise, float pixels; 24 x 24 stars per 1024² frame (≥ 34 px apart: isolated), flux
+# log-uniform 2200-15000 ADU = matched-filter SNR 20-105.  12 frames: 6912 stars.
+#   * error / CRB per axis: the relative standard error of an RMS over N values is 1/sqrt(2N) =
+#     0.0085 here: a 10 % difference is 12 standard errors, and the limits 0.95 and 1.10 (README:
+#     0.99-1.09) are 6 and 12 standard errors from the measured 1.00.
+#   * bias: the CRB-weighted mean error per axis has the standard error 1/sqrt(Σ CRB⁻²) ≈ 0.00036 px
+#     (unweighted: 0.047 px rms / sqrt(6912) = 0.00057 px), so a bias of 0.002 px is 5.5 SE.
+#     (4000 stars gave 0.00048 px and once +0.0012 px, 2.5 SE, by chance: hence 6912.)
+#   * a pixel-phase (S-curve) bias averages out of the mean: its sin(2π phase) amplitude is fitted
+#     separately (standard error ≈ 0.0005 px).
+_C_SIG = 3.0 / 2.3548
+_C_SKY, _C_GAIN, _C_RN = 1000.0, 2.0, 4.0
+_C_GRID, _C_HALF, _C_SIZE = 24, 10, 1024
+
+
+def _gauss_1d(c: float, n: int, sigma: float):
+    """A pixel-integrated unit 1-D Gaussian centred at c on pixels 0..n-1 (centres at integers) and
+    its derivatives by c and by sigma."""
+    i = np.arange(n)
+    k = 1.0 / (math.sqrt(2.0) * sigma)
+    a, b = (i + 0.5 - c) * k, (i - 0.5 - c) * k
+    ga, gb = np.exp(-a * a) / math.sqrt(math.pi), np.exp(-b * b) / math.sqrt(math.pi)
+    return 0.5 * (erf(a) - erf(b)), -(ga - gb) * k, -(ga * a - gb * b) / sigma
+
+
+def _crb_frame(rng):
+    """One frame of isolated stars; their true x, y, the CRB of x and y, and the matched-filter SNR."""
+    g = (np.arange(_C_GRID) + 0.5) * (_C_SIZE / _C_GRID)
+    X, Y = np.meshgrid(g, g)
+    x = X.ravel() + rng.uniform(-4, 4, X.size)
+    y = Y.ravel() + rng.uniform(-4, 4, X.size)
+    flux = np.exp(rng.uniform(math.log(2200.0), math.log(15000.0), X.size))
+    img = np.full((_C_SIZE, _C_SIZE), _C_SKY)
+    crb, snr = np.zeros((x.size, 2)), np.zeros(x.size)
+    n = 2 * _C_HALF + 1
+    for j in range(x.size):
+        x0, y0 = int(round(x[j])) - _C_HALF, int(round(y[j])) - _C_HALF
+        px, dpx, spx = _gauss_1d(x[j] - x0, n, _C_SIG)
+        py, dpy, spy = _gauss_1d(y[j] - y0, n, _C_SIG)
+        mu = flux[j] * np.outer(py, px)
+        img[y0:y0 + n, x0:x0 + n] += mu
+        # Fisher information of (x, y, flux, sigma), the parameters dzc fits (background known):
+        # sum over pixels of dμ/dθ_a dμ/dθ_b / var, var = Poisson (in ADU²) + read noise²
+        var = (_C_SKY + mu) / _C_GAIN + _C_RN ** 2
+        D = np.stack([flux[j] * np.outer(py, dpx), flux[j] * np.outer(dpy, px), np.outer(py, px),
+                      flux[j] * (np.outer(spy, px) + np.outer(py, spx))]).reshape(4, -1)
+        fisher = (D / var.ravel()) @ D.T
+        crb[j] = np.sqrt(np.diag(np.linalg.inv(fisher))[:2])
+        snr[j] = flux[j] / math.sqrt(np.linalg.inv(fisher[:3, :3])[2, 2])
+    img = rng.poisson(img * _C_GAIN) / _C_GAIN + rng.normal(0.0, _C_RN, img.shape)
+    return img, x, y, crb, snr
+
+
+@pytest.fixture(scope="module")
+def crb_stars():
+    from scipy.spatial import cKDTree
+
+    rng = np.random.default_rng(20240515)
+    rec = {k: [] for k in ("err", "crb", "sig", "snr", "phase", "flags")}
+    n_true = n_missed = 0
+    spurious: list[float] = []
+    for _ in range(12):
+        img, x, y, crb, snr = _crb_frame(rng)
+        s = extract(img, gain_e_per_adu=_C_GAIN)
+        d, i = cKDTree(np.c_[s["x_px"], s["y_px"]]).query(np.c_[x, y])
+        ok = d < 1.0
+        n_true += x.size
+        n_missed += int(np.count_nonzero(~ok))
+        d_det = cKDTree(np.c_[x, y]).query(np.c_[s["x_px"], s["y_px"]])[0]
+        spurious += d_det[d_det >= 1.0].tolist()    # detections ≥ 1 px from every true star
+        m = s[i[ok]]
+        rec["err"].append(np.c_[m["x_px"] - x[ok], m["y_px"] - y[ok]])
+        rec["crb"].append(crb[ok])
+        rec["sig"].append(np.c_[m["sigma_x_px"], m["sigma_y_px"]])
+        rec["snr"].append(snr[ok])
+        rec["phase"].append(np.c_[x[ok] - np.round(x[ok]), y[ok] - np.round(y[ok])])
+        rec["flags"].append(m["flags"])
+    out = {k: np.concatenate(v) for k, v in rec.items()}
+    out.update(n_true=n_true, n_missed=n_missed, spurious_dist_px=np.array(spurious))
+    return out
+
+
+def test_crb_stars_all_found_none_spurious(crb_stars):
+    c = crb_stars
+    sp = c["spurious_dist_px"]
+    print(f"\n{c['n_true']} stars, SNR {c['snr'].min():.1f}-{c['snr'].max():.1f}: missed {c['n_missed']}, "
+          f"spurious {sp.size} ({sp.round(1)} px from the nearest star), flagged {np.count_nonzero(c['flags'])}")
+    assert c["n_true"] == 6912 and 19 < c["snr"].min() and c["snr"].max() < 110
+    assert c["n_missed"] == 0                       # SNR ≥ 20, isolated: every star
+    # spurious: only the rare noise peak past the 5σ threshold in 12.6 Mpx (3 measured, 15-21 px from
+    # any star), never a star measured twice or split
+    assert sp.size <= 8 and (sp.size == 0 or sp.min() > 6.0), sp
+    assert np.count_nonzero(c["flags"]) == 0        # isolated, unsaturated, off the edges
+
+
+def test_centroid_error_at_the_cramer_rao_bound(crb_stars):
+    z = crb_stars["err"] / crb_stars["crb"]
+    ratio = np.sqrt(np.mean(z ** 2, axis=0))
+    stated = np.sqrt(np.mean((crb_stars["err"] / crb_stars["sig"]) ** 2, axis=0))
+    sig_over_crb = np.median(crb_stars["sig"] / crb_stars["crb"], axis=0)
+    print(f"\nerror/CRB x, y {ratio.round(4)} (± {1 / math.sqrt(2 * len(z)):.4f}); error/σ {stated.round(4)}; "
+          f"σ/CRB {sig_over_crb.round(4)}; max |error/CRB| {np.abs(z).max():.2f}")
+    # the maximum-likelihood fit reaches the bound: 1.00 measured, README 0.99-1.09 (was: error/σ < 1.6)
+    assert np.all((0.95 < ratio) & (ratio < 1.10)), ratio
+    # and the σ it states is that bound: σ/CRB 1.04, error/σ 0.96-0.97 measured
+    assert np.all((0.97 < sig_over_crb) & (sig_over_crb < 1.10)), sig_over_crb
+    assert np.all((0.90 < stated) & (stated < 1.10)), stated
+    # no outlier among 13,824 values (|z| > 5: 0.008 expected for a normal law; 4.53 the largest measured)
+    assert np.abs(z).max() < 5.0
+
+
+def test_centroid_unbiased(crb_stars):
+    e, crb = crb_stars["err"], crb_stars["crb"]
+    w = crb ** -2.0
+    bias = (e * w).sum(axis=0) / w.sum(axis=0)
+    se = 1.0 / np.sqrt(w.sum(axis=0))
+    print(f"\nbias x, y {bias.round(5)} ± {se.round(5)} px (README: ≤ 0.0037 px)")
+    assert se.max() < 0.0004                        # 0.002 px is ≥ 5 standard errors
+    assert np.all(np.abs(bias) < 0.002), (bias, se)
+    # pixel phase: error = A sin(2π φ) + B cos(2π φ) + C, weighted least squares per axis
+    for a in range(2):
+        ph = 2 * np.pi * crb_stars["phase"][:, a]
+        A = np.c_[np.sin(ph), np.cos(ph), np.ones_like(ph)] / crb[:, a:a + 1]
+        coef = np.linalg.lstsq(A, e[:, a] / crb[:, a], rcond=None)[0]
+        se_a = math.sqrt(np.linalg.inv(A.T @ A)[0, 0])
+        print(f"axis {'xy'[a]}: S-curve sin amplitude {coef[0]:+.5f} ± {se_a:.5f} px, cos {coef[1]:+.5f} px")
+        assert se_a < 0.0006 and abs(coef[0]) < 0.003 and abs(coef[1]) < 0.003, (a, coef, se_a)
 
 
 def test_centre_of_first_pixel_is_origin():
@@ -327,7 +462,20 @@ def test_cli_summary_and_csv(tmp_path, capsys):
     _write_fits(f, frame([(40.4, 60.2, 30000), (120.3, 90.8, 20000)]), GAIN=2.0)
     assert main(["extract", str(f)]) == 0
     out = capsys.readouterr().out
-    assert "stars" in out and "2" in out and "FWHM" in out and "noise" in out
+    # one row per quantity, "name  value" (names padded to one width)
+    rows = dict(re.fullmatch(r"(\S+(?: \S+)*?)\s{2,}(.*)", ln).groups() for ln in out.splitlines())
+    assert list(rows) == ["frame", "stars", "median FWHM", "noise", "median sigma x, y", "brightest flux", "time"]
+    assert rows["frame"] == f"{f} (160 x 128, uint16)"
+    assert rows["stars"] == "2  (saturated 0, edge 0, blended 0)"
+    fwhm = re.fullmatch(r"(\d+\.\d{3}) px", rows["median FWHM"])
+    assert fwhm and float(fwhm[1]) == pytest.approx(3.0, rel=0.05)
+    noise = re.fullmatch(r"(\d+\.\d{3}) ADU per pixel", rows["noise"])
+    assert noise and float(noise[1]) == pytest.approx(math.sqrt(1000 / 2 + 16), rel=0.1)
+    sx, sy = map(float, re.fullmatch(r"(\d\.\d{4}), (\d\.\d{4}) px", rows["median sigma x, y"]).groups())
+    assert 0.005 < sx < 0.03 and 0.005 < sy < 0.03
+    flux = re.fullmatch(r"(\S+) ADU", rows["brightest flux"])
+    assert flux and float(flux[1]) == pytest.approx(30000, rel=0.02)
+    assert re.fullmatch(r"\d+\.\d{3} s", rows["time"])
     csv = tmp_path / "s.csv"
     assert main(["extract", str(f), "--csv", str(csv)]) == 0
     lines = csv.read_text().splitlines()

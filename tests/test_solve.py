@@ -2,12 +2,13 @@
 from the solver's inverse: astropy's apparent places vs dzc's ERFA chain)."""
 import json
 import math
+import re
 
 import numpy as np
 import pytest
 
 from dzc.cli import main
-from dzc.errors import DzcError, SessionError, SolveError
+from dzc.errors import SessionError, SolveError
 from dzc.simulate import SimConfig, simulate_session
 from dzc.solve import solve_session
 
@@ -40,17 +41,22 @@ def test_clean_session_is_exact(clean_session):
     d, truth = clean_session
     r = solve_session(d, workers=1).to_dict()
     dlat, dlon = err_arcsec(r, truth)
-    # 12.4"/px small preset: the software's own error must be a few mas
-    assert abs(dlat) < 0.01 and abs(dlon) < 0.01, (dlat, dlon)
-    assert r["xi_arcsec"] == pytest.approx(truth["xi_arcsec"], abs=0.01)
-    assert r["eta_arcsec"] == pytest.approx(truth["eta_arcsec"], abs=0.01)
-    assert len(r["pairs"]) == 8 and r["pairs_used"] >= 7
-    # the joint adjustment agrees with the pair mean
-    assert abs(r["joint"]["minus_pair_mean_latitude_arcsec"]) < 0.01
-    # axis pixel of every pair = the simulator's rotation-axis pixel
     ax = np.array([[f["axis_x_px"], f["axis_y_px"]] for f in truth["frames"]]).mean(axis=0)
-    for p in r["pairs"]:
-        assert abs(p["axis_x_px"] - ax[0]) < 0.01 and abs(p["axis_y_px"] - ax[1]) < 0.01
+    dax = max(max(abs(p["axis_x_px"] - ax[0]), abs(p["axis_y_px"] - ax[1])) for p in r["pairs"])
+    print(f"\nclean session: ΔΦ {dlat:+.5f}\", ΔΛ·cosΦ {dlon:+.5f}\", joint − pair mean "
+          f"{r['joint']['minus_pair_mean_latitude_arcsec']:+.6f}\", {r['joint']['minus_pair_mean_longitude_arcsec']:+.6f}\", "
+          f"axis pixel off by ≤ {dax:.4f} px")
+    # 12.4"/px small preset, no noise: the software's own error.  Measured +0.0010", −0.0011"
+    # (README, KAF-16803: +0.0008", −0.0013"); limits ~3x (were 0.01")
+    assert abs(dlat) < 0.003 and abs(dlon) < 0.003, (dlat, dlon)
+    assert r["xi_arcsec"] == pytest.approx(truth["xi_arcsec"], abs=0.003)
+    assert r["eta_arcsec"] == pytest.approx(truth["eta_arcsec"], abs=0.003)
+    assert len(r["pairs"]) == 8 and r["pairs_used"] >= 7
+    # the joint adjustment agrees with the pair mean: measured 0.00003", 0.00002" (was < 0.01")
+    assert abs(r["joint"]["minus_pair_mean_latitude_arcsec"]) < 0.0005
+    assert abs(r["joint"]["minus_pair_mean_longitude_arcsec"]) < 0.0005
+    # axis pixel of every pair = the simulator's rotation-axis pixel: measured ≤ 0.0027 px (was 0.01)
+    assert dax < 0.006, dax
     for f in r["frames"]:
         assert f["status"] == "ok" and f["stars_identified"] > 50 and f["stars_filled"] == 0
         assert len(f["stars"]["x_px"]) == len(f["stars"]["kind"])
@@ -100,13 +106,25 @@ def test_bad_plate_model(clean_session):
         solve_session(clean_session[0], plate_model="cubic")
 
 
-def test_wrong_approximate_position_refused_or_right(clean_session):
-    """Approximate position 20 deg off: a clear refusal (never a wrong answer)."""
+def test_wrong_approximate_position_solved_blindly(clean_session):
+    """Approximate position 20 deg off: the local identification fails, the blind one (the
+    default) identifies every frame, and the answer is the right one (never a wrong answer)."""
     d, truth = clean_session
-    try:
-        r = solve_session(d, workers=1, approx_lat_deg=truth["geodetic_latitude_deg"] + 20.0).to_dict()
-    except DzcError as exc:
-        assert "\n" not in str(exc)
-        return
+    r = solve_session(d, workers=1, approx_lat_deg=truth["geodetic_latitude_deg"] + 20.0).to_dict()
+    assert r["warnings"] == ["16 of 16 frames identified without a prior (blind identification): the local "
+                             "identification about the header position failed"]
     dlat, dlon = err_arcsec(r, truth)
-    assert abs(dlat) < 0.05 and abs(dlon) < 0.05
+    assert abs(dlat) < 0.003 and abs(dlon) < 0.003, (dlat, dlon)   # as the right approximate position
+    assert all(f["status"] == "ok" and f["identification"]["blind"]["ok"] for f in r["frames"])
+
+
+def test_wrong_approximate_position_refused_without_blind(clean_session):
+    """... and without the blind identification a clear one-line refusal naming the cause."""
+    d, truth = clean_session
+    with pytest.raises(SolveError) as exc:
+        solve_session(d, workers=1, approx_lat_deg=truth["geodetic_latitude_deg"] + 20.0, blind=False)
+    msg = str(exc.value)
+    assert "\n" not in msg and exc.value.path == str(d)
+    assert re.fullmatch(re.escape(f"{d}: no opposite pair could be solved: 16 of 16 frames dropped, e.g. ")
+                        + r"frame_0\d\d\.fits: identification failed \(false-match probability 10\^-?\d+\.\d too high "
+                        r"\(need ≤ 10\^-9\) with \d+ matches\)", msg), msg
