@@ -1,6 +1,6 @@
 """Robustness and honesty of `dzc solve` over instruments and sites (simulated 16-frame sessions).
 
-    .venv/bin/python benchmarks/bench_accuracy.py [--preset small] [--seeds 20] [--dir DIR]
+    .venv/bin/python benchmarks/bench_accuracy.py [--preset small] [--seeds 20] [--dir DIR] [--check [--no-timing]]
 
 1. Latitudes −60° … +70°, both parities, radial distortion 0.5 px at the corners, the
    approximate position off by 1° (in latitude and longitude): error and σ of each session.
@@ -21,6 +21,26 @@ from dzc.errors import DzcError
 from dzc.simulate import SimConfig, simulate_session
 from dzc.solve import solve_session
 
+from _claims import add_check_args, check
+
+# README, "Sites, parities, distortion, approximate position": "all 24 combinations of latitude
+# −60° … 70° and both parities solve, every error within 3σ (|ΔΦ|, |ΔΛ·cos Φ| ≤ 0.15", σ 0.04–0.09").
+# The approximate position 20° off is refused with a one-line reason ..., never a wrong answer."
+# The σ range was measured with dzc 0.1.0's σ (the README says so): checked within ½ … 2 × it.
+# The coverage part has no README figure; what its sample (2 coordinates a seed) can show: at most
+# one coordinate beyond 3σ (an honest σ gives 0.1 in 40), RMS error/σ within 1/1.5 … 1.5 (issue 13).
+CLAIMS = {
+    "sites: sessions refused": ("==", 0),
+    "sites: sessions with an error beyond 3σ": ("==", 0),
+    "sites: max |ΔΦ|, |ΔΛ·cos Φ| [\"]": ("<=", 0.15),
+    "sites: smallest σ [\"]": (">=", 0.02),
+    "sites: largest σ [\"]": ("<=", 0.18),
+    "20° off: wrong answers (solved, error beyond 3σ)": ("==", 0),
+    "coverage: coordinates beyond 3σ": ("<=", 1),
+    "coverage: RMS of error/σ (at most)": ("<=", 1.5),
+    "coverage: RMS of error/σ (at least)": (">=", 0.67),
+}
+
 
 def ensure(d: Path, cfg: SimConfig) -> dict:
     if (d / "truth.json").exists():
@@ -40,12 +60,15 @@ def main() -> int:
     ap.add_argument("--seeds", type=int, default=20)
     ap.add_argument("--dir", default="/tmp/dzc-bench-accuracy")
     ap.add_argument("--plate-model", default="affine+radial")
+    add_check_args(ap)
     args = ap.parse_args()
     base = Path(args.dir) / args.preset
     print(f"\n## Sites, parities, distortion 0.5 px, approximate position off by 1° ({args.preset}, {args.plate_model})\n")
     print("| latitude | parity | approx. offset | ΔΦ [\"] | ΔΛ·cosΦ [\"] | σΦ [\"] | σΛ [\"] | pairs | status |")
     print("|---|---|---|---|---|---|---|---|---|")
     t0 = time.perf_counter()
+    refused = beyond = wrong = 0
+    worst, sigmas = 0.0, []
     for lat in (-60.0, -30.0, 0.0, 34.316, 50.0, 70.0):
         for parity in (1, -1):
             cfg = SimConfig.preset(args.preset, seed=int(1000 + lat * 10 + parity), lat_deg=lat, lon_deg=-70.0 + lat,
@@ -58,9 +81,13 @@ def main() -> int:
                                       approx_lon_deg=truth["geodetic_longitude_deg"] + off[1]).to_dict()
                     dlat, dlon = errors(r, truth)
                     ok = abs(dlat) <= 3 * r["sigma_latitude_arcsec"] and abs(dlon) <= 3 * r["sigma_longitude_arcsec"]
+                    beyond += not ok
+                    worst = max(worst, abs(dlat), abs(dlon))
+                    sigmas += [r["sigma_latitude_arcsec"], r["sigma_longitude_arcsec"]]
                     print(f"| {lat:+.1f} | {parity:+d} | {off[0]:.0f}° lat, {off[1]:.0f}° lon | {dlat:+.3f} | {dlon:+.3f} | "
                           f"{r['sigma_latitude_arcsec']:.3f} | {r['sigma_longitude_arcsec']:.3f} | {r['pairs_used']} | {'ok' if ok else 'beyond 3σ'} |")
                 except DzcError as exc:
+                    refused += 1
                     print(f"| {lat:+.1f} | {parity:+d} | {off} | — | — | — | — | 0 | refused: {exc} |")
             sys.stdout.flush()
     print(f"\n## Approximate position off by 20° ({args.preset})\n")
@@ -72,6 +99,7 @@ def main() -> int:
                               approx_lon_deg=truth["geodetic_longitude_deg"] + off[1]).to_dict()
             dlat, dlon = errors(r, truth)
             print(f"- offset {off}: solved, error {dlat:+.3f}\", {dlon:+.3f}\" (σ {r['sigma_latitude_arcsec']:.3f}\")")
+            wrong += abs(dlat) > 3 * r["sigma_latitude_arcsec"] or abs(dlon) > 3 * r["sigma_longitude_arcsec"]
         except DzcError as exc:
             print(f"- offset {off}: refused: `{exc}`")
     print(f"\n## Coverage of the reported σ ({args.seeds} realistic sessions, {args.preset})\n")
@@ -92,7 +120,13 @@ def main() -> int:
     print("|---|---|---|---|---|")
     print(f"| {n} | {n_out} ({100 * n_out / n:.1f} %) | {rms:.2f} | {ratios[len(ratios) // 2]:.2f} | {ratios[-1]:.2f} |")
     print(f"\n(total {time.perf_counter() - t0:.0f} s)")
-    return 0
+    return check(args, CLAIMS, [
+        ("sites: sessions refused", refused), ("sites: sessions with an error beyond 3σ", beyond),
+        ("sites: max |ΔΦ|, |ΔΛ·cos Φ| [\"]", worst if sigmas else None),
+        ("sites: smallest σ [\"]", min(sigmas, default=None)), ("sites: largest σ [\"]", max(sigmas, default=None)),
+        ("20° off: wrong answers (solved, error beyond 3σ)", wrong),
+        ("coverage: coordinates beyond 3σ", n_out),
+        ("coverage: RMS of error/σ (at most)", rms), ("coverage: RMS of error/σ (at least)", rms)])
 
 
 if __name__ == "__main__":

@@ -1,9 +1,11 @@
 """Benchmark: apparent places, N stars x M epochs (target: 1,000 stars x 16 epochs <= 20 ms).
 
-Run: .venv/bin/python benchmarks/bench_apparent.py   (prints a table; best of several repeats)
+Run: .venv/bin/python benchmarks/bench_apparent.py [--check [--no-timing]]   (prints a table; best of several repeats)
 """
 from __future__ import annotations
 
+import argparse
+import sys
 import time
 
 import astropy.units as u
@@ -13,6 +15,14 @@ from astropy.time import Time
 from dzc.apparent import ApparentPlaces, Atmosphere, Site, refract
 from dzc.catalog import CATALOG_DTYPE
 from dzc.eop import default_earth_orientation
+
+from _claims import add_check_args, check
+
+# README, "Apparent places and catalogue": "| 1,000 stars × 16 epochs | 5.1 ms | ≤ 20 ms |" (best
+# time, EOP and refraction included).  The agreement with astropy (≤ 1 mas) is tests/test_apparent.py's.
+CLAIMS = {
+    "1,000 stars × 16 epochs [ms]": ("<=", 20.0, "timing"),
+}
 
 
 def stars(n, rng):
@@ -36,7 +46,11 @@ def best(f, repeats=15):
     return min(out) * 1e3, float(np.median(out)) * 1e3
 
 
-def main():
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    add_check_args(ap)
+    args = ap.parse_args(argv)
+    figs = []
     rng = np.random.default_rng(0)
     site = Site(34.3, 109.1, 400.0)
     eop = default_earth_orientation()
@@ -62,11 +76,14 @@ def main():
 
         b, med = best(run_all)
         print(f"{f'{n} stars x {m} epochs, total (incl. EOP, refraction)':56s} {b:9.2f} {med:10.2f}")
+        if (n, m) == (1000, 16):
+            figs.append(("1,000 stars × 16 epochs [ms]", b))
         b, med = best(run_epochs)
         print(f"{'  per-epoch part (EOP + apco13)':56s} {b:9.2f} {med:10.2f}")
         b, med = best(run_stars)
         print(f"{'  per-star part (directions_itrs)':56s} {b:9.2f} {med:10.2f}")
+    return check(args, CLAIMS, figs)
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

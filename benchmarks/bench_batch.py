@@ -1,6 +1,6 @@
 """Throughput of ``dzc batch`` with 1 and 2 local Dask worker processes.
 
-    .venv/bin/python benchmarks/bench_batch.py [--sessions 6] [--repeats 2] [--workers 1 2]
+    .venv/bin/python benchmarks/bench_batch.py [--sessions 6] [--repeats 2] [--workers 1 2] [--check [--no-timing]]
 
 Simulates N small sessions (preset "small", 1024 x 1024 px, 4 frames = 2 opposite pairs each)
 once, then for each worker count starts a ``distributed.LocalCluster`` (processes, 1 thread
@@ -18,6 +18,17 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+
+from _claims import add_check_args, check
+
+# README, "Survey scale" (6 small 4-frame sessions): "| 1 | 96.6 | 1.00 |", "| 2 | 180.8 | 1.87 |"
+# (workers | sessions / min | scaling); no target: at least ~1/2.5 of the rates, and scaling with
+# 2 workers on the 2 cores ≥ 1.5.  (A failed batch exits non-zero anyway.)
+CLAIMS = {
+    "sessions / min, 1 worker": (">=", 40.0, "timing"),
+    "sessions / min, 2 workers": (">=", 72.0, "timing"),
+    "scaling, 2 workers against 1": (">=", 1.5, "timing"),
+}
 
 
 def simulate(root: Path, n: int) -> None:
@@ -64,6 +75,7 @@ def main(argv=None) -> int:
     ap.add_argument("--sessions", type=int, default=6)
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--workers", type=int, nargs="+", default=[1, 2])
+    add_check_args(ap)
     args = ap.parse_args(argv)
     from astropy.utils import iers
     iers.conf.auto_download = False
@@ -88,7 +100,10 @@ def main(argv=None) -> int:
               f"{r['best_s']:>7.2f}  {r['per_min']:>12.1f}  {r['per_min'] / base:>7.2f}")
     print(f"\nscaling ratio {rows[-1]['workers']} vs {rows[0]['workers']} worker(s): "
           f"{rows[-1]['per_min'] / base:.2f} (ideal {rows[-1]['workers'] / rows[0]['workers']:.2f})")
-    return 0
+    figs = [(f"sessions / min, {r['workers']} worker{'s' * (r['workers'] > 1)}", r["per_min"]) for r in rows]
+    if [r["workers"] for r in rows] == [1, 2]:
+        figs.append(("scaling, 2 workers against 1", rows[1]["per_min"] / base))
+    return check(args, CLAIMS, [f for f in figs if f[0] in CLAIMS])
 
 
 if __name__ == "__main__":

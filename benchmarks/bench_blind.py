@@ -1,6 +1,6 @@
 """Benchmark of dzc.blind (identification without a prior) on synthetic frames of the real catalogue.
 
-    .venv/bin/python benchmarks/bench_blind.py [--fields 100] [--rebuild] [--cache-dir DIR]
+    .venv/bin/python benchmarks/bench_blind.py [--fields 100] [--rebuild] [--cache-dir DIR] [--check [--no-timing]]
 
 Prints the one-off index build time (``--rebuild`` forces a build, else the time recorded when
 the cached index was built), the index file size, and per sensor / spurious model the success
@@ -22,9 +22,23 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 from test_blind import make_field  # noqa: E402
 
+from _claims import add_check_args, check  # noqa: E402
+
 from dzc.blind import BlindIndex, blind_identify  # noqa: E402
 from dzc.catalog import Catalog  # noqa: E402
 from dzc.plate import angle_between_rad  # noqa: E402
+
+# README, "Blind identification": "399 of 400 random whole-sky fields solved, none wrong (the one
+# failure a refusal); 0.015–0.03 s per frame (median) with the index loaded; the index for 3.5°
+# fields is built once in ~22 s (69 MB in ~/.cache/dzc)"; no target: ≤ 1 % not solved (4 × the
+# 0.25 % measured), times ≤ ~2.5 × those measured, the file ≤ 100 MB.
+CLAIMS = {
+    "fields solved (fraction, all configurations)": (">=", 0.99),
+    "wrong answers": ("==", 0),
+    "index file [MB]": ("<=", 100.0),
+    "median time per frame [s] (slowest configuration)": ("<=", 0.075, "timing"),
+    "index build [s]": ("<=", 60.0, "timing"),
+}
 
 CONFIGS = [
     # name, nx, scale "/px, fraction of spurious points as bright as stars
@@ -41,6 +55,7 @@ def main(argv=None) -> int:
     ap.add_argument("--rebuild", action="store_true", help="build the index again (timed)")
     ap.add_argument("--cache-dir", default=None)
     ap.add_argument("--seed", type=int, default=2026)
+    add_check_args(ap)
     args = ap.parse_args(argv)
     cat = Catalog.open()
     t = time.perf_counter()
@@ -56,6 +71,8 @@ def main(argv=None) -> int:
                    catalog=cat, index=idx)
     print(f"\n{'configuration':34s} {'stars':>6s} {'ok':>8s} {'wrong':>5s} {'med s':>7s} {'max s':>7s} "
           f"{'centre err':>11s} {'hyp med':>7s}")
+    n_ok = n_wrong = 0
+    medians = []
     for name, nx, sc, sb in CONFIGS:
         times, ok, wrong, errs, nst, hyps = [], 0, 0, [], [], []
         for _ in range(args.fields):
@@ -76,7 +93,12 @@ def main(argv=None) -> int:
         print(f"{name:34s} {np.median(nst):6.0f} {ok:4d}/{args.fields:<3d} {wrong:5d} {np.median(times):7.3f} "
               f"{np.max(times):7.3f} {np.median(errs) if errs else float('nan'):11.2f} "
               f"{np.median(hyps) if hyps else 0:7.0f}")
-    return 0
+        n_ok, n_wrong = n_ok + ok, n_wrong + wrong
+        medians.append(float(np.median(times)))
+    return check(args, CLAIMS, [
+        ("fields solved (fraction, all configurations)", n_ok / (args.fields * len(CONFIGS))),
+        ("wrong answers", n_wrong), ("index file [MB]", idx.path.stat().st_size / 1e6),
+        ("median time per frame [s] (slowest configuration)", max(medians)), ("index build [s]", idx.build_s)])
 
 
 if __name__ == "__main__":

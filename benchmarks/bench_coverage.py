@@ -14,6 +14,7 @@ every pair count; mean σ ≤ 1.5 × the RMS error for ≥ 4 pairs.
     python benchmarks/bench_coverage.py                  # 12 sessions per scenario (~40 min on 2 cores)
     python benchmarks/bench_coverage.py --sessions 3 --scenarios realistic timing
     python benchmarks/bench_coverage.py --json coverage.json
+    python benchmarks/bench_coverage.py --check         # exit 1 when a target is missed
 """
 from __future__ import annotations
 
@@ -28,6 +29,17 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
 import numpy as np
+
+from _claims import add_check_args, check
+
+# README, "Is σ honest?" (the targets of issue 13; "Targets of issue 13 not yet all met"):
+# beyond 3σ (worse axis) ≤ 1 % for every pair count; mean σ ≤ 1.5 × the RMS error (each axis) from
+# 4 pairs on.  Every cell of the table is checked.
+CLAIMS = {
+    "beyond 3σ (worse axis)": ("<=", 0.01),
+    "mean σ / RMS error (worse axis), ≥ 4 pairs": ("<=", 1.5),
+    "sessions that could not be rendered or solved": ("==", 0),
+}
 
 SCENARIOS = {
     "realistic": {},
@@ -86,8 +98,8 @@ def run_session(scenario: str, seed: int, workdir: str) -> list[dict]:
     return recs
 
 
-def table(recs: list[dict]) -> tuple[str, bool]:
-    lines = []
+def table(recs: list[dict]) -> tuple[str, bool, list]:
+    lines, figs = [], []
     ok_all = True
     hdr = (f"{'scenario':12s} {'pairs':>5s} {'n':>4s} {'>2σ lat':>8s} {'>2σ lon':>8s} {'>3σ lat':>8s} {'>3σ lon':>8s} "
            f"{'rms e/σ lat':>11s} {'rms e/σ lon':>11s} {'σ/rms lat':>9s} {'σ/rms lon':>9s} {'refused':>7s}  target")
@@ -108,9 +120,12 @@ def table(recs: list[dict]) -> tuple[str, bool]:
             ql, qo = np.mean(sl) / math.sqrt(np.mean(el ** 2)), np.mean(so) / math.sqrt(np.mean(eo ** 2))
             ok = b3l <= 1.0 and b3o <= 1.0 and (n < 4 or (ql <= 1.5 and qo <= 1.5))
             ok_all &= ok
+            figs.append(("beyond 3σ (worse axis)", max(b3l, b3o) / 100, f"{sc}, {n} pairs (n = {len(rs)})"))
+            if n >= 4:
+                figs.append(("mean σ / RMS error (worse axis), ≥ 4 pairs", max(ql, qo), f"{sc}, {n} pairs"))
             lines.append(f"{sc:12s} {n:5d} {len(rs):4d} {b2l:7.1f}% {b2o:7.1f}% {b3l:7.1f}% {b3o:7.1f}% "
                          f"{rl:11.2f} {ro:11.2f} {ql:9.2f} {qo:9.2f} {nref:7d}  {'met' if ok else 'MISSED'}")
-    return "\n".join(lines), ok_all
+    return "\n".join(lines), ok_all, figs
 
 
 def main(argv=None) -> int:
@@ -120,9 +135,11 @@ def main(argv=None) -> int:
     ap.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
     ap.add_argument("--seed", type=int, default=1000)
     ap.add_argument("--json", help="write every subset's record here")
+    add_check_args(ap)
     args = ap.parse_args(argv)
     t0 = time.perf_counter()
     recs: list[dict] = []
+    n_failed = 0
     with tempfile.TemporaryDirectory(prefix="dzc-coverage-") as tmp:
         os.environ["DZC_DEFECTS_DIR"] = str(Path(tmp) / "defects")
         jobs = [(sc, args.seed + k) for sc in args.scenarios for k in range(args.sessions)]
@@ -133,9 +150,10 @@ def main(argv=None) -> int:
                 try:
                     recs += fut.result()
                 except Exception as exc:  # a session that cannot be rendered or solved at all
+                    n_failed += 1
                     print(f"session {sc} seed {seed}: {type(exc).__name__}: {exc}", file=sys.stderr)
                 print(f"[{k}/{len(jobs)}] {sc} seed {seed}  ({time.perf_counter() - t0:.0f} s)", file=sys.stderr, flush=True)
-    txt, ok = table(recs)
+    txt, ok, figs = table(recs)
     print(f"coverage of σ: {args.sessions} sessions of 16 pairs per scenario, small preset with typical defects "
           f"({time.perf_counter() - t0:.0f} s)")
     print(txt)
@@ -143,7 +161,7 @@ def main(argv=None) -> int:
           + ("all met" if ok else "NOT all met"))
     if args.json:
         Path(args.json).write_text(json.dumps(recs, indent=1))
-    return 0
+    return check(args, CLAIMS, figs + [("sessions that could not be rendered or solved", n_failed)])
 
 
 if __name__ == "__main__":

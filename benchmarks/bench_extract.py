@@ -11,7 +11,7 @@ Prints tables (not a test):
    same run (best of several repeats), and dzc's peak memory;
 4. (if ``dzc.simulate`` exists) the same accuracy figures on a simulated session frame.
 
-Run:  .venv/bin/python benchmarks/bench_extract.py [--quick] [--no-sep] [--no-speed]
+Run:  .venv/bin/python benchmarks/bench_extract.py [--quick] [--no-sep] [--no-speed] [--check [--no-timing]]
 """
 from __future__ import annotations
 
@@ -29,6 +29,32 @@ from scipy.spatial import cKDTree
 from scipy.special import erf
 
 from dzc.extract import FLAG_BLENDED, FLAG_EDGE, FLAG_SATURATED, FLAG_SUSPECT, extract
+
+from _claims import add_check_args, check
+
+# README, "Star extraction" (rows: quantity | dzc | SEP | target); figures of dzc (not dzc+gain, SEP)
+CLAIMS = {
+    # "centroid error / Cramér–Rao bound per axis, isolated unsaturated stars, SNR ≥ 10 (4 PSFs) | 0.99–1.09 | 1.04–1.30 | ≤ 1.2"
+    "centroid error / CRB, SNR ≥ 10 (worst PSF and axis)": ("<=", 1.2),
+    # "bias | ≤ 0.0037 px | — | ≤ 0.005 px" (SNR ≥ 10, worst PSF and axis)
+    "bias, SNR ≥ 10 [px]": ("<=", 0.005),
+    # the same with --quick (one 512² frame a PSF, ± 0.004–0.005 px): the bias beyond 3 × its ±
+    "bias beyond 3 × its uncertainty, SNR ≥ 10 [px] (--quick)": ("<=", 0.005),
+    # "completeness SNR 10–20 (Gaussian 2.2 / 3.5 px, Moffat 2.2 / 3.5 px) | 100 / 100 / 100 / 100 % | 98.4 % | ≥ 98 %"
+    "completeness SNR 10–20 (worst PSF)": (">=", 0.98),
+    # the same with --quick (about 20 stars a PSF in the bin: one lost is 5 %)
+    "completeness SNR 10–20 (worst PSF, --quick)": (">=", 0.90),
+    # "faint stars 0–5 px from a hot pixel, hot pair or cosmic-ray track | 97.3 % found" (no target:
+    # at most ~2 × the 2.7 % lost)
+    "faint stars next to an artefact, found": (">=", 0.95),
+    # "spurious detections from hot pixels and cosmics | 5 of 2719 (0.18 %) | 11.5 % | ≤ 1 %"
+    "spurious detections (fraction of all)": ("<=", 0.01),
+    # "time, 4096 × 4096 uint16, one core, from memory | 0.150 s (0.23 × SEP) | 0.64 s | ≤ ½ SEP (goal ¼)"
+    "time / SEP's (same run)": ("<=", 0.5, "timing"),
+    "time, 4096² [s] (no target: ~2.5 × 0.150 s)": ("<=", 0.4, "timing"),
+    # "peak memory above the frame | ≈ 4 MB | — | ≤ 3 × frame in float32"
+    "peak memory above the frame / the frame in float32": ("<=", 3.0),
+}
 
 FWHM_PER_SIGMA = 2.0 * math.sqrt(2.0 * math.log(2.0))
 
@@ -301,6 +327,13 @@ def accuracy_section(args):
                                      math.sqrt(sum((wi * r[9]) ** 2 for wi, r in zip(w, rs))),
                                      max(r[10] for r in rs)))
     print_accuracy(all_rows)
+    mine = [r for r in all_rows if r[0].split()[0] == "dzc" and r[1] == ">=10"]
+    figs = [("centroid error / CRB, SNR ≥ 10 (worst PSF and axis)", max(max(r[5], r[6]) for r in mine))]
+    if args.quick:
+        figs.append(("bias beyond 3 × its uncertainty, SNR ≥ 10 [px] (--quick)",
+                     max(max(abs(r[7]), abs(r[8])) - 3 * r[9] for r in mine)))
+    else:
+        figs.append(("bias, SNR ≥ 10 [px]", max(max(abs(r[7]), abs(r[8])) for r in mine)))
     print("\n== 2. completeness (fraction of true stars found within 1.5 px) and spurious detections")
     agg = {}
     for kind, fwhm, rows in comp:
@@ -312,6 +345,8 @@ def accuracy_section(args):
     print(f"{'extractor':<12}{'psf':>7}{'SNR':>9}{'stars':>8}{'complete':>10}")
     for (name, psf, b), (n, f) in agg.items():
         print(f"{name:<12}{psf:>7}{b:>9}{n:>8}{f / n:>10.3f}")
+    figs.append((f"completeness SNR 10–20 (worst PSF{', --quick' if args.quick else ''})",
+                 min(f / n for (name, psf, b), (n, f) in agg.items() if name == "dzc" and b == "10-20")))
     sp_agg = {}
     for kind, fwhm, sp in spur:
         k = (sp["name"], f"{kind[0]}{fwhm}")
@@ -323,6 +358,9 @@ def accuracy_section(args):
     print(f"\n{'extractor':<12}{'psf':>7}{'detections':>12}{'unmatched':>11}{'on hot/CR':>11}{'injected':>10}{'spurious %':>12}")
     for (name, psf), (d, u, o, a) in sp_agg.items():
         print(f"{name:<12}{psf:>7}{d:>12}{u:>11}{o:>11}{a:>10}{100.0 * u / max(d, 1):>12.2f}")
+    mine = [v for (name, psf), v in sp_agg.items() if name == "dzc"]
+    figs.append(("spurious detections (fraction of all)", sum(v[1] for v in mine) / sum(v[0] for v in mine)))
+    return figs
 
 
 def speed_section(args):
@@ -363,6 +401,11 @@ def speed_section(args):
         print(f"dzc / SEP time (best of {args.speed_repeats}): {min(times_d) / min(times_s):.3f}")
     print(f"dzc peak memory above the loaded frame (RSS high-water mark, own process): {peak / 1e6:.1f} MB = "
           f"{peak / frame_f32:.2f} x the frame in float32 ({frame_f32 / 1e6:.0f} MB)")
+    figs = [("time, 4096² [s] (no target: ~2.5 × 0.150 s)", min(times_d)),
+            ("peak memory above the frame / the frame in float32", peak / frame_f32)]
+    if times_s:
+        figs.append(("time / SEP's (same run)", min(times_d) / min(times_s)))
+    return figs
 
 
 _MEM_CHILD = """
@@ -440,6 +483,7 @@ def artefact_section(args):
     print(f"   found {found} of {total} ({found / total:.3f}); hot pixel {by_kind[0, 0]}/{by_kind[0, 1]}, "
           f"hot pair {by_kind[1, 0]}/{by_kind[1, 1]}, track {by_kind[2, 0]}/{by_kind[2, 1]}; "
           f"spurious detections {spurious}")
+    return [("faint stars next to an artefact, found", found / total)]
 
 
 def simulate_section(args):
@@ -496,6 +540,7 @@ def main():
     ap.add_argument("--no-accuracy", action="store_true")
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--speed-repeats", type=int, default=5)
+    add_check_args(ap)
     args = ap.parse_args()
     if not args.no_sep:
         try:
@@ -503,12 +548,14 @@ def main():
         except ImportError:
             print("sep not installed: dzc only")
             args.no_sep = True
+    figs = []
     if not args.no_accuracy:
-        accuracy_section(args)
-        artefact_section(args)
+        figs += accuracy_section(args)
+        figs += artefact_section(args)
     if not args.no_speed:
-        speed_section(args)
+        figs += speed_section(args)
     simulate_section(args)
+    return check(args, CLAIMS, figs)
 
 
 if __name__ == "__main__":

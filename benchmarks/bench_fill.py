@@ -1,7 +1,7 @@
 """Benchmark: star-image filling (paper 001) — the paper's 4-parameter trajectory against the
 rigorous predictor (plate solution + encoder turn + Earth rotation), and the effect on Φ, Λ.
 
-    .venv/bin/python benchmarks/bench_fill.py [--quick]
+    .venv/bin/python benchmarks/bench_fill.py [--quick] [--check]
 
 Synthetic sessions (geometry only, no refraction): a camera with the paper's optics (f = 600 mm,
 9 µm pixels → F = 66 667 px, 3.09″/px) turning about an axis along the plumb line at
@@ -21,6 +21,7 @@ the paper's model and by the rigorous predictor.
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import time
 
@@ -31,6 +32,18 @@ from dzc.fill import fill_frame
 from dzc.plate import fit_plate
 from dzc.trajectory import EARTH_ROTATION_RATE_RAD_PER_S, axis_from_plates
 from dzc.zenith import axis_point, lonlat_deg
+
+from _claims import add_check_args, check
+
+# docs/fill.md §5 (the README's "Filling" row points there): "The paper's model stays below the
+# issue's 0.3 px ... The rigorous predictor sits at the noise floor" (filled stars 0.052–0.063 px
+# RMS, tables 1 and 3; the noise of one neighbour's position 0.071 px), and under 90 % clouds "the
+# rigorous predictor restores the session to ~1 mas" (≤ 0.0021″ from the clear sky, table 2).
+CLAIMS = {
+    "paper fill: filled-star error [px RMS]": ("<=", 0.3),
+    "rigorous fill: filled-star error [px RMS]": ("<=", 0.1),
+    "rigorous fill: session Φ, Λ·cos Φ from the clear sky [\"]": ("<=", 0.005),
+}
 
 F_PX = 600.0 / 0.009
 SCALE_ARCSEC = 206264.806 / F_PX
@@ -135,6 +148,7 @@ def table1(sizes, dts):
           f"{CLOUDY}, centroid noise {NOISE_PX} px")
     print(f"{'sensor':>10} {'dt_s':>5} {'n_fill':>6} | {'paper 1nb':>9} {'paper 2nb':>9} {'max 2nb':>8} | "
           f"{'rig 1nb':>8} {'rig 2nb':>8} {'max 2nb':>8} | {'rig 2nb, axis=plumb+5″':>22}")
+    figs = []
     for size in sizes:
         for dt in dts:
             frames, U = make_session(size, dt)
@@ -160,9 +174,13 @@ def table1(sizes, dts):
             print(f"{size[0]:>5}x{size[1]:<4} {dt:>5.0f} {nfill:>6d} | {rms(e['p1']):>9.3f} {rms(e['p2']):>9.3f} "
                   f"{e['p2'].max():>8.3f} | {rms(e['r1']):>8.3f} {rms(e['r2']):>8.3f} {e['r2'].max():>8.3f} | "
                   f"{rms(e['r2ax']):>22.3f}")
+            row = f"table 1, {size[0]}², {dt:.0f} s"
+            figs += [("paper fill: filled-star error [px RMS]", max(rms(e["p1"]), rms(e["p2"])), row),
+                     ("rigorous fill: filled-star error [px RMS]", max(rms(e["r1"]), rms(e["r2"])), row)]
     print("  RMS = root mean square of the position error length; 'max' = largest error; 1nb = "
           "the earlier neighbour only; the noise floor of one neighbour's position is "
           f"{NOISE_PX * np.sqrt(2):.3f} px (length)\n")
+    return figs
 
 
 def table2(size, dt, seed=0, cover=0.5):
@@ -183,6 +201,7 @@ def table2(size, dt, seed=0, cover=0.5):
         res[name] = (lat, lon)
     lat_c, lon_c = res["clear sky"]
     cosf = np.cos(np.radians(LAT))
+    figs, row = [], f"table 2, {size[0]}², seed {seed}, clouds {100 * cover:.0f} %"
     print(f"Table 2 — Φ, Λ of the session ({size[0]}x{size[1]}, dt {dt:.0f} s, seed {seed}); "
           f"clouds over {100 * cover:.0f}% of frames {CLOUDY} (x < {cover:.2f}·NX; "
           f"{min(len(cl[k]['ids']) for k in CLOUDY)}+ stars left); pairs containing a cloudy frame: "
@@ -198,10 +217,17 @@ def table2(size, dt, seed=0, cover=0.5):
         pphi = (lat - lat_c) * 3600
         plam = (lon - lon_c) * 3600 * cosf
         w = int(np.argmax(np.hypot(pphi, plam)))
-        fe = "" if ex is None else f"{rms(np.concatenate([fill_errors(ex[k], frames[k]) for k in CLOUDY])):.3f}"
+        fe_px = math.nan if ex is None else rms(np.concatenate([fill_errors(ex[k], frames[k]) for k in CLOUDY]))
+        fe = "" if ex is None else f"{fe_px:.3f}"
         print(f"{name:24} {dphi:>9.4f} {dlam:>13.4f} | {vphi:>13.4f} {vlam:>8.4f} | {pphi[w]:>24.4f} {plam[w]:>8.4f} | {fe:>11}")
+        if ex is not None:
+            method = "paper" if ex is paper else "rigorous"
+            figs.append((f"{method} fill: filled-star error [px RMS]", fe_px, row))
+        if ex is rig:
+            figs.append(("rigorous fill: session Φ, Λ·cos Φ from the clear sky [\"]", max(abs(vphi), abs(vlam)), row))
     print(f"  filling 3 frames took {t_paper * 1e3:.0f} ms (paper) / {t_rig * 1e3:.0f} ms (rigorous, "
           "incl. 6 neighbour plate fits)\n")
+    return figs
 
 
 def sim_frames(seed, interval_s):
@@ -242,6 +268,7 @@ def table3(seeds=(1, 2), intervals=(20.0, 40.0)):
           "affine+radial; error of the filled stars vs truth (px RMS / max)")
     print(f"{'seed':>4} {'dt_s':>5} {'n_fill':>6} | {'paper 2nb':>14} | {'rigorous 2nb':>14} | "
           f"{'rigorous, no shift':>18} | {'rigorous, no refraction':>23}")
+    figs = []
     for seed in seeds:
         for dt in intervals:
             frames, sim, cfg = sim_frames(seed, dt)
@@ -264,27 +291,32 @@ def table3(seeds=(1, 2), intervals=(20.0, 40.0)):
             e = {m: np.concatenate(v) for m, v in e.items()}
             f = {m: f"{rms(v):.3f} / {v.max():.3f}" for m, v in e.items()}
             print(f"{seed:>4} {dt:>5.0f} {n:>6d} | {f['p']:>14} | {f['r']:>14} | {f['rs']:>18} | {f['r0']:>23}")
+            row = f"table 3, seed {seed}, {dt:.0f} s"
+            figs += [("paper fill: filled-star error [px RMS]", rms(e["p"]), row),
+                     ("rigorous fill: filled-star error [px RMS]", rms(e["r"]), row)]
     print("  'no shift': without the mean offset of the common stars, the simulator's per-frame "
           "instrument wobble (0.3″ rms per axis) moves the image by F·δ ≈ 0.14 px — what a frame "
           "clouded over entirely gets\n")
+    return figs
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="one sensor size and interval")
+    add_check_args(ap)
     args = ap.parse_args(argv)
     if args.quick:
-        table1([(2048, 2048)], [40.0])
-        table2((2048, 2048), 40.0)
-        table3(seeds=(1,), intervals=(20.0,))
+        figs = table1([(2048, 2048)], [40.0])
+        figs += table2((2048, 2048), 40.0)
+        figs += table3(seeds=(1,), intervals=(20.0,))
     else:
-        table3()
-        table1([(2048, 2048), (4096, 4096)], [20.0, 40.0, 80.0])
+        figs = table3()
+        figs += table1([(2048, 2048), (4096, 4096)], [20.0, 40.0, 80.0])
         for seed in (0, 1, 2):
-            table2((4096, 4096), 40.0, seed=seed)
+            figs += table2((4096, 4096), 40.0, seed=seed)
         for seed in (0, 1):
-            table2((4096, 4096), 40.0, seed=seed, cover=0.9)
-    return 0
+            figs += table2((4096, 4096), 40.0, seed=seed, cover=0.9)
+    return check(args, CLAIMS, figs)
 
 
 if __name__ == "__main__":

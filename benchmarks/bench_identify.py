@@ -1,6 +1,6 @@
 """Benchmark of dzc.identify (and dzc.plate.fit_plate) on synthetic frames.
 
-    .venv/bin/python benchmarks/bench_identify.py [--repeat 7] [--frames 10]
+    .venv/bin/python benchmarks/bench_identify.py [--repeat 7] [--frames 10] [--check]
 
 Prints a table: per configuration (sensor, image stars, reference stars in the window, offset of
 the approximate centre in fields, spurious fraction, cloud loss) the success rate, wrong pairs,
@@ -21,8 +21,18 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 from test_identify import make_sky  # noqa: E402
 
+from _claims import add_check_args, check  # noqa: E402
+
 from dzc.identify import identify  # noqa: E402
 from dzc.plate import fit_plate  # noqa: E402
+
+# README, "Identification and plate solution": "Synthetic skies: 0 failures and 0 wrong matches in
+# 650+ cases (any rotation, both parities, 30 % spurious detections, half the stars lost, centre off
+# by up to a field, ±5 % scale)"
+CLAIMS = {
+    "frames not identified": ("==", 0),
+    "wrong pairs": ("==", 0),
+}
 
 CONFIGS = [
     # name, nx, scale "/px, image stars, refs, offset (fields), spurious, lost
@@ -38,6 +48,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--frames", type=int, default=8)
+    add_check_args(ap)
     args = ap.parse_args(argv)
     rng = np.random.default_rng(2026)
     # warm up (numba compile / cache load)
@@ -46,6 +57,7 @@ def main(argv=None) -> int:
              center_px=sky["cpx"], max_offset_rad=0.05)
     print(f"{'configuration':34s} {'N img':>6s} {'M ref':>6s} {'ok':>5s} {'wrong':>5s} "
           f"{'id best ms':>10s} {'id med ms':>10s} {'id cpu ms':>10s} {'plate ms':>8s}")
+    failed = wrong = 0
     for name, nx, scale, nimg, nref, off, spur, lost in CONFIGS:
         best, cpu, oks, wrongs, nimgs, plate_t = [], [], 0, 0, [], []
         for _ in range(args.frames):
@@ -74,7 +86,9 @@ def main(argv=None) -> int:
         print(f"{name:34s} {np.mean(nimgs):6.0f} {nref:6d} {oks:2d}/{args.frames:<2d} {wrongs:5d} "
               f"{1e3 * min(best):10.1f} {1e3 * np.median(best):10.1f} {1e3 * np.median(cpu):10.1f} "
               f"{1e3 * np.median(plate_t) if plate_t else float('nan'):8.1f}")
-    return 0
+        failed += args.frames - oks
+        wrong += wrongs
+    return check(args, CLAIMS, [("frames not identified", failed), ("wrong pairs", wrong)])
 
 
 if __name__ == "__main__":

@@ -1,6 +1,6 @@
 """Benchmark of the session simulator: seconds per frame (one core), by stage.
 
-Run: .venv/bin/python benchmarks/bench_simulate.py [--repeat N] [--catalog synthetic|default]
+Run: .venv/bin/python benchmarks/bench_simulate.py [--repeat N] [--catalog synthetic|default] [--check [--no-timing]]
 
 Target (issue 4): a 4096 x 4096 frame in <= 1.5 s on one core.  Timings are noisy on a shared
 machine: each figure is the best of --repeat renders (different frames of one session).
@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
 import tempfile
 import time
 
@@ -20,6 +21,15 @@ import numpy as np  # noqa: E402
 
 from dzc.simulate import SessionSimulator, SimConfig  # noqa: E402
 from dzc.frames import write_frame  # noqa: E402
+
+from _claims import add_check_args, check  # noqa: E402
+
+# README, "Simulator": "One 4096 × 4096 frame with ≈ 2,400 stars, 1 s exposure: 0.36 s CPU (target
+# ≤ 1.5 s); the small preset 0.12 s" (the small preset: no target, ~2.5 × the measured).
+CLAIMS = {
+    "kaf16803 frame, CPU [s]": ("<=", 1.5, "timing"),
+    "small frame, CPU [s]": ("<=", 0.3, "timing"),
+}
 
 
 def bench(preset: str, repeat: int, catalog: str | None, **kw):
@@ -47,6 +57,7 @@ def bench(preset: str, repeat: int, catalog: str | None, **kw):
 
 def main():
     ap = argparse.ArgumentParser()
+    add_check_args(ap)
     ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--catalog", default="synthetic", help="synthetic (default) or default (the embedded store)")
     args = ap.parse_args()
@@ -67,7 +78,9 @@ def main():
     print(f"\n4096 x 4096 frame: {big[7]:.2f} s wall, {big[8]:.2f} s CPU (target <= 1.5 s on one core): "
           f"{'OK' if min(big[7], big[8]) <= 1.5 else 'TOO SLOW'}")
     print("(wall times suffer from other processes on a shared machine; CPU time is the one-core cost)")
+    small = [r for r in rows if r[0] == "small"][0]
+    return check(args, CLAIMS, [("kaf16803 frame, CPU [s]", big[8]), ("small frame, CPU [s]", small[8])])
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

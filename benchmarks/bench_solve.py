@@ -1,6 +1,6 @@
 """Accuracy and speed of the whole `dzc solve` on simulated 16-frame sessions, beside SEP.
 
-    .venv/bin/python benchmarks/bench_solve.py [--preset kaf16803|small] [--dir DIR] [--workers 2]
+    .venv/bin/python benchmarks/bench_solve.py [--preset kaf16803|small] [--dir DIR] [--workers 2] [--check [--no-timing]]
 
 Simulates (once; reused when DIR already holds them) a clean session (noise-free, no image
 motion, no wobble, no tilt noise: the software's own error) and a realistic one (photon and read
@@ -24,6 +24,32 @@ import numpy as np
 from dzc.frames import read_frame_data, read_session
 from dzc.simulate import SimConfig, simulate_session
 from dzc.solve import solve_session
+
+from _claims import add_check_args, check
+
+# README, "The whole solution" (16-frame KAF-16803 sessions); a measured figure without a target is
+# checked against about 2–3 × its value:
+#   "clean (no noise, ...): the software's own error | +0.0008" | −0.0013" | 0.0005" | 0.0005" | 8"
+#   "realistic (photon + read noise, ...) | +0.062" | −0.015" | 0.062" | 0.062" | 8"
+#   "The joint adjustment ... agrees with the pair mean to 0.0002" (clean) and 0.0000" (realistic)"
+#   speed: "`dzc solve` of the 16 frames ... | 4.3 s | —", "ratio dzc solve / SEP extraction alone |
+#   0.66 | ≤ 1", "identification, per frame ... | 12–14 ms | ≤ 10 ms", "peak resident memory ... |
+#   633 MB | ≤ 2 GB" (the ratio and identification claims are the KAF-16803's: checked with it only)
+CLAIMS = {
+    "clean: |ΔΦ|, |ΔΛ·cos Φ| [\"]": ("<=", 0.004),
+    # README: σ 0.005" on the clean session = the model floor of the honest σ (issue 13)
+    "clean: σ Φ, σ Λ [\"] (kaf16803)": ("<=", 0.0075),
+    "clean: σ Φ, σ Λ [\"] (small)": ("<=", 0.015),     # not in the README: 3 × the 0.0053" measured
+    "realistic: |ΔΦ|, |ΔΛ·cos Φ| [\"]": ("<=", 0.15),
+    "realistic: σ Φ, σ Λ [\"]": ("<=", 0.15),
+    "|error| / σ (max)": ("<=", 3.0),
+    "pairs": ("==", 8),
+    "joint adjustment − pair mean [\"]": ("<=", 0.001),
+    "peak resident memory [MB]": ("<=", 2048),
+    "dzc solve of the realistic session [s] (no target: ~2.5 × 4.3 s)": ("<=", 11.0, "timing"),
+    "dzc solve / SEP extraction alone": ("<=", 1.0, "timing"),
+    "identification per frame [ms]": ("<=", 10.0, "timing"),
+}
 
 CLEAN = dict(noise_free=True, image_motion_arcsec=0.0, axis_wobble_arcsec=0.0, tilt_noise_arcsec=0.0,
              distortion_corner_px=0.0)
@@ -67,6 +93,7 @@ def main() -> int:
     ap.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
     ap.add_argument("--plate-model", default="affine+radial")
     ap.add_argument("--repeat", type=int, default=3, help="timings: best of this many runs, solve and SEP interleaved")
+    add_check_args(ap)
     args = ap.parse_args()
     base = Path(args.dir) / args.preset
     sessions = {
@@ -96,7 +123,7 @@ def main() -> int:
         t = time.perf_counter()
         solve_session(base / "realistic", workers=args.workers, plate_model=args.plate_model)
         walls.append(time.perf_counter() - t)
-    t_sep = min(seps)
+    t_sep = min(seps, default=math.nan)   # --repeat 0: no SEP timing
     peak_mb = max(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss) / 1024
     print(f"\n## dzc solve, 16-frame {args.preset} sessions ({args.plate_model}, {args.workers} workers)\n")
     print("| session | dPhi [\"] | dLambda cos Phi [\"] | sigma Phi [\"] | sigma Lambda [\"] | pairs | |err|/sigma (max) | solve wall [s] | identify [ms/frame] | extract [ms/frame, CPU] |")
@@ -116,7 +143,17 @@ def main() -> int:
           f"(all: {', '.join(f'{w:.2f}' for w in seps)})")
     print(f"dzc solve (read + extract + identify + solve, {args.workers} workers) / SEP extraction alone: {wall_real / t_sep:.2f}")
     print(f"peak resident memory of this process or one worker: {peak_mb:.0f} MB")
-    return 0
+    figs = []
+    for name, dlat, dlon, sl, so, npair, wall, idt, ext in rows:
+        sig = f"{name}: σ Φ, σ Λ [\"]" + (f" ({args.preset})" if name == "clean" else "")
+        figs += [(f"{name}: |ΔΦ|, |ΔΛ·cos Φ| [\"]", max(abs(dlat), abs(dlon))), (sig, max(sl, so)),
+                 ("|error| / σ (max)", max(abs(dlat) / sl, abs(dlon) / so), name), ("pairs", npair, name)]
+    figs += [("joint adjustment − pair mean [\"]", max(abs(ml), abs(mo)), name) for name, *_, ml, mo in joint_rows]
+    figs += [("peak resident memory [MB]", peak_mb),
+             ("dzc solve of the realistic session [s] (no target: ~2.5 × 4.3 s)", wall_real)]
+    if args.preset == "kaf16803":
+        figs += [("dzc solve / SEP extraction alone", wall_real / t_sep), ("identification per frame [ms]", rows[1][7])]
+    return check(args, CLAIMS, figs)
 
 
 if __name__ == "__main__":

@@ -1,0 +1,39 @@
+"""The README's figures are checks (issue 15): the fast subset of ``make check-claims``.
+
+Each benchmark below runs as a subprocess with small arguments (few frames, seeds, one preset)
+and ``--check --no-timing``: it compares its figures with the README's (the CLAIMS dict at the
+top of the script) and exits 1, one ``CHECK FAILED:`` line per figure missed.  Timing claims are
+left out (the machine is shared); ``make check-claims`` runs every benchmark in full, timings
+included.  Only benchmarks whose README figures are met and that run in seconds are here.
+"""
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+# benchmark script and its small arguments ({tmp}: the test's own folder, no stale sessions)
+FAST = {
+    "identify": ["bench_identify.py", "--repeat", "1", "--frames", "2"],
+    "fill": ["bench_fill.py", "--quick"],
+    "catalog": ["bench_catalog.py"],
+    "extract": ["bench_extract.py", "--quick", "--no-sep", "--no-speed"],
+    "solve": ["bench_solve.py", "--preset", "small", "--repeat", "0", "--dir", "{tmp}"],
+    "clouds": ["bench_clouds.py", "--seeds", "1", "--dir", "{tmp}"],
+}
+
+
+@pytest.mark.parametrize("name", list(FAST))
+def test_benchmark_meets_the_readme(name, tmp_path):
+    script, *args = FAST[name]
+    cmd = [sys.executable, f"benchmarks/{script}", "--check", "--no-timing",
+           *(a.format(tmp=tmp_path) for a in args)]
+    p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=280)
+    lines = p.stdout.splitlines()
+    report = "\n".join([ln for ln in lines if ln.startswith("CHECK")] or lines[-30:] + p.stderr.splitlines()[-30:])
+    assert p.returncode == 0, f"{' '.join(cmd)} exited {p.returncode}:\n{report}"
+    assert any(ln.startswith("CHECK OK:") for ln in lines), report
