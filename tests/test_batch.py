@@ -677,8 +677,11 @@ def test_cli_ctrl_c_stops_quietly(tmp_path):
         make_fake_session(root / f"s{i}", ctl={"hold": "never"})  # still running at the Ctrl-C
     db = tmp_path / "db.sqlite"
     script = INTERRUPT_SCRIPT.format(testdir=str(Path(__file__).parent), root=str(root), db=str(db))
+    # SIGINT as a terminal would deliver it, even when this test runs in a background job (which
+    # inherits SIGINT ignored, so that Python would install no KeyboardInterrupt handler)
     p = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                         text=True, start_new_session=True)
+                         text=True, start_new_session=True,
+                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     def stored_or_exited():
         if p.poll() is not None:
             return True

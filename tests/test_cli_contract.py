@@ -180,8 +180,11 @@ def test_watch_ctrl_c_without_idle_exits_130_with_one_line(tmp_path):
     ``internal error: TypeError`` (the summary formatted --idle, which is None)."""
     live = tmp_path / "live"
     live.mkdir()
+    # SIGINT's default disposition in the child: a test run in a background job inherits SIGINT
+    # ignored, and Python then installs no KeyboardInterrupt handler (the signal would do nothing)
     p = subprocess.Popen([sys.executable, "-m", "dzc", "watch", str(live), "--poll", "0.1"],
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         first = p.stderr.readline()          # "watching DIR ...": it is set up and polling
         assert first.startswith("watching "), first
