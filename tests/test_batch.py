@@ -1040,3 +1040,46 @@ def test_cli_batch_default_local_cluster_end_to_end(tmp_path, survey, capsys):
         pids = {int(r["worker"].rsplit(":", 1)[1]) for r in s.sessions()}
     assert pids and os.getpid() not in pids     # solved in worker processes, not in the client
     assert wait_until(lambda: not any(psutil.pid_exists(p) for p in pids), 60), "workers left running"
+
+
+def test_linked_night_keeps_its_station(tmp_path):
+    """ROOT/STATION_A/night1 -> a folder elsewhere: found once, under its station's name."""
+    from dzc.batch import find_sessions, station_name
+
+    archive = tmp_path / "archive" / "n1"
+    archive.mkdir(parents=True)
+    (archive / "f.fits").write_bytes(b"")
+    root = tmp_path / "survey"
+    (root / "STATION_A").mkdir(parents=True)
+    (root / "STATION_A" / "night1").symlink_to(archive, target_is_directory=True)
+    (root / "STATION_B" / "night2").mkdir(parents=True)
+    (root / "STATION_B" / "night2" / "f.fits").write_bytes(b"")
+    found = find_sessions(root)
+    assert [p.relative_to(root.resolve()).as_posix() for p in found] == ["STATION_A/night1", "STATION_B/night2"]
+    assert [station_name(p, root) for p in found] == ["STATION_A", "STATION_B"]
+
+
+def test_lease_keeper_retries_after_a_failed_renewal(tmp_path, monkeypatch):
+    """One failed renewal (the database locked) used to end the keeper thread for the run: its
+    claims then lapsed and another run could solve the same sessions at the same time."""
+    import threading
+
+    from dzc import db as dzcdb
+    from dzc.batch import _LeaseKeeper
+
+    calls, second = [], threading.Event()
+    real = dzcdb.StationDB.renew_leases
+
+    def flaky(self, owner, lease_s=dzcdb.LEASE_S):
+        calls.append(owner)
+        if len(calls) == 1:
+            raise dzcdb.DzcError("cannot write the station database (database is locked)")
+        second.set()
+        return real(self, owner, lease_s)
+
+    monkeypatch.setattr(dzcdb.StationDB, "renew_leases", flaky)
+    f = tmp_path / "st.sqlite"
+    dzcdb.StationDB(f).close()
+    with _LeaseKeeper(f, "me", lease_s=0.25):
+        assert second.wait(30), calls
+    assert len(calls) >= 2

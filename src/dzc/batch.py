@@ -96,9 +96,13 @@ def find_sessions(root: str | os.PathLike) -> list[Path]:
     if not root.is_dir():
         raise DzcError("not a folder (dzc batch wants the root folder of the sessions)", path=root)
     found = set()
-    for d in iter_sessions(root):
-        if not any(part.startswith(".") for part in d.relative_to(root).parts):
-            found.add(d.resolve())
+    base = root.resolve()
+    for d in iter_sessions(root):     # each real folder once, by the path it was reached on
+        rel = d.relative_to(root)
+        if not any(part.startswith(".") for part in rel.parts):
+            # the root resolved, the path below it as walked: a night linked into the survey
+            # keeps its station (ROOT/STATION/night -> elsewhere) instead of the link's target
+            found.add(base / rel)
     return sorted(found)
 
 
@@ -195,12 +199,14 @@ def station_name(session_dir: str | os.PathLike, root: str | os.PathLike) -> str
     per station); ``ROOT`` itself being the session → the name of ``ROOT``.
     (A ``"station"`` string in the result dictionary, if the solver gives one, wins.)
     """
-    s, r = Path(session_dir).resolve(), Path(root).resolve()
-    try:
-        rel = s.relative_to(r)
-    except ValueError:
-        return s.name
-    return rel.parts[0] if rel.parts else r.name
+    r = Path(root).resolve()
+    for s in (Path(os.path.abspath(session_dir)), Path(session_dir).resolve()):   # as walked, then real
+        try:
+            rel = s.relative_to(r)
+        except ValueError:
+            continue
+        return rel.parts[0] if rel.parts else r.name
+    return Path(session_dir).name
 
 
 def _fmt(v, spec: str) -> str:
@@ -434,13 +440,21 @@ class _LeaseKeeper:
         self._thread = threading.Thread(target=self._run, name="dzc-batch-leases", daemon=True)
 
     def _run(self) -> None:
+        """Renew until stopped; a failed renewal (the database locked or briefly unreachable) is
+        retried at the next tick, so one error does not let the claims lapse for the rest of
+        the run (another run would then solve the same sessions at the same time)."""
         from .db import StationDB
-        try:
-            with StationDB(self.db) as sdb:
-                while not self._stop.wait(self.lease_s / 5):
+
+        warned = False
+        while not self._stop.wait(self.lease_s / 5):
+            try:
+                with StationDB(self.db) as sdb:
                     sdb.renew_leases(self.owner, self.lease_s)
-        except Exception as exc:  # the claims then expire early: another run may redo sessions
-            log.warning(f"batch: cannot renew the claims of this run in {self.db} ({exc})")
+                warned = False
+            except Exception as exc:
+                if not warned:
+                    log.warning(f"batch: cannot renew the claims of this run in {self.db} ({exc}); retrying")
+                    warned = True
 
     def __enter__(self) -> "_LeaseKeeper":
         self._thread.start()
@@ -805,7 +819,15 @@ def _claim_all(sdb, sessions, *, root, settings, sh, checksum, owner, lease_s, f
             ck = inputs_checksum(s, checksum)
         except DzcError as exc:  # vanished or unreadable since find_sessions
             out = {"path": str(s), "status": "failed", "error": str(exc)}
-            sdb.record_session(_record_from(out, root, settings, sh, checksum, "unreadable"))
+            # a passing problem (a network disk, frames being copied) must not replace an earlier
+            # result of the session, nor a row another live run is about to write
+            known = sdb.conn.execute("SELECT 1 FROM sessions WHERE path = ? AND settings_hash = ?",
+                                     (str(s), sh)).fetchone()
+            held = [c for c in sdb.leases(live=True) if c["path"] == str(s) and c["settings_hash"] == sh]
+            if known is None and not held:
+                sdb.record_session(_record_from(out, root, settings, sh, checksum, "unreadable"))
+            else:
+                log.warning("batch: %s is unreadable now (%s); its row in the database is kept", s, exc)
             summary.failed += 1
             summary.sessions.append({"path": str(s), "status": "failed", "error": str(exc)})
             prog.update(summary, f"FAILED {exc}", failed=True)

@@ -40,6 +40,7 @@ import contextlib
 import csv
 import io
 import json
+import logging
 import math
 import os
 import sqlite3
@@ -49,6 +50,8 @@ from pathlib import Path
 from typing import Any, Callable, Iterable
 
 from .errors import DzcError
+
+log = logging.getLogger("dzc")
 
 #: version of the schema written by this module; a file with a newer version is refused
 SCHEMA_VERSION = 3
@@ -362,7 +365,10 @@ class StationDB:
     def _transaction(self):
         """One write transaction (BEGIN IMMEDIATE: the write lock at once); rolled back on any error."""
         c = self.conn
-        c.execute("BEGIN IMMEDIATE")
+        try:
+            c.execute("BEGIN IMMEDIATE")
+        except sqlite3.OperationalError as exc:   # locked beyond the busy timeout, read-only, gone
+            raise DzcError(f"cannot write the station database ({exc})", self.path) from None
         try:
             yield c
             c.execute("COMMIT")
@@ -493,6 +499,12 @@ class StationDB:
         if rec.status == "ok" and not isinstance(res, dict):
             raise ValueError("an ok session needs its result dictionary")
         with self._transaction():
+            if lease_owner is not None:
+                row = self.conn.execute("SELECT owner FROM leases WHERE path = ? AND settings_hash = ?",
+                                        (rec.path, rec.settings_hash)).fetchone()
+                if row is not None and row[0] != lease_owner:   # our claim expired and was taken over
+                    log.warning("batch: %s was claimed by another run (%s) while this one solved it: "
+                                "both results are the same inputs; the later write stands", rec.path, row[0])
             sid = self._write(rec, res)
             if lease_owner is not None:
                 self.conn.execute("DELETE FROM leases WHERE path = ? AND settings_hash = ? AND owner = ?",
