@@ -101,7 +101,7 @@ def check_output(path: str | os.PathLike | None, *, option: str, inputs=(), fold
                           "dzc does not write results under frame names; choose another name", shown)
     if fits:
         for inp in ins:
-            if inp.is_dir() and out.absolute().parent == inp.absolute():
+            if inp.is_dir() and out.resolve().parent == inp.resolve():
                 raise OutputError(f"{option} lies in the session folder {inp} as a frame name: it would be read as "
                                   "a frame of the session next time; write it elsewhere", shown)
     if out.exists():

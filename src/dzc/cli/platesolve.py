@@ -289,13 +289,13 @@ def write_wcs_frame(out, data, header, plate) -> Path:
 
 # --------------------------------------------------------------------------- CLI
 
-def _check_output(out, frame=None) -> None:
+def _check_output(out, frame=None, catalog=None) -> None:
     """--write-wcs is a FITS file (the frame with its WCS): not the input, not in the input's
     folder (it would be read as a frame of that session), and an existing FITS file there is
     replaced only if ``dzc platesolve`` wrote it (DZCPLATE in its header)."""
     from .._io import check_output, is_fits_file
 
-    inputs = [frame, Path(frame).parent] if frame is not None else []
+    inputs = ([frame, Path(frame).parent] if frame is not None else []) + ([catalog] if catalog else [])
     out = check_output(out, option="--write-wcs", inputs=inputs, fits=True, create=False)
     if is_fits_file(out):
         from astropy.io import fits
@@ -310,7 +310,7 @@ def _check_output(out, frame=None) -> None:
 
 def run(args) -> int:
     if args.write_wcs:  # fail before the work, not after it
-        _check_output(args.write_wcs, args.frame)
+        _check_output(args.write_wcs, args.frame, args.catalog)
     result, plate, header, data = platesolve(
         args.frame, args.ra, args.dec, fov_deg=args.fov_deg, max_offset_deg=args.max_offset_deg,
         catalog=args.catalog, plate_model=args.plate_model, epoch_jyear=args.epoch_jyear)

@@ -131,12 +131,21 @@ def summary_lines(d: dict) -> list[str]:
     ]
 
 
+#: the options that name input files or folders (besides the frames): no output may be one of them
+INPUT_OPTIONS = ("catalog", "eop", "calib", "dark", "flat", "bias", "bad_pixels", "study")
+
+
+def option_inputs(args) -> list[str]:
+    """The input files and folders named by options (``--catalog``, ``--eop``, ``--calib``, …)."""
+    return [str(v) for k in INPUT_OPTIONS if (v := getattr(args, k, None))]
+
+
 def check_solve_outputs(args) -> None:
     """Refuse, before any work, outputs that are inputs, frame names or not writable (the
     result of every part: ``result.json``, ``result-2.json``, …)."""
     from .._io import check_output
 
-    inputs = list(args.frames)
+    inputs = list(args.frames) + option_inputs(args)
     check_output(args.out, option="--out", inputs=inputs)
     check_output(part_path(args.out, 2, 2), option="--out", inputs=inputs)   # the name of a second part
     check_output(args.identified_csv, option="--identified-csv", inputs=inputs, folder=True)

@@ -27,8 +27,9 @@ def run(args) -> int:
 
     from .._io import check_output
 
-    check_output(args.json, option="--json", inputs=[args.session])
-    check_output(args.plot, option="--plot", inputs=[args.session], create=False)
+    inputs = [args.session] + ([args.catalog] if args.catalog else [])
+    check_output(args.json, option="--json", inputs=inputs)
+    check_output(args.plot, option="--plot", inputs=inputs, create=False)
     with terminal_progress("offsets", quiet=getattr(args, "quiet", False)) as bar:
         st = approx_position_study(args.session, max_offset_deg=args.max_offset_deg, step_deg=args.step, frame=args.frame,
                                    catalog=args.catalog, reference=tuple(args.reference) if args.reference else None,

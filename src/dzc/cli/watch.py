@@ -97,8 +97,13 @@ def run(args) -> int:
     out = Path(args.out) if args.out else Path(args.directory) / "result.json"
     from .._io import check_output
 
-    check_output(out, option="--out", inputs=[args.directory])
-    check_output(args.report, option="--report", inputs=[args.directory])
+    from .solve import option_inputs
+
+    inputs = [args.directory] + option_inputs(args)
+    check_output(out, option="--out", inputs=inputs)
+    check_output(args.report, option="--report", inputs=inputs)
+    if args.report and Path(args.report).absolute() == out.absolute():
+        raise DzcError("--report and --out are the same file", args.report)
     log.info("watching %s (poll %gs%s); result -> %s; Ctrl-C to stop", args.directory, args.poll,
              f", stop after {args.idle:g}s idle" if args.idle else "", out)
     try:
