@@ -99,6 +99,8 @@ def test_sexagesimal(value, expected):
     ("34 60", None, "< 60"),
     ("34 18 61.5", None, "< 60"),
     ("34d18m57.6S", None, "ambiguous"),          # seconds mark or hemisphere?
+    ("34 18'57.6s", None, "ambiguous"),          # (was read as south)
+    ("34°18′57.6s", None, "ambiguous"),
     ("34.5 18", None, "last field"),
     ("34°:18", None, "not an angle"),
     ("34 18:", None, "not an angle"),
@@ -608,3 +610,35 @@ def test_iter_sessions_follows_links_once_and_skips_hidden_folders(tmp_path):
     (tmp_path / "b" / "loop").symlink_to(tmp_path / "b", target_is_directory=True)
     found = [p.relative_to(tmp_path).as_posix() for p in iter_sessions(tmp_path)]
     assert found == ["a", "b/c", "linked"]
+
+
+def test_gzip_compressed_frame_is_read(tmp_path):
+    """A gzip-compressed file named .fits (astropy reads it transparently) is not 'truncated'
+    (its size on disk is of the compressed stream)."""
+    import gzip
+
+    from dzc.frames import make_header, read_frame_data, read_frame_info, write_frame
+
+    h = make_header(date_obs="2026-03-01T14:10:00", exptime_s=1.0, focal_length_mm=600.0, pixel_size_x_um=9.0,
+                    site_lat_deg=34.3, site_lon_deg=109.1, site_height_m=400.0, rotation_deg=0.0,
+                    tilt_x_arcsec=0.0, tilt_y_arcsec=0.0)
+    plain = tmp_path / "plain.fits"
+    data = (np.arange(64 * 64) % 500).reshape(64, 64).astype(np.uint16)
+    write_frame(plain, data, h)
+    gz = tmp_path / "gz.fits"
+    gz.write_bytes(gzip.compress(plain.read_bytes()))
+    assert gz.stat().st_size < plain.stat().st_size
+    info = read_frame_info(gz)
+    assert info.naxis1 == 64 and np.array_equal(read_frame_data(gz, info), data)
+
+
+def test_real_leap_second_with_a_long_fraction():
+    """23:59:60.9999 of a real leap second is accepted (the check read the time back rounded to
+    milliseconds, 00:00:00.000, and refused it); a false one is still refused."""
+    from dzc.errors import FrameError
+    from dzc.frames import _time
+
+    t = _time({"DATE-OBS": "2016-12-31T23:59:60.9999"}, "DATE-OBS", None)
+    assert abs((t - _time({"DATE-OBS": "2016-12-31T23:59:60"}, "DATE-OBS", None)).sec - 0.9999) < 1e-6
+    with pytest.raises(FrameError, match="no leap second"):
+        _time({"DATE-OBS": "2016-12-30T23:59:60.9999"}, "DATE-OBS", None)

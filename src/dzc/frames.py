@@ -172,6 +172,7 @@ def _parse_sexagesimal(text: str, value, keyword: str, path, kind: str | None) -
         i = skip_ws(i + 1)
     fields: list[str] = []
     letter_marks: list[str] = []   # the d/m letter marks used before the seconds
+    symbol_marks: list[str] = []   # the ° ' ′ marks used before the seconds
     for k in range(3):
         m = _FIELD.match(s, i)
         if m is None:
@@ -184,8 +185,13 @@ def _parse_sexagesimal(text: str, value, keyword: str, path, kind: str | None) -
         elif i < n and s[i] in (_DEG_MARKS, _MIN_MARKS, _SEC_MARKS)[k]:
             mark = s[i]
             if k == 2 and mark in "sS":
+                if symbol_marks and not letter_marks:
+                    # 34°18'57.6s: a seconds mark in letters after symbol marks, or the hemisphere?
+                    raise FrameError(f"{keyword} = {value!r} is ambiguous: is the final {mark!r} the seconds mark or "
+                                     f"the hemisphere? Write the seconds mark ″ (or \") and the hemisphere apart "
+                                     f"('34°18′57.6″ S')", path)
                 if not letter_marks:
-                    mark = None            # no d/m marks: an attached S is the hemisphere
+                    mark = None            # no marks at all: an attached S is the hemisphere
                 elif any(c.isupper() != mark.isupper() for c in letter_marks):
                     raise FrameError(f"{keyword} = {value!r} is ambiguous: is the final {mark!r} the seconds mark or the "
                                      f"hemisphere? Write the marks in one case and the hemisphere apart "
@@ -194,6 +200,8 @@ def _parse_sexagesimal(text: str, value, keyword: str, path, kind: str | None) -
             i += len(mark)
             if mark in "dDmM":
                 letter_marks.append(mark)
+            elif k < 2:
+                symbol_marks.append(mark)
         j = skip_ws(i)
         colon = j < n and s[j] == ":"
         if colon:
@@ -318,7 +326,12 @@ def _time(header, key, path) -> Time:
             t = Time(iso, format="isot", scale="utc")
     except Exception:   # noqa: BLE001 - ERFA's "bad day", "bad hour", ...
         raise FrameError(f"header keyword {key} = {val!r} is not a valid date and time of day", path) from None
-    if int(ss) >= 60 and (int(ss) > 60 or t.isot[11:19] != f"{hh}:{mm}:60"):   # astropy rolls such over
+    # astropy rolls a false leap second over to the next minute: the date-time read back (to the
+    # whole second, not rounded: 23:59:60.9999 must stay in second 60) tells
+    if int(ss) >= 60:
+        back = t.ymdhms
+        whole = f"{int(back['hour']):02d}:{int(back['minute']):02d}:{int(back['second']):02d}"
+    if int(ss) >= 60 and (int(ss) > 60 or whole != f"{hh}:{mm}:60"):
         raise FrameError(f"header keyword {key} = {val!r} is not a valid date and time of day "
                          f"({hh}:{mm}:{ss} is no leap second)", path)
     if osign is not None and (int(oh) != 0 or int(om or 0) != 0):
@@ -448,7 +461,7 @@ class _Opened:
             self.size = path.stat().st_size
             if self.size == 0:
                 raise FrameError("empty file (0 bytes)", path)
-            if self.size < 2880:
+            if self.size < 2880 and not _is_compressed_file(path):
                 raise FrameError(f"not a FITS file: {self.size} bytes, less than one FITS header block (2880 bytes)", path)
             self._fh = open(path, "rb")
             self._hdul = fits.open(self._fh, memmap=self.memmap, do_not_scale_image_data=True, lazy_load_hdus=True)
@@ -478,6 +491,16 @@ class _Opened:
         return False
 
 
+def _is_compressed_file(path) -> bool:
+    """A whole-file compressed FITS (gzip, bzip2, zip), which astropy reads transparently."""
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(4)
+    except OSError:
+        return False
+    return head[:2] == b"\x1f\x8b" or head[:3] == b"BZh" or head == b"PK\x03\x04"
+
+
 def _check_pixels(hdu, path, size: int) -> None:
     """Refuse an image HDU whose pixel type is not a FITS one or whose data the file does not
     hold in full (a truncated file)."""
@@ -485,6 +508,8 @@ def _check_pixels(hdu, path, size: int) -> None:
     bitpix = hdr.get("BITPIX")
     if isinstance(bitpix, bool) or bitpix not in FITS_BITPIX:
         raise FrameError(f"BITPIX = {bitpix!r} is not a FITS pixel type ({', '.join(map(str, FITS_BITPIX))})", path)
+    if _is_compressed_file(path):   # gzip/bzip2/zip: the sizes are of the decompressed stream
+        return
     loc = (hdu.fileinfo() or {}).get("datLoc")
     if loc is None:
         return
