@@ -12,34 +12,11 @@ from astropy.wcs import WCS
 
 from dzc.errors import SolveError
 from dzc.plate import RAD2ARCSEC, fit_plate
+from sphere import angle as _angle, east_north as _east_north, radec as _radec, vec as _vec  # written apart from dzc
 
 SHAPE = (600, 800)  # (ny, nx)
 CPX = np.array([(SHAPE[1] - 1) / 2, (SHAPE[0] - 1) / 2])
 S = math.radians(20.0 / 3600)  # 20"/px
-
-
-def _vec(ra_deg, dec_deg):
-    """Unit vectors (…, 3) of RA/Dec (deg): (cos δ cos α, cos δ sin α, sin δ)."""
-    a, d = np.radians(ra_deg), np.radians(dec_deg)
-    return np.stack([np.cos(d) * np.cos(a), np.cos(d) * np.sin(a), np.sin(d)], axis=-1)
-
-
-def _radec(v):
-    v = np.asarray(v, float)
-    return (np.degrees(np.arctan2(v[..., 1], v[..., 0])) % 360.0,
-            np.degrees(np.arctan2(v[..., 2], np.hypot(v[..., 0], v[..., 1]))))
-
-
-def _east_north(v):
-    """Unit vectors towards increasing RA (east) and Dec (north) at the direction v."""
-    ra, dec = (np.radians(x) for x in _radec(v))
-    return (np.array([-math.sin(ra), math.cos(ra), 0.0]),
-            np.array([-math.sin(dec) * math.cos(ra), -math.sin(dec) * math.sin(ra), math.cos(dec)]))
-
-
-def _angle(a, b):
-    """Angle (rad) between unit vectors (…, 3)."""
-    return np.arctan2(np.linalg.norm(np.cross(a, b), axis=-1), np.sum(np.asarray(a) * b, axis=-1))
 
 
 def _tan_wcs(center, cd_rad, crpix0):
