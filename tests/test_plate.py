@@ -1,7 +1,7 @@
 """Plate solution (dzc.plate): exact recovery, robust fitting, conventions, WCS, errors.
 
 The star directions are made with astropy.wcs (a TAN projection with a CD matrix) and closed-form
-sphere geometry written here, not with dzc.plate's own gnomonic projection, so a mistake shared
+sphere geometry (tests/sphere.py), not with dzc.plate's own gnomonic projection, so a mistake shared
 by the projection and the fit would show."""
 import math
 import zlib
