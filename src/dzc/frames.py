@@ -330,10 +330,9 @@ def _time(header, key, path) -> Time:
     # whole second, not rounded: 23:59:60.9999 must stay in second 60) tells
     if int(ss) >= 60:
         back = t.ymdhms
-        whole = f"{int(back['hour']):02d}:{int(back['minute']):02d}:{int(back['second']):02d}"
-    if int(ss) >= 60 and (int(ss) > 60 or whole != f"{hh}:{mm}:60"):
-        raise FrameError(f"header keyword {key} = {val!r} is not a valid date and time of day "
-                         f"({hh}:{mm}:{ss} is no leap second)", path)
+        if int(ss) > 60 or (int(back["hour"]), int(back["minute"]), int(back["second"])) != (int(hh), int(mm), 60):
+            raise FrameError(f"header keyword {key} = {val!r} is not a valid date and time of day "
+                             f"({hh}:{mm}:{ss} is no leap second)", path)
     if osign is not None and (int(oh) != 0 or int(om or 0) != 0):
         from astropy import units as u
 
@@ -444,6 +443,7 @@ class _Opened:
         self.memmap = memmap
         self.caught: list = []
         self.size = 0
+        self.compressed = False   # a whole-file compressed FITS: sizes are of the decompressed stream
         self._fh = self._hdul = None
 
     def __enter__(self):
@@ -461,9 +461,11 @@ class _Opened:
             self.size = path.stat().st_size
             if self.size == 0:
                 raise FrameError("empty file (0 bytes)", path)
-            if self.size < 2880 and not _is_compressed_file(path):
-                raise FrameError(f"not a FITS file: {self.size} bytes, less than one FITS header block (2880 bytes)", path)
             self._fh = open(path, "rb")
+            self.compressed = _is_compressed_magic(self._fh.read(4))
+            self._fh.seek(0)
+            if self.size < 2880 and not self.compressed:
+                raise FrameError(f"not a FITS file: {self.size} bytes, less than one FITS header block (2880 bytes)", path)
             self._hdul = fits.open(self._fh, memmap=self.memmap, do_not_scale_image_data=True, lazy_load_hdus=True)
         except FrameError:
             self._close()
@@ -490,25 +492,31 @@ class _Opened:
         self._close()
         return False
 
-
-def _is_compressed_file(path) -> bool:
-    """A whole-file compressed FITS (gzip, bzip2, zip), which astropy reads transparently."""
-    try:
-        with open(path, "rb") as fh:
-            head = fh.read(4)
-    except OSError:
-        return False
-    return head[:2] == b"\x1f\x8b" or head[:3] == b"BZh" or head == b"PK\x03\x04"
+    @property
+    def disk_size(self) -> int | None:
+        """The file's size, to check the data the header announces against; None for a
+        compressed file (its size is not the data's)."""
+        return None if self.compressed else self.size
 
 
-def _check_pixels(hdu, path, size: int) -> None:
-    """Refuse an image HDU whose pixel type is not a FITS one or whose data the file does not
-    hold in full (a truncated file)."""
-    hdr = hdu.header
-    bitpix = hdr.get("BITPIX")
+def _is_compressed_magic(head: bytes) -> bool:
+    """The first bytes of a whole-file compressed FITS (gzip, bzip2, zip), which astropy reads
+    transparently."""
+    return head[:2] == b"\x1f\x8b" or head[:3] == b"BZh" or head[:4] == b"PK\x03\x04"
+
+
+def _check_bitpix(bitpix, path) -> None:
     if isinstance(bitpix, bool) or bitpix not in FITS_BITPIX:
         raise FrameError(f"BITPIX = {bitpix!r} is not a FITS pixel type ({', '.join(map(str, FITS_BITPIX))})", path)
-    if _is_compressed_file(path):   # gzip/bzip2/zip: the sizes are of the decompressed stream
+
+
+def _check_pixels(hdu, path, size: int | None) -> None:
+    """Refuse an image HDU whose pixel type is not a FITS one or whose data the file does not
+    hold in full (a truncated file; ``size`` None: a compressed file, not checked)."""
+    hdr = hdu.header
+    bitpix = hdr.get("BITPIX")
+    _check_bitpix(bitpix, path)
+    if size is None:
         return
     loc = (hdu.fileinfo() or {}).get("datLoc")
     if loc is None:
@@ -544,8 +552,8 @@ def frame_info_from_header(header: fits.Header, path, hdu_index: int = 0) -> Fra
     if n1 < 2 or n2 < 2:
         raise FrameError(f"image is {n1} x {n2} pixels: too small", path)
     bitpix = header.get("ZBITPIX", header.get("BITPIX"))
-    if bitpix is not None and (isinstance(bitpix, bool) or bitpix not in FITS_BITPIX):
-        raise FrameError(f"BITPIX = {bitpix!r} is not a FITS pixel type ({', '.join(map(str, FITS_BITPIX))})", path)
+    if bitpix is not None:
+        _check_bitpix(bitpix, path)
     _number(header, "BZERO", path, required=False)
     if _number(header, "BSCALE", path, required=False, default=1.0) == 0.0:
         raise FrameError("header keyword BSCALE = 0: every pixel would read 0", path)
@@ -608,7 +616,7 @@ def read_frame_info(path) -> FrameInfo:
                     if card.keyword and card.keyword not in header and card.keyword not in ("SIMPLE", "EXTEND", "NAXIS", "BITPIX", "COMMENT", "HISTORY", ""):
                         header[card.keyword] = card.value
             info = frame_info_from_header(header, path, idx)
-            _check_pixels(hdu, path, opened.size)
+            _check_pixels(hdu, path, opened.disk_size)
         except FrameError:
             raise
         except Exception as exc:  # noqa: BLE001 - truncated / corrupt: astropy's reason, on one line
@@ -628,14 +636,14 @@ def read_frame_data(path, info: FrameInfo | None = None) -> np.ndarray:
     opened = _Opened(path, memmap=True)   # the pixels are converted straight from the mapped file
     with opened as hdul:
         try:
-            return _pixels(hdul, info, path, opened.size)
+            return _pixels(hdul, info, path, opened.disk_size)
         except FrameError:
             raise
         except Exception as exc:  # noqa: BLE001 - whatever astropy or numpy make of damaged data
             raise FrameError(f"cannot read the image data ({_reason(exc, opened.caught)})", path) from None
 
 
-def _pixels(hdul, info: FrameInfo | None, path, size: int) -> np.ndarray:
+def _pixels(hdul, info: FrameInfo | None, path, size: int | None) -> np.ndarray:
     idx = info.hdu_index if info is not None else _image_hdu(hdul, path)
     hdu = hdul[idx]
     _check_pixels(hdu, path, size)
