@@ -18,7 +18,8 @@ from pathlib import Path
 
 from .errors import DzcError
 
-#: the suffixes of frame files (the same as :data:`dzc.frames.FRAME_SUFFIXES`)
+#: file name endings recognised as frames when a folder is given (any case; also
+#: :data:`dzc.frames.FRAME_SUFFIXES`), and refused as names of dzc's other outputs
 FRAME_SUFFIXES = (".fits", ".fit", ".fts", ".fits.fz", ".fz")
 
 

@@ -54,6 +54,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Callable
 
+from . import _io
 from .errors import DzcError, SessionError
 
 log = logging.getLogger("dzc.batch")
@@ -61,7 +62,7 @@ log = logging.getLogger("dzc.batch")
 #: checksum methods of :func:`inputs_checksum`
 CHECKSUM_METHODS = ("stat", "content")
 #: how the frame files of a session are named, for messages (dzc.frames.FRAME_SUFFIXES decides)
-FRAMES_GLOB = "*.fits, *.fit, *.fts, *.fits.fz or *.fz"
+FRAMES_GLOB = ", ".join(f"*{suffix}" for suffix in _io.FRAME_SUFFIXES)
 #: seconds to wait for the Dask client and local cluster to close after a Ctrl-C
 INTERRUPT_CLOSE_TIMEOUT_S = 3.0
 
@@ -95,15 +96,11 @@ def find_sessions(root: str | os.PathLike) -> list[Path]:
         raise DzcError("no such folder", path=root)
     if not root.is_dir():
         raise DzcError("not a folder (dzc batch wants the root folder of the sessions)", path=root)
-    found = set()
+    # each real folder once, by the path it was reached on (hidden folders are not entered): the
+    # root resolved, the path below it as walked, so a night linked into the survey keeps its
+    # station (ROOT/STATION/night -> elsewhere) instead of the link target's name
     base = root.resolve()
-    for d in iter_sessions(root):     # each real folder once, by the path it was reached on
-        rel = d.relative_to(root)
-        if not any(part.startswith(".") for part in rel.parts):
-            # the root resolved, the path below it as walked: a night linked into the survey
-            # keeps its station (ROOT/STATION/night -> elsewhere) instead of the link's target
-            found.add(base / rel)
-    return sorted(found)
+    return sorted({base / d.relative_to(root) for d in iter_sessions(root)})
 
 
 def inputs_checksum(session_dir: str | os.PathLike, method: str = "stat") -> str:

@@ -1171,9 +1171,7 @@ def _defect_rows(arr, g: _Grid, my, mx) -> np.ndarray:
     ly, lx = np.nonzero(lab)
     ids = lab[ly, lx]
     yy, xx = ly + y0, lx + x0
-    iy = np.clip(np.searchsorted(g.ycent, yy), 0, len(g.ycent) - 1)
-    ix = np.clip(np.searchsorted(g.xcent, xx), 0, len(g.xcent) - 1)
-    val = np.nan_to_num(arr[yy, xx].astype(np.float64) - g.level[iy, ix])
+    val = np.nan_to_num(arr[yy, xx].astype(np.float64) - _bkg_at(g, yy, xx))
     w = np.maximum(val, 0.0) + 1e-9
     cnt = np.bincount(ids, minlength=n + 1)[1:]
     sw = np.bincount(ids, w, minlength=n + 1)[1:]
@@ -1185,7 +1183,7 @@ def _defect_rows(arr, g: _Grid, my, mx) -> np.ndarray:
     peak = np.full(n + 1, -np.inf)
     np.maximum.at(peak, ids, val)
     out["peak"] = peak[1:]
-    rms = np.bincount(ids, g.rms[iy, ix], minlength=n + 1)[1:] / cnt
+    rms = np.bincount(ids, _cell_rms(g, yy, xx), minlength=n + 1)[1:] / cnt
     out["snr"] = out["flux"] / np.maximum(rms * np.sqrt(cnt), 1e-12)
     out["npix"] = cnt
     out["flags"] = FLAG_SUSPECT

@@ -23,10 +23,8 @@ import numpy as np
 from astropy.io import fits
 from astropy.time import Time
 
+from ._io import FRAME_SUFFIXES  # noqa: F401 - file name endings recognised as frames (re-exported)
 from .errors import FrameError, SessionError
-
-#: file name endings recognised as frames when a folder is given
-FRAME_SUFFIXES = (".fits", ".fit", ".fts", ".fits.fz", ".fz")
 
 #: tolerance of the opposite-pair test: |Δ ROTATANG − 180°| ≤ this
 OPPOSITE_TOLERANCE_DEG = 2.0

@@ -32,14 +32,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
+from ._io import FRAME_SUFFIXES  # the frame file endings dzc solve takes from a folder
 from .errors import DzcError, SessionError
 
 __all__ = ["WatchUpdate", "WatchSummary", "FrameWatcher", "is_temporary_name", "frame_is_complete", "watch"]
 
 log = logging.getLogger("dzc")
 
-#: frame file endings taken by the watcher (those of dzc.frames.FRAME_SUFFIXES)
-FRAME_SUFFIXES = (".fits", ".fit", ".fts", ".fits.fz", ".fz")
 
 #: name parts that mark a file still being written or copied
 TEMPORARY_MARKERS = (".part", ".tmp", ".partial", ".crdownload", ".filepart", ".temp", ".download", ".inprogress")

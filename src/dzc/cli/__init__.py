@@ -39,6 +39,9 @@ COMMANDS = [
 
 log = logging.getLogger("dzc")
 
+#: exit code after Ctrl-C (128 + SIGINT, as a shell reports it; docs/cli.md)
+EXIT_INTERRUPTED = 130
+
 
 class _Parser(argparse.ArgumentParser):
     """argparse with the one-line error contract: ``dzc: error: <cause> (see 'dzc <cmd> --help')``
@@ -144,7 +147,7 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:   # commands with something to report catch it themselves (watch, batch)
         print(f"dzc: interrupted: {args.command} stopped before it finished; no file is half-written",
               file=sys.stderr)
-        return 130
+        return EXIT_INTERRUPTED
     except Exception as exc:  # unexpected: still one line, traceback with --verbose
         if args.verbose:
             raise

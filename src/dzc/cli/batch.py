@@ -5,13 +5,12 @@ import logging
 import sys
 
 from ..errors import DzcError
+from . import EXIT_INTERRUPTED
 
 log = logging.getLogger("dzc")
 
 #: exit code when the batch ran to the end but some sessions failed (they are in the database)
 EXIT_SOME_FAILED = 3
-#: exit code after Ctrl-C (128 + SIGINT, as a shell reports it)
-EXIT_INTERRUPTED = 130
 
 
 def register(sub) -> None:

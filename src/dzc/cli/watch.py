@@ -51,6 +51,7 @@ def _fmt_update(u) -> str:
 
 def run(args) -> int:
     from ..errors import DzcError
+    from . import EXIT_INTERRUPTED
     from ..watch import watch
 
     if args.target_sigma <= 0:
@@ -112,16 +113,16 @@ def run(args) -> int:
                         on_update=on_update, on_frame=on_frame, solve_kwargs=solve_kwargs)
     except KeyboardInterrupt:   # before the watch loop had started
         print("dzc: interrupted: before the first frame was taken; nothing written", file=sys.stderr, flush=True)
-        return 130
-    why = {"idle": lambda: f"no new frame for {args.idle:g} s", "interrupted": lambda: "interrupted",
-           "stopped": lambda: "stopped", "max-frames": lambda: "frame limit reached"}[summary.reason]()
+        return EXIT_INTERRUPTED
+    why = (f"no new frame for {args.idle:g} s" if summary.reason == "idle" else
+           {"interrupted": "interrupted", "stopped": "stopped", "max-frames": "frame limit reached"}[summary.reason])
     for name, reason in sorted(summary.ignored.items()):
         log.warning("not used: %s: %s", name, reason)
     if summary.result is None:
         if summary.reason == "interrupted":   # Ctrl-C: exit 130 with one line of what was kept
             print(f"dzc: interrupted: {len(summary.frames)} frames seen, no solution yet "
                   f"({summary.n_pairs} opposite pairs); nothing written", file=sys.stderr, flush=True)
-            return 130
+            return EXIT_INTERRUPTED
         log.warning("stopped (%s) after %d frames: no solution yet (%d opposite pairs)", why,
                     len(summary.frames), summary.n_pairs)
         return 1
@@ -135,5 +136,5 @@ def run(args) -> int:
     if summary.reason == "interrupted":
         print(f"dzc: interrupted: {summary.n_pairs} pairs of {len(summary.frames)} frames kept in {summary.out}",
               file=sys.stderr, flush=True)
-        return 130
+        return EXIT_INTERRUPTED
     return 0
