@@ -1,5 +1,6 @@
 """Sphere helpers for the tests, written apart from dzc (so that a mistake shared with
-``dzc.plate`` cannot pass): RA/Dec ↔ unit vectors, local east/north, angles."""
+``dzc.plate`` cannot pass): RA/Dec ↔ unit vectors, local east/north, angles, and astropy's TAN
+WCS as the projection of synthetic skies."""
 from __future__ import annotations
 
 import math
@@ -30,3 +31,17 @@ def east_north(v):
 def angle(a, b):
     """Angle (rad) between unit vectors (…, 3)."""
     return np.arctan2(np.linalg.norm(np.cross(a, b), axis=-1), np.sum(np.asarray(a) * b, axis=-1))
+
+
+def tan_wcs(center, cd_rad, crpix0):
+    """astropy's TAN WCS about the direction ``center``: (ξ east, η north) = cd·(pixel − crpix0),
+    radians; ``crpix0`` in pixels of origin 0 (FITS CRPIX = crpix0 + 1)."""
+    from astropy.wcs import WCS
+
+    w = WCS(naxis=2)
+    w.wcs.ctype = ["RA---TAN", "DEC--TAN"]
+    w.wcs.crval = list(radec(center))
+    w.wcs.crpix = list(np.asarray(crpix0, float) + 1.0)
+    w.wcs.cd = np.degrees(cd_rad)
+    w.wcs.set()
+    return w

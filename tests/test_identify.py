@@ -9,11 +9,10 @@ import math
 
 import numpy as np
 import pytest
-from astropy.wcs import WCS
 
 from dzc.errors import SolveError
 from dzc.identify import identify
-from sphere import angle as _angle, east_north as _east_north, radec as _radec, vec as _vec  # written apart from dzc
+from sphere import angle as _angle, east_north as _east_north, radec as _radec, tan_wcs, vec as _vec  # written apart from dzc
 
 
 def _rotate(axis, v, ang):
@@ -25,12 +24,7 @@ def wcs_pixels(dirs, center, A, cpx):
     """Pixels (origin 0) of the directions through astropy's TAN WCS: CRVAL the tangent point,
     CRPIX the centre pixel (FITS: + 1), CD = A (rad/px → deg/px), i.e. (ξ east, η north) =
     A·(pixel − centre)."""
-    w = WCS(naxis=2)
-    w.wcs.ctype = ["RA---TAN", "DEC--TAN"]
-    w.wcs.crval = list(_radec(center))
-    w.wcs.crpix = list(np.asarray(cpx, float) + 1.0)
-    w.wcs.cd = np.degrees(A)
-    w.wcs.set()
+    w = tan_wcs(center, A, cpx)
     ra, dec = _radec(dirs)
     return np.column_stack(w.all_world2pix(ra, dec, 0))
 

@@ -512,16 +512,25 @@ def test_extract_max_stars(sim, capsys, default_stars):
     assert [x["flux"] for x in s] == sorted((x["flux"] for x in s), reverse=True)
 
 
+#: (x, y) of the hot pixels the --keep-suspect tests add, away from the stars
+HOT_PLACES = [(100, 200), (300, 700), (512, 512), (800, 150), (900, 880)]
+
+
+def _frame_with_hot_pixels(sim, path, hot, *, width_px: int, level_adu: float):
+    """A copy of the session's first frame with a row of ``width_px`` hot pixels at each (x, y)."""
+    shutil.copy(sim[0] / frame(0), path)
+    with fits.open(path, mode="update") as hdul:
+        for x, y in hot:
+            hdul[0].data[y, x:x + width_px] = level_adu
+    return path
+
+
 def test_extract_keep_suspect(sim, tmp_path, capsys, default_stars):
     """Five hot pairs (two adjacent hot pixels, sharper than any star): dropped as suspects by
     default, kept and flagged suspect (8) with ``--keep-suspect``."""
     _, s0 = default_stars
-    hot = [(100, 200), (300, 700), (512, 512), (800, 150), (900, 880)]   # (x, y), away from stars
-    p = tmp_path / "hot.fits"
-    shutil.copy(sim[0] / frame(0), p)
-    with fits.open(p, mode="update") as hdul:
-        for x, y in hot:
-            hdul[0].data[y, x:x + 2] = 20000
+    hot = HOT_PLACES
+    p = _frame_with_hot_pixels(sim, tmp_path / "hot.fits", hot, width_px=2, level_adu=20000)
 
     def at(stars, x, y):
         return [s for s in stars if abs(s["x_px"] - x - 0.5) < 1.0 and abs(s["y_px"] - y) < 1.0]
@@ -540,12 +549,8 @@ def test_extract_keep_suspect_lists_single_hot_pixels(sim, tmp_path, capsys, def
     too (it did not: the option's help promised "keep hot-pixel suspects"), at their pixel,
     flagged 8, one pixel each."""
     _, s0 = default_stars
-    hot = [(100, 200), (300, 700), (512, 512), (800, 150), (900, 880)]   # (x, y), away from stars
-    p = tmp_path / "hot1.fits"
-    shutil.copy(sim[0] / frame(0), p)
-    with fits.open(p, mode="update") as hdul:
-        for x, y in hot:
-            hdul[0].data[y, x] = 40000
+    hot = HOT_PLACES
+    p = _frame_with_hot_pixels(sim, tmp_path / "hot1.fits", hot, width_px=1, level_adu=40000)
 
     def at(stars, x, y):
         return [s for s in stars if abs(s["x_px"] - x) < 0.5 and abs(s["y_px"] - y) < 0.5]

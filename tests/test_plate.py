@@ -8,27 +8,14 @@ import zlib
 
 import numpy as np
 import pytest
-from astropy.wcs import WCS
 
 from dzc.errors import SolveError
 from dzc.plate import RAD2ARCSEC, fit_plate
-from sphere import angle as _angle, east_north as _east_north, radec as _radec, vec as _vec  # written apart from dzc
+from sphere import angle as _angle, east_north as _east_north, radec as _radec, tan_wcs, vec as _vec  # written apart from dzc
 
 SHAPE = (600, 800)  # (ny, nx)
 CPX = np.array([(SHAPE[1] - 1) / 2, (SHAPE[0] - 1) / 2])
 S = math.radians(20.0 / 3600)  # 20"/px
-
-
-def _tan_wcs(center, cd_rad, crpix0):
-    """astropy's TAN WCS about ``center``: (ξ east, η north) = cd·(pixel − crpix0), radians;
-    crpix0 in pixels of origin 0 (FITS CRPIX = crpix0 + 1)."""
-    w = WCS(naxis=2)
-    w.wcs.ctype = ["RA---TAN", "DEC--TAN"]
-    w.wcs.crval = list(_radec(center))
-    w.wcs.crpix = list(np.asarray(crpix0, float) + 1.0)
-    w.wcs.cd = np.degrees(cd_rad)
-    w.wcs.set()
-    return w
 
 
 def _sky_dirs(w, pixels):
@@ -39,7 +26,7 @@ def _sky_dirs(w, pixels):
 def _tan_inverse(z, center):
     """Directions of the standard coordinates z (N, 2; ξ east, η north; radians) about center,
     through astropy's TAN projection (CD = the identity in radians)."""
-    return _sky_dirs(_tan_wcs(center, np.eye(2), (0.0, 0.0)), np.asarray(z, float))
+    return _sky_dirs(tan_wcs(center, np.eye(2), (0.0, 0.0)), np.asarray(z, float))
 
 
 def _rot(th):
@@ -64,7 +51,7 @@ def _stars(rng, A, k1, center, n=150, noise_arcsec=0.0):
     d = d * (1 + k1 * np.sum(d * d, axis=1))[:, None]
     noise = rng.normal(0, noise_arcsec / RAD2ARCSEC, (n, 2))
     d = d + np.linalg.solve(A, noise.T).T
-    return xy, _sky_dirs(_tan_wcs(center, A, CPX), CPX + d)
+    return xy, _sky_dirs(tan_wcs(center, A, CPX), CPX + d)
 
 
 def test_sky_generator_conventions_in_closed_form():
@@ -76,7 +63,7 @@ def test_sky_generator_conventions_in_closed_form():
     e, n = _east_north(c)
     t = math.tan(math.radians(50.0 / 3600))
     px = CPX + np.linalg.solve(A, np.array([[0.0, 0.0], [t, 0.0], [0.0, t]]).T).T
-    got = _sky_dirs(_tan_wcs(c, A, CPX), px)
+    got = _sky_dirs(tan_wcs(c, A, CPX), px)
     d = math.radians(50.0 / 3600)
     want = np.array([c, math.cos(d) * c + math.sin(d) * e, math.cos(d) * c + math.sin(d) * n])
     assert float(np.max(_angle(got, want))) * RAD2ARCSEC < 1e-6
