@@ -26,7 +26,7 @@ from _claims import add_check_args, check  # noqa: E402
 
 from dzc.blind import BlindIndex, blind_identify  # noqa: E402
 from dzc.catalog import Catalog  # noqa: E402
-from dzc.plate import angle_between_rad  # noqa: E402
+from dzc.geometry import angle_between_rad  # noqa: E402
 
 # README, "Blind identification": "399 of 400 random whole-sky fields solved, none wrong (the one
 # failure a refusal); 0.015–0.03 s per frame (median) with the index loaded; the index for 3.5°

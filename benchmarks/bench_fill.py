@@ -31,7 +31,8 @@ from scipy.spatial.transform import Rotation
 from dzc.fill import fill_frame
 from dzc.plate import fit_plate
 from dzc.trajectory import EARTH_ROTATION_RATE_RAD_PER_S, axis_from_plates
-from dzc.zenith import axis_point, lonlat_deg
+from dzc.geometry import lonlat_deg
+from dzc.zenith import axis_point
 
 from _claims import add_check_args, check
 

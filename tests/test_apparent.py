@@ -12,9 +12,9 @@ import pytest
 from astropy.constants import c as c_light
 from astropy.time import Time
 
-from dzc.apparent import (ApparentPlaces, Atmosphere, Site, local_frame, lonlat_deg, refract,
-                          refraction_coefficients, star_directions_itrs, unit_from_lonlat_deg,
+from dzc.apparent import (ApparentPlaces, Atmosphere, Site, refract, refraction_coefficients, star_directions_itrs,
                           zenith_radec_deg)
+from dzc.geometry import local_frame, lonlat_deg, unit_from_lonlat_deg
 from dzc.catalog import CATALOG_DTYPE
 from dzc.eop import default_earth_orientation
 from dzc.errors import DzcError

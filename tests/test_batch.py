@@ -190,7 +190,7 @@ def test_find_sessions_takes_every_frame_form_of_dzc_solve(tmp_path):
     """.fits, tile-compressed .fits.fz and upper-case .FIT sessions are all found, with the
     frame files dzc solve would take (dzc.frames decides: one definition); hidden files and
     folders are not sessions."""
-    from dzc.frames import list_frame_files
+    from dzc._io import list_frame_files
     make_fake_session(tmp_path / "A" / "n1")
     fz = write_fz_frame(tmp_path / "B" / "n1" / "c000.fits.fz")
     (tmp_path / "C" / "n1").mkdir(parents=True)

@@ -13,7 +13,7 @@ import dzc.blind as blind
 from dzc.blind import BlindIndex, blind_identify, index_radius_for_field_deg
 from dzc.catalog import Catalog
 from dzc.errors import SolveError
-from dzc.plate import RAD2ARCSEC, angle_between_rad, gnomonic, radec_to_dir
+from dzc.geometry import ARCSEC_PER_RAD, angle_between_rad, gnomonic, radec_to_dir
 
 
 def random_direction(rng) -> np.ndarray:
@@ -101,7 +101,7 @@ def check_truth(res, f, tol_arcsec=10.0):
     assert res.parity == f["parity"]
     d_rot = (res.rotation_deg - expected_rotation_deg(f) + 180) % 360 - 180
     assert abs(d_rot) < 0.05
-    assert abs(res.scale_arcsec_per_px / (f["true_scale"] * RAD2ARCSEC) - 1) < 0.002
+    assert abs(res.scale_arcsec_per_px / (f["true_scale"] * ARCSEC_PER_RAD) - 1) < 0.002
     assert res.log10_false_match_probability <= -9
     # the pairs: image stars that are real are matched to their own catalogue row
     truth = f["truth"][res.img_idx]

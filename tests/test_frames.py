@@ -598,7 +598,7 @@ def test_bscale_zero_is_refused(tmp_path):
 def test_iter_sessions_follows_links_once_and_skips_hidden_folders(tmp_path):
     """A survey links its nights together: linked folders are found, a link loop ends, hidden
     folders (.trash, .snapshots) are not entered."""
-    from dzc.frames import iter_sessions
+    from dzc._io import iter_sessions
 
     for sub in ("a", "b/c", ".hidden/d"):
         (tmp_path / sub).mkdir(parents=True)

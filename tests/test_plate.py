@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 from dzc.errors import SolveError
-from dzc.plate import RAD2ARCSEC, fit_plate
+from dzc.geometry import ARCSEC_PER_RAD
+from dzc.plate import fit_plate
 from sphere import angle as _angle, east_north as _east_north, radec as _radec, tan_wcs, vec as _vec  # written apart from dzc
 
 SHAPE = (600, 800)  # (ny, nx)
@@ -49,7 +50,7 @@ def _stars(rng, A, k1, center, n=150, noise_arcsec=0.0):
     xy = rng.uniform([0, 0], [SHAPE[1] - 1, SHAPE[0] - 1], (n, 2))
     d = xy - CPX
     d = d * (1 + k1 * np.sum(d * d, axis=1))[:, None]
-    noise = rng.normal(0, noise_arcsec / RAD2ARCSEC, (n, 2))
+    noise = rng.normal(0, noise_arcsec / ARCSEC_PER_RAD, (n, 2))
     d = d + np.linalg.solve(A, noise.T).T
     return xy, _sky_dirs(tan_wcs(center, A, CPX), CPX + d)
 
@@ -66,7 +67,7 @@ def test_sky_generator_conventions_in_closed_form():
     got = _sky_dirs(tan_wcs(c, A, CPX), px)
     d = math.radians(50.0 / 3600)
     want = np.array([c, math.cos(d) * c + math.sin(d) * e, math.cos(d) * c + math.sin(d) * n])
-    assert float(np.max(_angle(got, want))) * RAD2ARCSEC < 1e-6
+    assert float(np.max(_angle(got, want))) * ARCSEC_PER_RAD < 1e-6
 
 
 @pytest.mark.parametrize("model", ["similarity", "affine", "affine+radial"])
@@ -82,12 +83,12 @@ def test_exact_recovery_noise_free(model, flip):
     assert sol.rms_arcsec < 1e-6
     assert np.allclose(sol.linear_matrix, A, rtol=0, atol=1e-12 * S)
     assert sol.radial_k1_px2 == pytest.approx(k1, abs=1e-15)
-    assert float(_angle(sol.tangent, center)) * RAD2ARCSEC < 1e-6
-    assert float(_angle(sol.center_dir, center)) * RAD2ARCSEC < 1e-6
-    assert sol.scale_arcsec_per_px == pytest.approx(math.sqrt(abs(np.linalg.det(A))) * RAD2ARCSEC, rel=1e-10)
+    assert float(_angle(sol.tangent, center)) * ARCSEC_PER_RAD < 1e-6
+    assert float(_angle(sol.center_dir, center)) * ARCSEC_PER_RAD < 1e-6
+    assert sol.scale_arcsec_per_px == pytest.approx(math.sqrt(abs(np.linalg.det(A))) * ARCSEC_PER_RAD, rel=1e-10)
     # round trips
     assert np.abs(sol.dir_to_pixel(dirs) - xy).max() < 1e-6
-    assert float(np.max(_angle(sol.pixel_to_dir(xy), dirs))) * RAD2ARCSEC < 1e-6
+    assert float(np.max(_angle(sol.pixel_to_dir(xy), dirs))) * ARCSEC_PER_RAD < 1e-6
 
 
 def test_orientation_conventions():
@@ -117,14 +118,14 @@ def test_outliers_removed(robust):
     A, k1 = _truth("affine", rng)
     xy, dirs = _stars(rng, A, k1, center, n=120, noise_arcsec=0.2)
     bad = rng.choice(len(xy), 8, replace=False)
-    shift = rng.normal(0, 20.0, (8, 2)) / RAD2ARCSEC + np.sign(rng.normal(size=(8, 2))) * 5.0 / RAD2ARCSEC
+    shift = rng.normal(0, 20.0, (8, 2)) / ARCSEC_PER_RAD + np.sign(rng.normal(size=(8, 2))) * 5.0 / ARCSEC_PER_RAD
     for k, dz in zip(bad, shift):   # move the star by dz in (ξ, η) about itself (tangent plane at it)
         dirs[k] = _tan_inverse(dz[None], dirs[k])[0]
     sol = fit_plate(xy, dirs, model="affine", shape=SHAPE, robust=robust)
     assert not sol.inliers[bad].any()
     assert np.count_nonzero(sol.inliers) >= 120 - 8 - 4
     assert 0.15 < sol.rms_arcsec < 0.3
-    assert float(_angle(sol.center_dir, center)) * RAD2ARCSEC < 0.1
+    assert float(_angle(sol.center_dir, center)) * ARCSEC_PER_RAD < 0.1
     # without robustness the outliers spoil the fit
     plain = fit_plate(xy, dirs, model="affine", shape=SHAPE, robust=None)
     assert plain.inliers.all() and plain.rms_arcsec > 1.0
@@ -141,7 +142,7 @@ def test_weights_and_covariance_are_honest():
     z0 = (d * (1 + k1 * np.sum(d * d, axis=1))[:, None]) @ A.T
     offs, s0, covs = [], [], []
     for _ in range(60):
-        z = z0 + rng.normal(0, 1, z0.shape) * sig[:, None] / RAD2ARCSEC
+        z = z0 + rng.normal(0, 1, z0.shape) * sig[:, None] / ARCSEC_PER_RAD
         sol = fit_plate(xy0, _tan_inverse(z, center), weights=1 / sig**2, model="affine+radial",
                         shape=SHAPE, robust=None, tangent=center)
         c = sol.center_dir
@@ -149,8 +150,8 @@ def test_weights_and_covariance_are_honest():
         offs.append([c @ e1, c @ e2])
         s0.append(sol.sigma0)
         covs.append(sol.pixel_to_standard_cov(CPX[None])[0])
-    offs = np.array(offs) * RAD2ARCSEC
-    formal = np.sqrt(np.mean([np.diag(c) for c in covs], axis=0)) * RAD2ARCSEC
+    offs = np.array(offs) * ARCSEC_PER_RAD
+    formal = np.sqrt(np.mean([np.diag(c) for c in covs], axis=0)) * ARCSEC_PER_RAD
     assert np.mean(s0) == pytest.approx(1.0, abs=0.1)
     assert np.allclose(offs.std(axis=0) / formal, 1.0, atol=0.3)
 
@@ -203,7 +204,7 @@ def test_wcs_round_trip(model, tmp_path):
         px = np.column_stack(ww.all_world2pix(ra, dec, 0))
         assert np.abs(px - xy).max() < 1e-4
         wra, wdec = ww.all_pix2world(xy[:, 0], xy[:, 1], 0)
-        sep = _angle(_vec(wra, wdec), dirs) * RAD2ARCSEC
+        sep = _angle(_vec(wra, wdec), dirs) * ARCSEC_PER_RAD
         assert sep.max() < 1e-3
     # the WCS reference pixel is the frame centre in FITS (1-based) pixels
     assert np.allclose(w2.wcs.crpix, CPX + 1, atol=1e-6)

@@ -31,7 +31,7 @@ def catalog():
 
 
 def _sep_deg(ra1, dec1, ra2, dec2):
-    from dzc.plate import angle_between_rad, radec_to_dir
+    from dzc.geometry import angle_between_rad, radec_to_dir
 
     return math.degrees(float(angle_between_rad(radec_to_dir(ra1, dec1), radec_to_dir(ra2, dec2))))
 
@@ -72,7 +72,7 @@ def test_real_frame_magnitudes_and_hint_independence(catalog):
     from dzc.extract import extract
     from dzc.frames import read_frame_data
     from dzc.identify import identify
-    from dzc.plate import radec_to_dir
+    from dzc.geometry import radec_to_dir
 
     name = "esa_Alt60_Azi135.fits"
     ra0, dec0 = HINTS[name]

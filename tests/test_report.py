@@ -355,18 +355,19 @@ def test_residual_cells_show_a_simulated_sensor_distortion(tmp_path):
 def test_stored_residuals_are_model_minus_catalogue():
     """What dzc.plate stores: model(measured pixel) − catalogue, along (east, north).  A star measured
     5 px further along +x than the others imply gets a residual along the sky direction of +x."""
-    from dzc.plate import RAD2ARCSEC, fit_plate, gnomonic_inverse, radec_to_dir, tangent_basis
+    from dzc.geometry import ARCSEC_PER_RAD, gnomonic_inverse, radec_to_dir, tangent_basis
+    from dzc.plate import fit_plate
 
     centre = radec_to_dir(30.0, 40.0)
     c, _, _ = tangent_basis(centre)
-    A = _plate_matrix(23.0, 1) * (12.0 / RAD2ARCSEC)
+    A = _plate_matrix(23.0, 1) * (12.0 / ARCSEC_PER_RAD)
     g = np.arange(-400.0, 401.0, 100.0)
     xy = np.array([(x, y) for x in g for y in g])
     dirs = gnomonic_inverse(xy @ A.T, c)
     xy_meas = xy.copy()
     xy_meas[0, 0] += 5.0
     plate = fit_plate(xy_meas, dirs, model="similarity", center_px=(0.0, 0.0), robust=None)
-    expected = A @ np.array([5.0, 0.0]) * RAD2ARCSEC        # sky direction of the +5 px step
+    expected = A @ np.array([5.0, 0.0]) * ARCSEC_PER_RAD        # sky direction of the +5 px step
     r = plate.residuals_arcsec[0]
     assert r @ expected / (expected @ expected) > 0.8        # same sign: model − catalogue
     # and the report turns it back into +x in sensor axes

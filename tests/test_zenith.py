@@ -8,9 +8,10 @@ import math
 import numpy as np
 import pytest
 
+from dzc.geometry import ARCSEC_PER_RAD, lonlat_deg
 from dzc.zenith import (
-    ARCSEC_PER_RAD, axis_covariance, axis_point, deflection_arcsec, honest_factor, joint_adjustment,
-    lonlat_deg, pair_tilt_vector, plumb_line, session_mean, sky_axes,
+    axis_covariance, axis_point, deflection_arcsec, honest_factor, joint_adjustment, pair_tilt_vector, plumb_line,
+    session_mean, sky_axes,
 )
 
 

@@ -16,7 +16,6 @@ from numba import njit
 _SQRT2 = math.sqrt(2.0)
 _SQRT2PI = math.sqrt(2.0 * math.pi)
 _SQRTPI = math.sqrt(math.pi)
-_FWHM_PER_SIGMA = 2.0 * math.sqrt(2.0 * math.log(2.0))
 
 
 # --------------------------------------------------------------------------------------------

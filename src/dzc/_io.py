@@ -11,12 +11,15 @@ caller writes FITS on purpose (``replace_fits=True``).  See docs/cli.md, "Output
 """
 from __future__ import annotations
 
+import json
+import math
 import os
 import tempfile
 from contextlib import contextmanager
 from pathlib import Path
+from typing import Any, Iterable
 
-from .errors import DzcError
+from .errors import DzcError, FrameError, SessionError
 
 #: file name endings recognised as frames when a folder is given (any case; also
 #: :data:`dzc.frames.FRAME_SUFFIXES`), and refused as names of dzc's other outputs
@@ -179,3 +182,86 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes, *, mkdir: bool = Fa
     with atomic_open(path, "wb", mkdir=mkdir, replace_fits=replace_fits) as fh:
         fh.write(data)
     return Path(path)
+
+
+# --------------------------------------------------------------------------------------------
+# strict JSON: the one way dzc writes JSON (result.json, truth.json, watch's status, exports)
+# --------------------------------------------------------------------------------------------
+def strict_json(obj: Any) -> Any:
+    """``obj`` made strict JSON, recursively: NaN/±inf → None, numpy scalars and arrays → Python
+    numbers and lists, tuples → lists, paths → strings, dictionary keys → strings."""
+    import numpy as np
+
+    if isinstance(obj, dict):
+        return {str(k): strict_json(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [strict_json(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return strict_json(obj.tolist())
+    if isinstance(obj, (bool, np.bool_)):
+        return bool(obj)
+    if isinstance(obj, (int, np.integer)):
+        return int(obj)
+    if isinstance(obj, (float, np.floating)):
+        return float(obj) if math.isfinite(obj) else None
+    if isinstance(obj, os.PathLike):
+        return os.fspath(obj)
+    return obj
+
+
+def dumps_json(obj: Any, *, indent: int | None = 1) -> str:
+    """Strict JSON text of ``obj`` (:func:`strict_json`; UTF-8 kept as it is), ending in a newline."""
+    return json.dumps(strict_json(obj), indent=indent, ensure_ascii=False, allow_nan=False) + "\n"
+
+
+def write_json_atomic(path: str | os.PathLike, obj: Any, *, indent: int | None = 1, mkdir: bool = True,
+                      fsync: bool = False) -> Path:
+    """Write ``obj`` as strict JSON (:func:`dumps_json`) to ``path`` atomically; returns the path."""
+    return atomic_write_text(path, dumps_json(obj, indent=indent), mkdir=mkdir, fsync=fsync)
+
+
+# --------------------------------------------------------------------------------------------
+# frame discovery: which files of a folder are frames, and which folders of a tree are sessions
+# --------------------------------------------------------------------------------------------
+def list_frame_files(source) -> list[Path]:
+    """The frame files of a folder (sorted by name), or the given files."""
+    if isinstance(source, (str, os.PathLike)):
+        source = [source]
+    paths: list[Path] = []
+    for item in source:
+        p = Path(item)
+        if p.is_dir():
+            found = sorted(q for q in p.iterdir() if q.is_file() and not q.name.startswith(".")
+                           and q.name.lower().endswith(FRAME_SUFFIXES))
+            if not found:
+                raise SessionError("no FITS frames (" + ", ".join(f"*{s}" for s in FRAME_SUFFIXES) + ") in this folder", p)
+            paths += found
+        else:
+            if not p.exists():
+                raise FrameError("file not found", p)
+            paths.append(p)
+    if not paths:
+        raise SessionError("no frames given")
+    return paths
+
+
+def iter_sessions(root) -> Iterable[Path]:
+    """Folders under ``root`` (itself included) that directly contain frame files, in name
+    order.  Hidden folders (``.name``) are not entered; folders reached through a symbolic link
+    are (a survey often links its nights together), each real folder once, so a link loop
+    ends."""
+    root = Path(root)
+    seen: set[tuple[int, int]] = set()
+    for dirpath, dirnames, filenames in os.walk(root, followlinks=True):
+        try:
+            st = os.stat(dirpath)
+        except OSError:
+            dirnames[:] = []
+            continue
+        if (st.st_dev, st.st_ino) in seen:      # a link back to a folder already walked
+            dirnames[:] = []
+            continue
+        seen.add((st.st_dev, st.st_ino))
+        dirnames[:] = sorted(d for d in dirnames if not d.startswith("."))
+        if any(not n.startswith(".") and n.lower().endswith(FRAME_SUFFIXES) for n in filenames):
+            yield Path(dirpath)

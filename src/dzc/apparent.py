@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .errors import DzcError
+from .geometry import local_frame
 
 __all__ = [
     "Site",
@@ -30,13 +31,8 @@ __all__ = [
     "star_directions_itrs",
     "refract",
     "refraction_coefficients",
-    "lonlat_deg",
-    "local_frame",
     "zenith_radec_deg",
-    "unit_from_lonlat_deg",
 ]
-
-_DAS2R = np.pi / (180.0 * 3600.0)
 
 
 def _erfa():
@@ -132,33 +128,6 @@ def refraction_coefficients(atmosphere: Atmosphere) -> tuple[float, float]:
     a = atmosphere
     return tuple(float(x) for x in _erfa().refco(a.pressure_hpa, a.temperature_c, a.relative_humidity,
                                                 a.wavelength_um))
-
-
-def local_frame(lat_deg, lon_deg):
-    """E, N, U unit vectors (ITRS) of the frame at (lat, lon) (docs/architecture.md):
-    U = (cosΦ cosΛ, cosΦ sinΛ, sinΦ), E = (−sinΛ, cosΛ, 0), N = U × E.  Arrays broadcast;
-    each result has shape ``(..., 3)``."""
-    phi, lam = np.radians(np.asarray(lat_deg, float)), np.radians(np.asarray(lon_deg, float))
-    cp, sp, cl, sl = np.cos(phi), np.sin(phi), np.cos(lam), np.sin(lam)
-    u = np.stack(np.broadcast_arrays(cp * cl, cp * sl, sp), axis=-1)
-    e = np.stack(np.broadcast_arrays(-sl, cl, np.zeros_like(cl)), axis=-1)
-    n = np.cross(u, e)
-    return e, n, u
-
-
-def lonlat_deg(v) -> tuple[np.ndarray, np.ndarray]:
-    """(lon_deg east-positive in (−180, 180], lat_deg) of ITRS unit vectors ``v`` (..., 3):
-    lon = atan2(v_y, v_x), lat = asin(v_z) (computed as atan2(v_z, hypot(v_x, v_y)))."""
-    v = np.asarray(v, float)
-    lon = np.degrees(np.arctan2(v[..., 1], v[..., 0]))
-    lon = np.where(lon <= -180.0, lon + 360.0, lon)
-    lat = np.degrees(np.arctan2(v[..., 2], np.hypot(v[..., 0], v[..., 1])))
-    return lon, lat
-
-
-def unit_from_lonlat_deg(lon_deg, lat_deg) -> np.ndarray:
-    """ITRS unit vectors (..., 3) from longitude/latitude in degrees (inverse of :func:`lonlat_deg`)."""
-    return local_frame(lat_deg, lon_deg)[2]
 
 
 # ---------------------------------------------------------------------------------------------

@@ -4,7 +4,7 @@
     summary = run_batch("survey/", "stations.sqlite", workers=4)
 
 * A **session** is a folder that directly contains frames, the files ``dzc solve`` takes from
-  a folder (:data:`dzc.frames.FRAME_SUFFIXES`: ``*.fits``, ``*.fit``, ``*.fts``,
+  a folder (:data:`dzc._io.FRAME_SUFFIXES`: ``*.fits``, ``*.fit``, ``*.fts``,
   ``*.fits.fz``, ``*.fz``, any letter case; hidden files skipped); folders may be nested
   (``ROOT/STATION/SESSION/``).  See :func:`find_sessions`.
 * Sessions run as Dask tasks, by default on a :class:`distributed.LocalCluster` of worker
@@ -61,7 +61,7 @@ log = logging.getLogger("dzc.batch")
 
 #: checksum methods of :func:`inputs_checksum`
 CHECKSUM_METHODS = ("stat", "content")
-#: how the frame files of a session are named, for messages (dzc.frames.FRAME_SUFFIXES decides)
+#: how the frame files of a session are named, for messages (dzc._io.FRAME_SUFFIXES decides)
 FRAMES_GLOB = ", ".join(f"*{suffix}" for suffix in _io.FRAME_SUFFIXES)
 #: seconds to wait for the Dask client and local cluster to close after a Ctrl-C
 INTERRUPT_CLOSE_TIMEOUT_S = 3.0
@@ -72,14 +72,13 @@ INTERRUPT_CLOSE_TIMEOUT_S = 3.0
 # --------------------------------------------------------------------------------------------
 def frame_files(session_dir: str | os.PathLike) -> list[Path]:
     """The frame files directly inside ``session_dir`` as ``dzc solve`` finds them
-    (:func:`dzc.frames.list_frame_files`: sorted by name, any letter case, hidden files
+    (:func:`dzc._io.list_frame_files`: sorted by name, any letter case, hidden files
     skipped); ``[]`` if there are none."""
-    from .frames import list_frame_files
     d = Path(session_dir)
     try:
         if not d.is_dir():
             raise NotADirectoryError("no such folder")
-        return list_frame_files(d)
+        return _io.list_frame_files(d)
     except SessionError:  # "no FITS frames in this folder"
         return []
     except OSError as exc:
@@ -88,9 +87,8 @@ def frame_files(session_dir: str | os.PathLike) -> list[Path]:
 
 def find_sessions(root: str | os.PathLike) -> list[Path]:
     """Every folder under ``root`` (``root`` included) that directly contains frame files
-    (:func:`dzc.frames.iter_sessions`), as absolute paths sorted by path.  Folders inside a
+    (:func:`dzc._io.iter_sessions`), as absolute paths sorted by path.  Folders inside a
     hidden folder (``.name``) are skipped."""
-    from .frames import iter_sessions
     root = Path(root)
     if not root.exists():
         raise DzcError("no such folder", path=root)
@@ -100,7 +98,7 @@ def find_sessions(root: str | os.PathLike) -> list[Path]:
     # root resolved, the path below it as walked, so a night linked into the survey keeps its
     # station (ROOT/STATION/night -> elsewhere) instead of the link target's name
     base = root.resolve()
-    return sorted({base / d.relative_to(root) for d in iter_sessions(root)})
+    return sorted({base / d.relative_to(root) for d in _io.iter_sessions(root)})
 
 
 def inputs_checksum(session_dir: str | os.PathLike, method: str = "stat") -> str:

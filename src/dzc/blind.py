@@ -53,7 +53,7 @@ from .catalog import Catalog, _cache_dir, position_at_epoch
 from .errors import CatalogError, SolveError
 from .identify import (Identification, MatchFigures, RoughTransform, _log10_binom_sf, _similarity_from_points,
                        check_image_stars, identify)
-from .plate import RAD2ARCSEC, angle_between_rad, dir_to_radec, gnomonic, gnomonic_inverse, radec_to_dir
+from .geometry import ARCSEC_PER_RAD, angle_between_rad, dir_to_radec, gnomonic, gnomonic_inverse, radec_to_dir
 
 log = logging.getLogger(__name__)
 
@@ -921,7 +921,7 @@ def blind_identify(
             l10 = (ident.log10_false_match_probability + math.log10(H)) if ident.transform is not None else 0.0
             if ident.ok and l10 <= max_log10_fmp:
                 tf = ident.transform
-                scale_fit = tf.scale_arcsec_per_px / RAD2ARCSEC
+                scale_fit = tf.scale_arcsec_per_px / ARCSEC_PER_RAD
                 if abs(scale_fit / scale - 1.0) <= scale_tolerance + 0.01:
                     cdir = tf.pixel_to_dir(fc[None, :])[0]
                     ra, dec = dir_to_radec(cdir)

@@ -50,6 +50,7 @@ from pathlib import Path
 from typing import Any, Callable, Iterable
 
 from .errors import DzcError
+from .geometry import wrap_deg
 
 log = logging.getLogger("dzc")
 
@@ -666,7 +667,7 @@ class StationDB:
             lat, lon = row["geodetic_latitude_deg"], row["geodetic_longitude_deg"]
             if lat is None or lon is None:
                 continue
-            lon = ((lon + 180.0) % 360.0) - 180.0 if not -180.0 <= lon <= 180.0 else lon
+            lon = wrap_deg(lon) if not -180.0 <= lon <= 180.0 else lon
             feats.append({
                 "type": "Feature",
                 "id": row["session_id"],

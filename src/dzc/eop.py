@@ -17,10 +17,10 @@ from pathlib import Path
 import numpy as np
 
 from .errors import EOPError
+from .geometry import RAD_PER_ARCSEC
 
 __all__ = ["EOP", "EarthOrientation", "default_earth_orientation"]
 
-_ARCSEC_TO_RAD = np.pi / (180.0 * 3600.0)
 _TABLES: dict = {}
 _LOCK = threading.Lock()
 
@@ -152,8 +152,8 @@ class EarthOrientation:
         as_out = float if np.ndim(t.jd1) == 0 else np.asarray
         return EOP(
             dut1_s=as_out(dut1.to_value("s")),
-            xp_rad=as_out(xp.to_value("arcsec") * _ARCSEC_TO_RAD),
-            yp_rad=as_out(yp.to_value("arcsec") * _ARCSEC_TO_RAD),
+            xp_rad=as_out(xp.to_value("arcsec") * RAD_PER_ARCSEC),
+            yp_rad=as_out(yp.to_value("arcsec") * RAD_PER_ARCSEC),
             predicted=predicted,
             source=source,
             extrapolated=bool(beyond.any()),

@@ -41,6 +41,7 @@ from scipy.spatial import cKDTree
 
 from . import _extract_kernels as K
 from .errors import FrameError
+from .geometry import FWHM_PER_SIGMA
 
 log = logging.getLogger(__name__)
 
@@ -75,7 +76,7 @@ FLAG_SUSPECT = 8
 _FLAG_NAMES = {FLAG_SATURATED: "saturated", FLAG_EDGE: "edge", FLAG_BLENDED: "blended",
                FLAG_SUSPECT: "suspect"}
 
-_FWHM_PER_SIGMA = 2.0 * math.sqrt(2.0 * math.log(2.0))
+
 _DEFAULT_FWHM_PX = 3.0
 _DEFAULT_CELL_PX = 64
 
@@ -268,7 +269,7 @@ def _deblend(arr, g: _Grid, r: int, ys, xs, S, sigma_px: float, thr_s: float, ga
         return np.arange(n), np.full(n, -1), merged_into
     # extent of each candidate: where a Gaussian of its peak drops to the threshold
     ext = sigma_px * np.sqrt(2.0 * np.log(np.maximum(S / thr_s, 1.0)))
-    radius = np.maximum(2.5 * sigma_px * _FWHM_PER_SIGMA, 1.5 * ext + 1.0)
+    radius = np.maximum(2.5 * sigma_px * FWHM_PER_SIGMA, 1.5 * ext + 1.0)
     pts = np.column_stack([ys, xs]).astype(float)
     tree = cKDTree(pts)
     order = np.argsort(-S, kind="stable")
@@ -308,7 +309,7 @@ def _deblend(arr, g: _Grid, r: int, ys, xs, S, sigma_px: float, thr_s: float, ga
             i = parent[i]
         return i
 
-    close = 2.5 * sigma_px * _FWHM_PER_SIGMA
+    close = 2.5 * sigma_px * FWHM_PER_SIGMA
     for a, b, sep in zip(ia, ib, separate):
         if sep and alive[a] and alive[b] and math.hypot(ys[a] - ys[b], xs[a] - xs[b]) <= close:
             ra, rb = find(a), find(b)
@@ -384,7 +385,7 @@ def _estimate_sigma(arr, g, ys, xs, S, z, sat, gain, sigma_guess):
     if idx.size == 0:
         return None
     idx = idx[np.argsort(-S[idx])][:80]
-    h = _window_half(sigma_guess * _FWHM_PER_SIGMA * 1.5)
+    h = _window_half(sigma_guess * FWHM_PER_SIGMA * 1.5)
     res = _measure(arr, g, ys[idx], xs[idx], np.full(idx.size, -1), sat, gain, sigma_guess, h)
     good = (res[:, 9] == 0) & (res[:, 10] < 0.9) & (res[:, 6] > 0.3) & (res[:, 6] < 15.0)
     if good.sum() < 3:
@@ -1043,23 +1044,23 @@ def extract(data, *, gain_e_per_adu=None, saturation_adu=None, threshold_sigma: 
     if lines:
         on = _on_lines(ys, xs, lines)
         ys, xs, S, z = ys[~on], xs[~on], S[~on], z[~on]
-    sigma = fwhm0 / _FWHM_PER_SIGMA
+    sigma = fwhm0 / FWHM_PER_SIGMA
     if fwhm_px is None and ys.size:
         est = _estimate_sigma(arr, g, ys, xs, S, z, sat, gain, sigma)
         if est is not None:
             sigma = est
-            r_new = _box_radius(sigma * _FWHM_PER_SIGMA)
-            ratio = sigma * _FWHM_PER_SIGMA / fwhm0
+            r_new = _box_radius(sigma * FWHM_PER_SIGMA)
+            ratio = sigma * FWHM_PER_SIGMA / fwhm0
             if r_new != r and (ratio > 1.6 or ratio < 0.6):
                 # a much wider (or sharper) PSF than assumed: detect again with the matching box
                 # (within that range the box keeps >= 75 % of the optimal filter's SNR)
                 r = r_new
                 ys, xs, S, z, vmax, nmax, _ = _detect(det_arr, g, r, threshold_sigma)
-                lines = _find_lines(ys, xs, sigma * _FWHM_PER_SIGMA, arr.shape, det_arr[ys, xs] >= sat) if ys.size else []
+                lines = _find_lines(ys, xs, sigma * FWHM_PER_SIGMA, arr.shape, det_arr[ys, xs] >= sat) if ys.size else []
                 if lines:
                     on = _on_lines(ys, xs, lines)
                     ys, xs, S, z = ys[~on], xs[~on], S[~on], z[~on]
-    fwhm = sigma * _FWHM_PER_SIGMA
+    fwhm = sigma * FWHM_PER_SIGMA
     if lines:
         arr = arr.astype(np.float32, copy=True)
         for ln in lines:
@@ -1134,7 +1135,7 @@ def extract(data, *, gain_e_per_adu=None, saturation_adu=None, threshold_sigma: 
     stars["sigma_y_px"] = res[:, 3]
     stars["flux"] = res[:, 4]
     stars["peak"] = res[:, 5]
-    stars["fwhm_px"] = res[:, 6] * _FWHM_PER_SIGMA
+    stars["fwhm_px"] = res[:, 6] * FWHM_PER_SIGMA
     stars["snr"] = res[:, 7]
     stars["npix"] = res[:, 8]
     stars["flags"] = flags
@@ -1195,7 +1196,7 @@ def _redetect(arr, g: _Grid, r, threshold_sigma, ys, xs, keep, suspect, sus_idx,
 
     Returns (measured rows of the star-like new objects, their parent candidate index).
     """
-    fwhm = sigma * _FWHM_PER_SIGMA
+    fwhm = sigma * FWHM_PER_SIGMA
     R = 2 * r + 2 + int(math.ceil(fwhm))  # a maximum can be hidden ~ one box + the PSF away
     ny, nx, nS, nz, par, mfirst, mlast, my, mx = K.redetect_masked(
         arr, g.level, g.ycent, g.xcent, g.rms, g.cell, ys[sus_idx].astype(np.int64),

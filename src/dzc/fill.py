@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import FrameError, SolveError
+from .geometry import wrap_deg
 from .trajectory import _size, axis_from_plates, fit_trajectory, on_sensor, rigorous_predict
 
 __all__ = [
@@ -484,7 +485,7 @@ def _lon_shift_deg(tcsv: StarCSV, ncsv: StarCSV):
     if len(ia) == 0:
         return None
     d = tcsv.column("lon_deg")[ia] - ncsv.column("lon_deg")[ib]
-    d = (d + 180.0) % 360.0 - 180.0
+    d = wrap_deg(d)
     d = d[np.isfinite(d)]
     return float(np.median(d)) if len(d) else None
 

@@ -17,13 +17,14 @@ import re
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterable, Sequence
+from typing import Sequence
 
 import numpy as np
 from astropy.io import fits
 from astropy.time import Time
 
-from ._io import FRAME_SUFFIXES  # noqa: F401 - file name endings recognised as frames (re-exported)
+from ._io import list_frame_files
+from .geometry import pixel_angle_rad
 from .errors import FrameError, SessionError
 
 #: tolerance of the opposite-pair test: |Δ ROTATANG − 180°| ≤ this
@@ -86,11 +87,11 @@ class FrameInfo:
     @property
     def pixel_scale_x_arcsec(self) -> float:
         """Angular size of one pixel along x at the optical axis (arcsec)."""
-        return math.degrees(math.atan(self.pixel_size_x_um * 1e-3 / self.focal_length_mm)) * 3600.0
+        return math.degrees(pixel_angle_rad(self.pixel_size_x_um, self.focal_length_mm)) * 3600.0
 
     @property
     def pixel_scale_y_arcsec(self) -> float:
-        return math.degrees(math.atan(self.pixel_size_y_um * 1e-3 / self.focal_length_mm)) * 3600.0
+        return math.degrees(pixel_angle_rad(self.pixel_size_y_um, self.focal_length_mm)) * 3600.0
 
     @property
     def saturation_adu(self) -> float | None:
@@ -830,28 +831,6 @@ def skipped_summary(skipped: Sequence[tuple[Path, str]], n_total: int) -> str:
     return f"{head} ({'; '.join(items)}{'; …' if len(groups) > 3 else ''})"
 
 
-def list_frame_files(source) -> list[Path]:
-    """The frame files of a folder (sorted by name), or the given files."""
-    if isinstance(source, (str, os.PathLike)):
-        source = [source]
-    paths: list[Path] = []
-    for item in source:
-        p = Path(item)
-        if p.is_dir():
-            found = sorted(q for q in p.iterdir() if q.is_file() and not q.name.startswith(".")
-                           and q.name.lower().endswith(FRAME_SUFFIXES))
-            if not found:
-                raise SessionError("no FITS frames (*.fits, *.fit, *.fts) in this folder", p)
-            paths += found
-        else:
-            if not p.exists():
-                raise FrameError("file not found", p)
-            paths.append(p)
-    if not paths:
-        raise SessionError("no frames given")
-    return paths
-
-
 def check_consistent(frames: Sequence[FrameInfo], *, site: bool = True) -> None:
     """Raise :class:`SessionError` when frames disagree on the sensor or (``site``) the site (> 1 km)."""
     ref = frames[0]
@@ -961,25 +940,3 @@ def read_session(source, *, require_pairs: bool = False, split: bool = False) ->
         also = f"; {skipped_summary(skipped, len(paths))}" if skipped else ""
         raise SessionError(f"no opposite pair: no two frames whose ROTATANG differ by 180 deg (+-2){also}", where)
     return Session(frames=frames, pairs=pairs, warnings=notes, skipped=skipped)
-
-
-def iter_sessions(root) -> Iterable[Path]:
-    """Folders under ``root`` (itself included) that directly contain frame files, in name
-    order.  Hidden folders (``.name``) are not entered; folders reached through a symbolic link
-    are (a survey often links its nights together), each real folder once, so a link loop
-    ends."""
-    root = Path(root)
-    seen: set[tuple[int, int]] = set()
-    for dirpath, dirnames, filenames in os.walk(root, followlinks=True):
-        try:
-            st = os.stat(dirpath)
-        except OSError:
-            dirnames[:] = []
-            continue
-        if (st.st_dev, st.st_ino) in seen:      # a link back to a folder already walked
-            dirnames[:] = []
-            continue
-        seen.add((st.st_dev, st.st_ino))
-        dirnames[:] = sorted(d for d in dirnames if not d.startswith("."))
-        if any(not n.startswith(".") and n.lower().endswith(FRAME_SUFFIXES) for n in filenames):
-            yield Path(dirpath)

@@ -41,7 +41,8 @@ from scipy.spatial import ConvexHull, cKDTree
 from scipy.special import betainc
 
 from .errors import SolveError
-from .plate import RAD2ARCSEC, LinearOrientation, angle_between_rad, gnomonic, gnomonic_inverse
+from .geometry import ARCSEC_PER_RAD, angle_between_rad, gnomonic, gnomonic_inverse
+from .plate import LinearOrientation
 
 #: a match is refused when a random position would find a reference star within the final match
 #: radius with more than this probability (the pairs would not be unambiguous)
@@ -651,6 +652,6 @@ def _refine(hyp, u_all, xy, ref, sel, c0, cpx, scale, r_img, lo, hi, area_img, m
     return Identification(
         ok=False, reason="", img_idx=ii, ref_idx=near[jj], log10_false_match_probability=float(log10_fmp),
         score=float(n / max(1, min(N, n_ref_field))), transform=tf,
-        match_radius_arcsec=float(r * RAD2ARCSEC), rms_arcsec=float(sigma * RAD2ARCSEC),
+        match_radius_arcsec=float(r * ARCSEC_PER_RAD), rms_arcsec=float(sigma * ARCSEC_PER_RAD),
         n_reference_in_field=n_ref_field, n_hypotheses=int(n_hyp), random_match_probability=float(p),
     )

@@ -38,11 +38,15 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .errors import SolveError
-
-#: radians → arcseconds
-RAD2ARCSEC = 180.0 * 3600.0 / math.pi
+from .geometry import ARCSEC_PER_RAD, angle_between_rad, dir_to_radec, gnomonic, gnomonic_inverse, tangent_basis
 
 MODELS = ("similarity", "affine", "affine+radial")
+
+#: floor of a star's positional σ in the plate fit's weights, added in quadrature (arcsec): the
+#: centroid's systematics and the per-star atmospheric jitter
+STAR_SIGMA_FLOOR_ARCSEC = 0.03
+#: saturated and blended stars: their σ multiplied by this
+SATURATED_SIGMA_FACTOR = 3.0
 
 #: names of the parameters of each model, in the order of ``params`` / ``param_cov``
 PARAM_NAMES = {
@@ -52,11 +56,27 @@ PARAM_NAMES = {
 }
 
 
+# --------------------------------------------------------------------------- weights of the stars
+
+def star_sigma_arcsec(stars: np.ndarray, scale_arcsec_per_px: float, catalog_sigma_arcsec) -> np.ndarray:
+    """Positional σ (arcsec) of each star of a plate fit: the centroid's σ (the mean of the
+    extractor's ``sigma_x_px`` and ``sigma_y_px`` in quadrature, at ``scale_arcsec_per_px``), the
+    catalogue position's σ at the epoch and :data:`STAR_SIGMA_FLOOR_ARCSEC`, in quadrature; times
+    :data:`SATURATED_SIGMA_FACTOR` for saturated or blended stars.  ``stars``: rows of
+    :data:`dzc.extract.STAR_DTYPE` (the matched image stars).  The weights are 1/σ²."""
+    from .extract import FLAG_BLENDED, FLAG_SATURATED
+
+    sig_px = np.hypot(stars["sigma_x_px"], stars["sigma_y_px"]) / math.sqrt(2)
+    sig = np.sqrt((sig_px * scale_arcsec_per_px) ** 2 + np.asarray(catalog_sigma_arcsec, float) ** 2
+                  + STAR_SIGMA_FLOOR_ARCSEC ** 2)
+    return np.where(stars["flags"] & (FLAG_SATURATED | FLAG_BLENDED), sig * SATURATED_SIGMA_FACTOR, sig)
+
+
 # --------------------------------------------------------------------------- orientation of a linear plate
 
 def linear_scale_arcsec_per_px(A: np.ndarray) -> float:
     """Scale √|det A| (arcsec per pixel) of the linear part A = ∂(ξ, η)/∂(x, y) (radians per pixel)."""
-    return float(math.sqrt(abs(np.linalg.det(A))) * RAD2ARCSEC)
+    return float(math.sqrt(abs(np.linalg.det(A))) * ARCSEC_PER_RAD)
 
 
 def linear_rotation_deg(A: np.ndarray) -> float:
@@ -88,48 +108,6 @@ class LinearOrientation:
 
 # --------------------------------------------------------------------------- projection
 
-def tangent_basis(center_dir) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Unit vectors (c, e1 = east, e2 = north) of the tangent plane at ``center_dir``.
-
-    ``e1 = normalize(z × c)``, ``e2 = c × e1``; at the poles (|z × c| < 1e-12) ``e1`` is the
-    +y axis so that the basis stays defined.
-    """
-    c = np.asarray(center_dir, dtype=float).reshape(3)
-    n = np.linalg.norm(c)
-    if not np.isfinite(n) or n == 0:
-        raise SolveError(f"tangent direction {c.tolist()} is not a direction")
-    c = c / n
-    e1 = np.cross([0.0, 0.0, 1.0], c)
-    ne = np.linalg.norm(e1)
-    e1 = np.array([0.0, 1.0, 0.0]) if ne < 1e-12 else e1 / ne
-    e2 = np.cross(c, e1)
-    return c, e1, e2
-
-
-def gnomonic(dirs, center_dir) -> tuple[np.ndarray, np.ndarray]:
-    """Standard coordinates (N, 2) in radians of unit vectors ``dirs`` (N, 3) about ``center_dir``.
-
-    Returns ``(xi_eta, front)``; ``front`` is False for directions 90° or more from the centre
-    (their ξ, η are NaN).
-    """
-    c, e1, e2 = tangent_basis(center_dir)
-    d = np.atleast_2d(np.asarray(dirs, dtype=float))
-    w = d @ c
-    front = w > 1e-9
-    with np.errstate(divide="ignore", invalid="ignore"):
-        out = np.stack([d @ e1, d @ e2], axis=-1) / w[:, None]
-    out[~front] = np.nan
-    return out, front
-
-
-def gnomonic_inverse(xi_eta, center_dir) -> np.ndarray:
-    """Unit vectors (N, 3) of the standard coordinates ``xi_eta`` (N, 2, radians) about ``center_dir``."""
-    c, e1, e2 = tangent_basis(center_dir)
-    s = np.atleast_2d(np.asarray(xi_eta, dtype=float))
-    v = c[None, :] + s[:, :1] * e1[None, :] + s[:, 1:2] * e2[None, :]
-    return v / np.linalg.norm(v, axis=1, keepdims=True)
-
-
 def _gnomonic_inverse_jacobian(xi_eta, center_dir) -> np.ndarray:
     """∂(unit vector)/∂(ξ, η): (N, 3, 2)."""
     c, e1, e2 = tangent_basis(center_dir)
@@ -142,29 +120,6 @@ def _gnomonic_inverse_jacobian(xi_eta, center_dir) -> np.ndarray:
         # d(v/|v|)/ds = (e − u (u·e)) / |v|
         out[:, :, k] = (e[None, :] - u * (u @ e)[:, None]) / n[:, None]
     return out
-
-
-def radec_to_dir(ra_deg, dec_deg) -> np.ndarray:
-    """Unit vectors (N, 3) of right ascension / declination (or longitude / latitude) in degrees."""
-    ra = np.radians(np.asarray(ra_deg, dtype=float))
-    dec = np.radians(np.asarray(dec_deg, dtype=float))
-    cd = np.cos(dec)
-    return np.stack([cd * np.cos(ra), cd * np.sin(ra), np.sin(dec)], axis=-1)
-
-
-def dir_to_radec(dirs) -> tuple[np.ndarray, np.ndarray]:
-    """Right ascension in [0°, 360°) and declination (degrees) of unit vectors (…, 3)."""
-    d = np.asarray(dirs, dtype=float)
-    ra = np.degrees(np.arctan2(d[..., 1], d[..., 0])) % 360.0
-    dec = np.degrees(np.arcsin(np.clip(d[..., 2] / np.linalg.norm(d, axis=-1), -1.0, 1.0)))
-    return ra, dec
-
-
-def angle_between_rad(a, b) -> np.ndarray:
-    """Angle (radians) between unit vectors (accurate also for tiny angles)."""
-    a = np.asarray(a, dtype=float)
-    b = np.asarray(b, dtype=float)
-    return np.arctan2(np.linalg.norm(np.cross(a, b), axis=-1), np.sum(a * b, axis=-1))
 
 
 # --------------------------------------------------------------------------- plate models
@@ -525,7 +480,7 @@ def fit_plate(
         tangent = dirs.sum(axis=0)
     c, _, _ = tangent_basis(tangent)
     # weights in rad⁻² (residuals are computed in radians)
-    w0 = np.ones(len(xy)) if weights is None else weights * RAD2ARCSEC**2
+    w0 = np.ones(len(xy)) if weights is None else weights * ARCSEC_PER_RAD**2
     d = xy - center[None, :]
     inl = w0 > 0
     params = None
@@ -595,7 +550,7 @@ def fit_plate(
     cov_post = cov * (s0 * s0 if np.isfinite(s0) else 1.0)
     return PlateSolution(
         model=model, params=params, param_cov=cov_post, param_cov_apriori=cov, tangent=c,
-        center_px=center, flip=flip, residuals_arcsec=res * RAD2ARCSEC, inliers=inl,
-        sigma0=s0 if weights is not None else s0 * RAD2ARCSEC, n_iterations=it_total,
+        center_px=center, flip=flip, residuals_arcsec=res * ARCSEC_PER_RAD, inliers=inl,
+        sigma0=s0 if weights is not None else s0 * ARCSEC_PER_RAD, n_iterations=it_total,
         weighted=weights is not None, param_names=PARAM_NAMES[model],
     )

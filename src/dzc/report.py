@@ -46,6 +46,7 @@ from typing import Any, Iterable
 import numpy as np
 
 from .errors import DzcError
+from .geometry import east_arc_arcsec, wrap_deg
 
 __all__ = [
     "ReportError",
@@ -263,8 +264,7 @@ def _make(name: str, title: str, caption: str, fig) -> ReportFigure:
 def _pair_offset_arcsec(pair: dict, lat0_deg: float, lon0_deg: float) -> tuple[float, float]:
     """(east, north) offset of a pair's solution from (Φ, Λ) in arcsec: ((Λᵢ − Λ)·cos Φ, Φᵢ − Φ)."""
     la, lo = _num(pair.get("astronomical_latitude_deg")), _num(pair.get("astronomical_longitude_deg"))
-    dlon_deg = (lo - lon0_deg + 180.0) % 360.0 - 180.0
-    return dlon_deg * 3600.0 * math.cos(math.radians(lat0_deg)), (la - lat0_deg) * 3600.0
+    return float(east_arc_arcsec(lo, lon0_deg, lat0_deg)), (la - lat0_deg) * 3600.0
 
 
 def _pair_offsets_arcsec(result: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[str]]:
@@ -1271,7 +1271,7 @@ def _pairs_table(result: dict) -> str:
     out = ["<table>", head]
     for p in pairs:
         dn = (_num(p.get("astronomical_latitude_deg")) - lat0) * 3600.0
-        de = ((_num(p.get("astronomical_longitude_deg")) - lon0 + 180.0) % 360.0 - 180.0) * 3600.0 * cphi
+        de = wrap_deg(_num(p.get("astronomical_longitude_deg")) - lon0) * 3600.0 * cphi
         stars = p.get("stars_used") or []
         rms = p.get("rms_arcsec") or []
         used = p.get("used", True)

@@ -28,18 +28,14 @@ import numpy as np
 from . import __version__
 from .errors import DzcError, SolveError
 from .frames import FrameInfo, Session, read_frame_data, read_session
+from .geometry import ARCSEC_PER_RAD, east_arc_arcsec, gnomonic, lonlat_deg, pixel_angle_rad, tangent_basis, unit_from_lonlat_deg, wrap_deg
 from .zenith import (
-    ARCSEC_PER_RAD, axis_covariance, axis_point, check_tilt_readings, deflection_arcsec, honest_sigma,
-    joint_adjustment, local_en, lonlat_deg, pair_tilt_half_sum, pair_tilt_vector, plumb_line, session_mean, sky_axes,
-    tangent_coords, tilt_gain, vector_from_lonlat_deg, within_pair_residuals,
+    axis_covariance, axis_point, check_tilt_readings, deflection_arcsec, honest_sigma, joint_adjustment,
+    pair_tilt_half_sum, pair_tilt_vector, plumb_line, session_mean, sky_axes, tilt_gain, within_pair_residuals,
 )
 
 log = logging.getLogger("dzc.solve")
 
-#: centroid σ floor and per-star atmospheric jitter added in quadrature (arcsec)
-SIGMA_FLOOR_ARCSEC = 0.03
-#: saturated and blended stars: σ multiplied by this
-SATURATED_SIGMA_FACTOR = 3.0
 #: upper bound of the constant of refraction R0 (rad; ~60" at sea level and 0 °C)
 REFRACTION_CONSTANT_MAX_RAD = 3.0e-4
 #: minimum identified stars for a frame's plate solution
@@ -241,7 +237,7 @@ def identify_frame(work: FrameWork, settings: SolveSettings, catalog=None, eop=N
         return work
     cat, dirs, fov = catalog_window_dirs(info, settings, catalog, eop)
     lat, lon = _approx_position(info, settings)
-    zen = vector_from_lonlat_deg(lon, lat)
+    zen = unit_from_lonlat_deg(lon, lat)
     work.approx_zenith = zen
     if len(cat) < MIN_STARS:
         work.status = f"dropped: only {len(cat)} catalogue stars in the identification window"
@@ -249,7 +245,7 @@ def identify_frame(work: FrameWork, settings: SolveSettings, catalog=None, eop=N
     t3 = time.perf_counter()
     gi = np.flatnonzero(good)
     xy = np.c_[stars["x_px"][gi], stars["y_px"][gi]]
-    scale = math.atan(info.pixel_size_x_um * 1e-3 / info.focal_length_mm)
+    scale = pixel_angle_rad(info.pixel_size_x_um, info.focal_length_mm)
     res = identify(xy, stars["flux"][gi], dirs, cat["mag"], center_dir=zen, scale_rad_per_px=scale,
                    center_px=np.array(info.center_px), max_offset_rad=math.radians(max(fov.approx_max_lat_error_deg, 0.5)),
                    shape=info.shape)
@@ -311,7 +307,7 @@ def _identify_blind(work: FrameWork, settings: SolveSettings, xy, flux, scale_ra
     work.approx_site_deg = (float(lat), float(lon))
     summary["zenith_latitude_deg"], summary["zenith_longitude_deg"] = float(lat), float(lon)
     summary["header_offset_deg"] = float(np.degrees(np.arccos(np.clip(
-        zen @ vector_from_lonlat_deg(*_approx_position(info, settings)[::-1]), -1.0, 1.0))))
+        zen @ unit_from_lonlat_deg(*_approx_position(info, settings)[::-1]), -1.0, 1.0))))
     cat, dirs, fov = catalog_window_dirs(info, settings, catalog, eop, approx=(float(lat), float(lon)))
     if len(cat) < MIN_STARS:
         return summary, None, None, None, None
@@ -373,13 +369,10 @@ class FramePlate:
 
 
 def _star_weights(work: FrameWork, scale_arcsec: float) -> np.ndarray:
-    from .extract import FLAG_BLENDED, FLAG_SATURATED
+    """Weights 1/σ² of the frame's matched stars in the plate fit (:func:`dzc.plate.star_sigma_arcsec`)."""
+    from .plate import star_sigma_arcsec
 
-    s = work.stars[work.img_idx]
-    sig_px = np.hypot(s["sigma_x_px"], s["sigma_y_px"]) / math.sqrt(2)
-    sig = np.sqrt((sig_px * scale_arcsec) ** 2 + work.sigma_cat_arcsec ** 2 + SIGMA_FLOOR_ARCSEC ** 2)
-    sig = np.where(s["flags"] & (FLAG_SATURATED | FLAG_BLENDED), sig * SATURATED_SIGMA_FACTOR, sig)
-    return 1.0 / sig ** 2
+    return 1.0 / star_sigma_arcsec(work.stars[work.img_idx], scale_arcsec, work.sigma_cat_arcsec) ** 2
 
 
 def _refracted(dirs: np.ndarray, zenith: np.ndarray, info: FrameInfo) -> np.ndarray:
@@ -418,7 +411,7 @@ def _pair_solution(fi: FrameWork, fj: FrameWork, pi: FramePlate, pj: FramePlate,
     """One opposite pair: its axis point, tilt correction and plumb line.  Keys starting with
     ``_`` are for the session's uncertainty and tilt check (docs/method.md) and are not written."""
     ap = axis_point(pi.plate.pixel_to_dir, pj.plate.pixel_to_dir, fi.info.center_px)
-    e, n = local_en(ap.direction)
+    _, e, n = tangent_basis(ap.direction)
     B = np.stack([e, n])
     ci = B @ pi.plate.pixel_to_dir_cov(ap.pixel[None])[0] @ B.T
     cj = B @ pj.plate.pixel_to_dir_cov(ap.pixel[None])[0] @ B.T
@@ -916,7 +909,7 @@ def _plates_and_pairs(works: list[FrameWork], session: Session, settings: SolveS
         zenith = unit_mean(zs)
     else:
         lat0, lon0 = _approx_position(session.frames[0], settings)
-        zenith = vector_from_lonlat_deg(lon0, lat0)
+        zenith = unit_from_lonlat_deg(lon0, lat0)
     plates: list[FramePlate | None] = [None] * len(works)
     pair_rows: list[dict] = []
     pairs_ij: list[tuple[int, int]] = []
@@ -946,7 +939,7 @@ def _plates_and_pairs(works: list[FrameWork], session: Session, settings: SolveS
         floor = float(np.median([math.hypot(r["formal_sigma_latitude_arcsec"], r["formal_sigma_longitude_arcsec"]) for r in pair_rows]))
         mean = session_mean([r["astronomical_latitude_deg"] for r in pair_rows], [r["astronomical_longitude_deg"] for r in pair_rows],
                             floor_arcsec=max(floor, 0.5 * settings.prior_pair_sigma_arcsec / math.sqrt(2)))
-        new_zenith = vector_from_lonlat_deg(mean.lon_deg, mean.lat_deg)
+        new_zenith = unit_from_lonlat_deg(mean.lon_deg, mean.lat_deg)
         moved = np.linalg.norm(np.cross(new_zenith, zenith)) * ARCSEC_PER_RAD
         zenith = new_zenith
         # refraction (≤ R0·tan z, R0 < 3e-4 rad) about a vertical off by `moved` shifts the stars by
@@ -980,8 +973,8 @@ def _pair_arrays(rows: list[dict]):
     """The used pairs' values for the uncertainty and the tilt check: axis directions and tilts as
     tangent coordinates (east, north; rad) about their mean, M, axis pixels, tilt half-sums."""
     a = unit_mean([r["_a"] for r in rows])
-    A = tangent_coords(np.array([r["_a"] for r in rows]), a)
-    e, n = local_en(a)
+    A = gnomonic(np.array([r["_a"] for r in rows]), a)[0]
+    _, e, n = tangent_basis(a)
     T = np.array([[r["_t"] @ e, r["_t"] @ n] if r["_t"] is not None else [0.0, 0.0] for r in rows])
     V = np.array([[r["_v"] @ e, r["_v"] @ n] if r["_v"] is not None else [0.0, 0.0] for r in rows])
     M = [r["_M"] for r in rows]
@@ -994,7 +987,7 @@ def _uncertainty(rows: list[dict], mean, settings: SolveSettings, systematic_arc
     lat = np.array([r["astronomical_latitude_deg"] for r in rows])
     lon = np.array([r["astronomical_longitude_deg"] for r in rows])
     c = math.cos(math.radians(mean.lat_deg))
-    between = np.c_[(lat - mean.lat_deg) * 3600.0, ((lon - mean.lon_deg + 180.0) % 360.0 - 180.0) * 3600.0 * c]
+    between = np.c_[(lat - mean.lat_deg) * 3600.0, wrap_deg(lon - mean.lon_deg) * 3600.0 * c]
     formal = np.array([[r["formal_sigma_latitude_arcsec"], r["formal_sigma_longitude_arcsec"]] for r in rows])
     within = None
     if len(rows) > 1:
@@ -1223,7 +1216,7 @@ def _solve_part(source, session: Session, works: list[FrameWork], settings: Solv
 
 def _mean_site(infos) -> tuple[float, float, float]:
     """The frames' mean geodetic position (SITELAT, SITELONG, SITEELEV)."""
-    v = unit_mean([vector_from_lonlat_deg(f.site_lon_deg, f.site_lat_deg) for f in infos])
+    v = unit_mean([unit_from_lonlat_deg(f.site_lon_deg, f.site_lat_deg) for f in infos])
     lon, lat = lonlat_deg(v)
     return lat, lon, float(np.mean([f.site_height_m for f in infos]))
 
@@ -1243,7 +1236,7 @@ def _joint(plates, works, pair_rows, mean, warnings, use_tilt: bool = True) -> d
         warnings.append(f"joint adjustment failed: {exc}")
         return None
     d_lat = (j.lat_deg - mean.lat_deg) * 3600.0
-    d_lon = ((j.lon_deg - mean.lon_deg + 180) % 360 - 180) * 3600.0 * math.cos(math.radians(mean.lat_deg))
+    d_lon = float(east_arc_arcsec(j.lon_deg, mean.lon_deg, mean.lat_deg))
     return {"astronomical_latitude_deg": j.lat_deg, "astronomical_longitude_deg": j.lon_deg,
             "sigma_latitude_arcsec": j.sigma_lat_arcsec, "sigma_longitude_arcsec": j.sigma_lon_arcsec,
             "axis_x_px": float(j.pixel[0]), "axis_y_px": float(j.pixel[1]), "frames": len(ok_frames),

@@ -23,49 +23,9 @@ from typing import Callable, Sequence
 import numpy as np
 from scipy import stats
 
-ARCSEC_PER_RAD = 180.0 / math.pi * 3600.0
+from .geometry import ARCSEC_PER_RAD, east_arc_arcsec, gnomonic, lonlat_deg, tangent_basis, unit, wrap_deg
+
 PixelMap = Callable[[np.ndarray], np.ndarray]
-
-
-# --------------------------------------------------------------------------- small geometry
-
-def unit(v: np.ndarray) -> np.ndarray:
-    v = np.asarray(v, float)
-    return v / np.linalg.norm(v, axis=-1, keepdims=True)
-
-
-def lonlat_deg(v: np.ndarray) -> tuple[float, float]:
-    """(longitude east-positive in (−180, 180], latitude) in degrees of a unit vector in ITRS."""
-    v = unit(v)
-    lon = math.degrees(math.atan2(v[1], v[0]))
-    lat = math.degrees(math.asin(max(-1.0, min(1.0, v[2]))))
-    return (180.0 if lon == -180.0 else lon), lat
-
-
-def vector_from_lonlat_deg(lon_deg: float, lat_deg: float) -> np.ndarray:
-    lo, la = math.radians(lon_deg), math.radians(lat_deg)
-    return np.array([math.cos(la) * math.cos(lo), math.cos(la) * math.sin(lo), math.sin(la)])
-
-
-def local_en(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """East and north unit vectors at the direction ``v`` (ITRS); see docs/architecture.md."""
-    u = unit(v)
-    e = np.array([-u[1], u[0], 0.0])
-    n_e = np.linalg.norm(e)
-    if n_e < 1e-12:  # at a pole: any east will do
-        e = np.array([0.0, 1.0, 0.0])
-    else:
-        e /= n_e
-    return e, np.cross(u, e)
-
-
-def tangent_coords(v: np.ndarray, center: np.ndarray) -> np.ndarray:
-    """Gnomonic standard coordinates (east, north; radians) of directions ``v`` about ``center``."""
-    e, n = local_en(center)
-    c = unit(center)
-    v = np.atleast_2d(v)
-    w = v @ c
-    return np.stack([(v @ e) / w, (v @ n) / w], axis=-1)
 
 
 # --------------------------------------------------------------------------- the pair
@@ -84,7 +44,7 @@ class AxisPoint:
 
 def _jacobian(m: PixelMap, p: np.ndarray, center: np.ndarray, h: float = 0.5) -> np.ndarray:
     pts = np.array([p + [h, 0], p - [h, 0], p + [0, h], p - [0, h]])
-    t = tangent_coords(m(pts), center)
+    t = gnomonic(m(pts), center)[0]
     return np.stack([(t[0] - t[1]) / (2 * h), (t[2] - t[3]) / (2 * h)], axis=-1)  # (2 coords, 2 px)
 
 
@@ -99,7 +59,7 @@ def axis_point(map_i: PixelMap, map_j: PixelMap, start_px: Sequence[float], *, t
     for it in range(1, max_iter + 1):
         di, dj = map_i(p[None])[0], map_j(p[None])[0]
         center = unit(di + dj)
-        r = tangent_coords(np.stack([di, dj]), center)
+        r = gnomonic(np.stack([di, dj]), center)[0]
         f = r[0] - r[1]
         J = _jacobian(map_i, p, center) - _jacobian(map_j, p, center)
         step = np.linalg.solve(J, -f)
@@ -169,8 +129,7 @@ def plumb_line(axis_dir: np.ndarray, tilt_vec: np.ndarray) -> np.ndarray:
 
 def deflection_arcsec(lat_astro_deg: float, lon_astro_deg: float, lat_geod_deg: float, lon_geod_deg: float) -> tuple[float, float]:
     """ξ = Φ − φ, η = (Λ − λ)·cos φ, in arcsec (Λ − λ wrapped to ±180°)."""
-    dlon = (lon_astro_deg - lon_geod_deg + 180.0) % 360.0 - 180.0
-    return (lat_astro_deg - lat_geod_deg) * 3600.0, dlon * 3600.0 * math.cos(math.radians(lat_geod_deg))
+    return (lat_astro_deg - lat_geod_deg) * 3600.0, float(east_arc_arcsec(lon_astro_deg, lon_geod_deg, lat_geod_deg))
 
 
 @dataclass
@@ -216,9 +175,8 @@ def session_mean(lat_deg: Sequence[float], lon_deg: Sequence[float], *, outlier_
     n = lat.size
     lat0 = float(np.median(lat))
     lon_ref = lon[0]
-    dlon = ((lon - lon_ref + 180.0) % 360.0 - 180.0)
     c = math.cos(math.radians(lat0))
-    x = dlon * 3600.0 * c          # east-west arc, arcsec, relative to the first pair
+    x = wrap_deg(lon - lon_ref) * 3600.0 * c         # east-west arc, arcsec, relative to the first pair
     y = (lat - lat0) * 3600.0
     w = np.ones(n) if weights is None else np.asarray(weights, float)
     used = np.ones(n, bool)
@@ -251,7 +209,7 @@ def session_mean(lat_deg: Sequence[float], lon_deg: Sequence[float], *, outlier_
         sx = sy = sig_x = sig_y = float("nan")
     lat_m = lat0 + my / 3600.0
     lon_m = lon_ref + mx / 3600.0 / c
-    lon_m = (lon_m + 180.0) % 360.0 - 180.0
+    lon_m = wrap_deg(lon_m)
     return SessionMean(lat_deg=lat_m, lon_deg=lon_m if lon_m != -180.0 else 180.0, sigma_lat_arcsec=sig_y,
                        sigma_lon_arcsec=sig_x, std_lat_arcsec=sy, std_lon_arcsec=sx, used=used, n_used=k)
 
@@ -285,17 +243,17 @@ def joint_adjustment(maps: Sequence[PixelMap], start_px: Sequence[float], *,
     def resid(p):
         d = np.array([m(p[None])[0] for m in maps])
         a = unit(d.mean(axis=0))
-        return tangent_coords(d, a).ravel() * ARCSEC_PER_RAD
+        return gnomonic(d, a)[0].ravel() * ARCSEC_PER_RAD
 
     sol = least_squares(resid, p0, x_scale=100.0, xtol=1e-12, ftol=1e-12)
     p = sol.x
     d = np.array([m(p[None])[0] for m in maps])
     a = unit(d.mean(axis=0))
-    r = tangent_coords(d, a) * ARCSEC_PER_RAD
+    r = gnomonic(d, a)[0] * ARCSEC_PER_RAD
     k = len(maps)
     rms = float(np.sqrt(np.mean(np.sum(r ** 2, axis=1))))
     t_vec = np.zeros(3)
-    e, n = local_en(a)
+    _, e, n = tangent_basis(a)
     if tilts_arcsec is not None and all(t is not None for t in tilts_arcsec) and k >= 3:
         rows, rhs = [], []
         for m, (tx, ty) in zip(maps, tilts_arcsec):

@@ -15,7 +15,6 @@ compared with the simulation's truth.  Everything goes into one folder::
 from __future__ import annotations
 
 import logging
-import math
 import time
 from pathlib import Path
 
@@ -84,6 +83,7 @@ def run_demo(out, *, preset: str = "small", seed: int = 1, clouds: tuple[int, ..
     iers.conf.auto_download = False
     from ..report import write_report
     from ..simulate import SimConfig, simulate_session
+    from ..geometry import east_arc_arcsec
     from ..solve import solve_session, write_result_json
 
     out = Path(out)
@@ -112,8 +112,7 @@ def run_demo(out, *, preset: str = "small", seed: int = 1, clouds: tuple[int, ..
 
     lat_t, lon_t = truth["astronomical_latitude_deg"], truth["astronomical_longitude_deg"]
     d_lat = (res["astronomical_latitude_deg"] - lat_t) * 3600.0
-    d_lon = (((res["astronomical_longitude_deg"] - lon_t + 180.0) % 360.0) - 180.0) * 3600.0 \
-        * math.cos(math.radians(lat_t))
+    d_lon = float(east_arc_arcsec(res["astronomical_longitude_deg"], lon_t, lat_t))
     return {
         "out": out, "preset": preset, "n_frames": len(truth.get("frames", [])),
         "sensor_px": (cfg.nx, cfg.ny), "result": res, "truth": truth,

@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import CatalogError, DzcError, FrameError, SolveError
+from ..geometry import pixel_angle_rad
 
 log = logging.getLogger("dzc.platesolve")
 
@@ -120,7 +121,7 @@ def plate_scale_rad_per_px(header, shape, path, fov_deg=None) -> tuple[float, st
     if focal is None or pix is None:
         missing = " and ".join(k for k, v in (("FOCALLEN", focal), ("XPIXSZ", pix)) if v is None)
         raise FrameError(f"no {missing} in the header: give the field of view with --fov-deg", path)
-    return math.atan(pix * 1e-3 / focal), "FOCALLEN/XPIXSZ"
+    return pixel_angle_rad(pix, focal), "FOCALLEN/XPIXSZ"
 
 
 def platesolve(path, ra_deg: float | None, dec_deg: float | None, *, fov_deg=None, max_offset_deg=None, catalog=None,
@@ -141,7 +142,8 @@ def platesolve(path, ra_deg: float | None, dec_deg: float | None, *, fov_deg=Non
     from ..extract import FLAG_SATURATED, extract
     from ..frames import read_frame_data
     from ..identify import identify
-    from ..plate import RAD2ARCSEC, angle_between_rad, dir_to_radec, fit_plate, radec_to_dir
+    from ..geometry import ARCSEC_PER_RAD, angle_between_rad, dir_to_radec, radec_to_dir
+    from ..plate import fit_plate
 
     t0 = time.perf_counter()
     path = Path(path)
@@ -203,7 +205,7 @@ def platesolve(path, ra_deg: float | None, dec_deg: float | None, *, fov_deg=Non
     ii, jj = ident.img_idx, ident.ref_idx
     model = plate_model if plate_model != "auto" else ("affine+radial" if ident.n_matched >= 20 else "affine")
     s = stars[ii]
-    scale_arcsec = scale * RAD2ARCSEC
+    scale_arcsec = scale * ARCSEC_PER_RAD
     sig_px = np.hypot(s["sigma_x_px"], s["sigma_y_px"]) / math.sqrt(2.0)
     sig = np.sqrt(((sig_px ** 2 + SIGMA_FLOOR_PX ** 2) * scale_arcsec ** 2)
                   + (sigma_pos_mas_at(refs[jj], epoch_jyear) / 1000.0) ** 2)
@@ -224,13 +226,13 @@ def platesolve(path, ra_deg: float | None, dec_deg: float | None, *, fov_deg=Non
         "center_px": [float(center_px[0]), float(center_px[1])],
         "ra_deg": float(cra),
         "dec_deg": float(cdec),
-        "sigma_ra_arcsec": float(math.sqrt(csig[0, 0]) * RAD2ARCSEC),  # east, as arc
-        "sigma_dec_arcsec": float(math.sqrt(csig[1, 1]) * RAD2ARCSEC),
+        "sigma_ra_arcsec": float(math.sqrt(csig[0, 0]) * ARCSEC_PER_RAD),  # east, as arc
+        "sigma_dec_arcsec": float(math.sqrt(csig[1, 1]) * ARCSEC_PER_RAD),
         "scale_arcsec_per_px": plate.scale_arcsec_per_px,
         "rotation_deg": plate.rotation_deg,
         "parity": plate.parity,
-        "fov_deg": [float(math.degrees(2 * math.atan(plate.scale_arcsec_per_px / RAD2ARCSEC * nx / 2))),
-                    float(math.degrees(2 * math.atan(plate.scale_arcsec_per_px / RAD2ARCSEC * ny / 2)))],
+        "fov_deg": [float(math.degrees(2 * math.atan(plate.scale_arcsec_per_px / ARCSEC_PER_RAD * nx / 2))),
+                    float(math.degrees(2 * math.atan(plate.scale_arcsec_per_px / ARCSEC_PER_RAD * ny / 2)))],
         "plate_model": model,
         "radial_k1_px2": plate.radial_k1_px2,
         "stars_detected": int(len(stars)),
