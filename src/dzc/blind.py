@@ -32,28 +32,27 @@ Pixel convention: origin 0 at the centre of the first pixel, x = column, y = row
 """
 from __future__ import annotations
 
-import contextlib
 import hashlib
 import itertools
 import json
 import logging
 import math
-import os
-import tempfile
 import time
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import NamedTuple
 
 import numba
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .catalog import Catalog, _cache_dir, position_at_epoch
+from ._io import atomic_open
+from .catalog import Catalog, cache_dir as default_cache_dir, cache_lock, position_at_epoch
 from .errors import CatalogError, SolveError
-from .identify import (Identification, MatchFigures, RoughTransform, _log10_binom_sf, _similarity_from_points,
-                       check_image_stars, identify)
 from .geometry import ARCSEC_PER_RAD, angle_between_rad, dir_to_radec, gnomonic, gnomonic_inverse, radec_to_dir
+from .identify import (Identification, MatchFigures, RoughTransform, check_image_stars, check_scale_and_center,
+                       doubled_rows, identify, log10_binom_sf, similarity_from_points)
 
 log = logging.getLogger(__name__)
 
@@ -178,6 +177,93 @@ def _quantised_key(ratios: np.ndarray, bin_width: float) -> np.ndarray:
     return key
 
 
+def _check_build(R: float, radius_deg, stars_per_field, bin_width) -> None:
+    """A one-line :class:`SolveError` for index parameters out of range."""
+    if not (0 < R < math.radians(30)):
+        raise SolveError(f"blind index: radius_deg must be in (0°, 30°), got {radius_deg}")
+    if not (4 <= int(stars_per_field) <= 16):
+        raise SolveError(f"blind index: stars_per_field must be 4..16, got {stars_per_field}")
+    if not (1.0 / ((1 << _KEY_BITS) - 1) <= bin_width <= 0.1):
+        raise SolveError(f"blind index: bin_width must be in [1/127, 0.1], got {bin_width}")
+
+
+def _region_centre(region) -> np.ndarray:
+    return radec_to_dir(float(region[0]), float(region[1]))
+
+
+def _pattern_stars(stars: np.ndarray, R: float, region, separation_frac: float):
+    """Step 1: the catalogue's directions and rows by magnitude (then catalog_id), within the
+    region's cap widened by the field radius R, without the stars that have a brighter one
+    within ``separation_frac`` · R."""
+    mag = np.asarray(stars["mag"], dtype=float)
+    mag = np.where(np.isfinite(mag), mag, np.inf)
+    order = np.lexsort((np.asarray(stars["catalog_id"]), mag))
+    v = radec_to_dir(np.asarray(stars["ra_deg"])[order], np.asarray(stars["dec_deg"])[order])
+    rows = order
+    if region is not None:
+        keep = v @ _region_centre(region) >= math.cos(min(math.radians(float(region[2])) + 1.05 * R, math.pi))
+        v, rows = v[keep], rows[keep]
+    # pattern stars: no brighter star within separation_frac · R
+    if len(v) >= 2:
+        pairs = cKDTree(v).query_pairs(float(_chord(separation_frac * R)), output_type="ndarray")
+        drop = np.zeros(len(v), bool)
+        drop[np.maximum(pairs[:, 0], pairs[:, 1])] = True
+        v, rows = v[~drop], rows[~drop]
+    return v, rows
+
+
+def _field_star_sets(v: np.ndarray, R: float, K: int, lattice_step: float, region) -> np.ndarray:
+    """Step 2: the distinct sets (rows ascending, −1 padded) of the K brightest pattern stars
+    of the fields of radius R centred on a Fibonacci lattice of spacing ``lattice_step`` · R;
+    fields with fewer than 4 stars are left out."""
+    n_fields = int(math.ceil(4.0 * math.pi / (lattice_step * R) ** 2))
+    centres = _fibonacci_sphere(n_fields)
+    if region is not None:
+        centres = centres[centres @ _region_centre(region) >= math.cos(min(math.radians(float(region[2])), math.pi))]
+    top = _top_k_in_fields(v, centres, R, K) if len(v) and len(centres) else np.zeros((0, K), np.int64)
+    top = top[np.count_nonzero(top >= 0, axis=1) >= 4]
+    return np.unique(top, axis=0) if len(top) else top
+
+
+def _four_star_patterns(sets: np.ndarray, K: int) -> np.ndarray:
+    """Step 3: every 4-subset of every set's stars (the rows are sorted ascending, −1 last),
+    each pattern once (P, 4)."""
+    counts = np.count_nonzero(sets >= 0, axis=1)
+    comb = np.array(list(itertools.combinations(range(K), 4)), dtype=np.int64)
+    pat_chunks = []
+    for n in range(4, K + 1):
+        s_n = sets[counts == n]
+        if not len(s_n):
+            continue
+        c_n = comb[comb[:, 3] < n]
+        pat_chunks.append(s_n[:, c_n].reshape(-1, 4))
+    pats = np.concatenate(pat_chunks) if pat_chunks else np.zeros((0, 4), np.int64)
+    if len(pats):
+        hi = (pats[:, 0] << 32) | pats[:, 1]
+        lo = (pats[:, 2] << 32) | pats[:, 3]
+        o = np.lexsort((lo, hi))
+        hi, lo = hi[o], lo[o]
+        first = np.ones(len(o), bool)
+        first[1:] = (hi[1:] != hi[:-1]) | (lo[1:] != lo[:-1])
+        pats = pats[o[first]]
+    return pats
+
+
+def _hash_table(v: np.ndarray, pats: np.ndarray, bin_width: float):
+    """The patterns' codes hashed into about P/2 buckets: the patterns sorted by bucket, the
+    bucket starts (2^bits + 1) and bits."""
+    P = len(pats)
+    bits = max(4, int(math.ceil(math.log2(max(P, 1) / 2.0))))  # about 2 patterns per bucket
+    buckets = np.empty(P, dtype=np.int64)
+    for a in range(0, P, 2_000_000):
+        e = _pattern_codes(v[pats[a:a + 2_000_000]])
+        ratios = e[:, :5] / e[:, 5:6]
+        buckets[a:a + 2_000_000] = _hash_bucket(_quantised_key(ratios, bin_width), bits)
+    o = np.argsort(buckets, kind="stable")
+    starts = np.searchsorted(buckets[o], np.arange((1 << bits) + 1)).astype(np.int32)
+    return pats[o], starts, bits
+
+
 # --------------------------------------------------------------------------- the index
 
 @dataclass
@@ -251,72 +337,17 @@ class BlindIndex:
         t0 = time.perf_counter()
         cat = _open_catalog(catalog)
         R = math.radians(float(radius_deg))
-        if not (0 < R < math.radians(30)):
-            raise SolveError(f"blind index: radius_deg must be in (0°, 30°), got {radius_deg}")
-        if not (4 <= int(stars_per_field) <= 16):
-            raise SolveError(f"blind index: stars_per_field must be 4..16, got {stars_per_field}")
-        if not (1.0 / ((1 << _KEY_BITS) - 1) <= bin_width <= 0.1):
-            raise SolveError(f"blind index: bin_width must be in [1/127, 0.1], got {bin_width}")
+        _check_build(R, radius_deg, stars_per_field, bin_width)
         K = int(stars_per_field)
-        stars = cat.stars
-        mag = np.asarray(stars["mag"], dtype=float)
-        mag = np.where(np.isfinite(mag), mag, np.inf)
-        order = np.lexsort((np.asarray(stars["catalog_id"]), mag))
-        v = radec_to_dir(np.asarray(stars["ra_deg"])[order], np.asarray(stars["dec_deg"])[order])
-        rows = order
-        if region is not None:
-            rc = radec_to_dir(float(region[0]), float(region[1]))
-            keep = v @ rc >= math.cos(min(math.radians(float(region[2])) + 1.05 * R, math.pi))
-            v, rows = v[keep], rows[keep]
-        # pattern stars: no brighter star within separation_frac · R
-        if len(v) >= 2:
-            pairs = cKDTree(v).query_pairs(float(_chord(separation_frac * R)), output_type="ndarray")
-            drop = np.zeros(len(v), bool)
-            drop[np.maximum(pairs[:, 0], pairs[:, 1])] = True
-            v, rows = v[~drop], rows[~drop]
-        # fields
-        n_fields = int(math.ceil(4.0 * math.pi / (lattice_step * R) ** 2))
-        centres = _fibonacci_sphere(n_fields)
-        if region is not None:
-            centres = centres[centres @ rc >= math.cos(min(math.radians(float(region[2])), math.pi))]
-        top = _top_k_in_fields(v, centres, R, K) if len(v) and len(centres) else np.zeros((0, K), np.int64)
-        top = top[np.count_nonzero(top >= 0, axis=1) >= 4]
-        sets = np.unique(top, axis=0) if len(top) else top
-        # patterns: all 4-subsets of each field's stars (the rows are sorted ascending, −1 last)
-        counts = np.count_nonzero(sets >= 0, axis=1)
-        comb = np.array(list(itertools.combinations(range(K), 4)), dtype=np.int64)
-        pat_chunks = []
-        for n in range(4, K + 1):
-            s_n = sets[counts == n]
-            if not len(s_n):
-                continue
-            c_n = comb[comb[:, 3] < n]
-            pat_chunks.append(s_n[:, c_n].reshape(-1, 4))
-        pats = np.concatenate(pat_chunks) if pat_chunks else np.zeros((0, 4), np.int64)
-        if len(pats):
-            hi = (pats[:, 0] << 32) | pats[:, 1]
-            lo = (pats[:, 2] << 32) | pats[:, 3]
-            o = np.lexsort((lo, hi))
-            hi, lo = hi[o], lo[o]
-            first = np.ones(len(o), bool)
-            first[1:] = (hi[1:] != hi[:-1]) | (lo[1:] != lo[:-1])
-            pats = pats[o[first]]
+        v, rows = _pattern_stars(cat.stars, R, region, separation_frac)
+        sets = _field_star_sets(v, R, K, lattice_step, region)
+        pats = _four_star_patterns(sets, K)
         used, inv = np.unique(pats, return_inverse=True)
         pats = inv.reshape(-1, 4)
         v_used, rows_used = v[used], rows[used]
-        # codes and hash table
-        P = len(pats)
-        bits = max(4, int(math.ceil(math.log2(max(P, 1) / 2.0))))  # about 2 patterns per bucket
-        buckets = np.empty(P, dtype=np.int64)
-        for a in range(0, P, 2_000_000):
-            e = _pattern_codes(v_used[pats[a:a + 2_000_000]])
-            ratios = e[:, :5] / e[:, 5:6]
-            buckets[a:a + 2_000_000] = _hash_bucket(_quantised_key(ratios, bin_width), bits)
-        o = np.argsort(buckets, kind="stable")
-        pats = pats[o]
-        starts = np.searchsorted(buckets[o], np.arange((1 << bits) + 1)).astype(np.int32)
+        pats, starts, bits = _hash_table(v_used, pats, bin_width)
         pat_dtype = np.uint16 if len(used) < 65536 else np.int32
-        mag_used = np.asarray(stars["mag"], dtype=np.float32)[rows_used]
+        mag_used = np.asarray(cat.stars["mag"], dtype=np.float32)[rows_used]
         build_s = time.perf_counter() - t0
         return cls(radius_deg=float(radius_deg), stars_per_field=K, lattice_step=float(lattice_step),
                    separation_frac=float(separation_frac), bin_width=float(bin_width),
@@ -330,21 +361,10 @@ class BlindIndex:
     def save(self, path) -> Path:
         """Write the index (uncompressed .npz, CRC-checked on reading) atomically."""
         path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-        try:
-            umask = os.umask(0)
-            os.umask(umask)
-            os.chmod(tmp, 0o666 & ~umask)
-            with os.fdopen(fd, "wb") as f:
-                np.savez(f, header=np.frombuffer(json.dumps(self.params(), sort_keys=True).encode(), np.uint8),
-                         star_dirs_icrs=self.star_dirs_icrs, star_rows=self.star_rows, star_mag=self.star_mag,
-                         patterns=self.patterns, bucket_starts=self.bucket_starts)
-            os.replace(tmp, path)
-        except BaseException:
-            with contextlib.suppress(OSError):
-                os.unlink(tmp)
-            raise
+        with atomic_open(path, "wb", mkdir=True) as f:
+            np.savez(f, header=np.frombuffer(json.dumps(self.params(), sort_keys=True).encode(), np.uint8),
+                     star_dirs_icrs=self.star_dirs_icrs, star_rows=self.star_rows, star_mag=self.star_mag,
+                     patterns=self.patterns, bucket_starts=self.bucket_starts)
         self.path = path
         return path
 
@@ -390,7 +410,7 @@ class BlindIndex:
         if region is not None:
             name += "-reg" + "_".join(f"{float(x):g}" for x in region)
         name += f"-v{INDEX_VERSION}.npz"
-        return (Path(cache_dir).expanduser() if cache_dir is not None else _cache_dir()) / name
+        return (Path(cache_dir).expanduser() if cache_dir is not None else default_cache_dir()) / name
 
     @classmethod
     def open(cls, catalog=None, *, radius_deg: float | None = None, fov_deg: float | None = None,
@@ -409,19 +429,12 @@ class BlindIndex:
             radius_deg = index_radius_for_field_deg(fov_deg)
         cat = _open_catalog(catalog)
         path = cls.cache_path(cat, radius_deg=radius_deg, cache_dir=cache_dir, **build_kw)
-        folder = path.parent
         if not rebuild:
             idx = _loaded_index(path)
             if idx is not None:
                 return idx
-        folder.mkdir(parents=True, exist_ok=True)
-        with open(path.with_name(path.name + ".lock"), "a") as lf:
-            try:
-                import fcntl
-
-                fcntl.flock(lf, fcntl.LOCK_EX)
-            except (ImportError, OSError):  # pragma: no cover - no flock: os.replace keeps it safe
-                pass
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with cache_lock(path):
             if not rebuild:
                 idx = _loaded_index(path)
                 if idx is not None:
@@ -457,20 +470,103 @@ def _loaded_index(path: Path) -> BlindIndex | None:
 
 
 # --------------------------------------------------------------------------- lookup kernel
+# The kernel's steps are inlined into it (numba ``inline="always"``): as separate functions their
+# array arguments could alias, which costs the hot loop over the table's patterns a few per cent.
 
-@numba.njit(cache=True, nogil=True)
-def _sort6(e, idx):  # pragma: no cover - compiled
-    """Insertion sort of 6 values, carrying their indices."""
+@numba.njit(cache=True, nogil=True, inline="always")
+def _sorted_separations(dirs, quads, row, pairs, raw, e):  # pragma: no cover - compiled
+    """The 6 separations (chords) of the 4 stars ``quads[row]`` of ``dirs``: in ``raw`` in the
+    order of ``pairs``, in ``e`` sorted (insertion sort)."""
+    for p in range(6):
+        a = quads[row, pairs[p, 0]]
+        b = quads[row, pairs[p, 1]]
+        d = 0.0
+        for q in range(3):
+            t = dirs[a, q] - dirs[b, q]
+            d += t * t
+        raw[p] = math.sqrt(d)
+        e[p] = raw[p]
     for i in range(1, 6):
         v = e[i]
-        k = idx[i]
         j = i - 1
         while j >= 0 and e[j] > v:
             e[j + 1] = e[j]
-            idx[j + 1] = idx[j]
             j -= 1
         e[j + 1] = v
-        idx[j + 1] = k
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _code_bins(e, eps, bin_width, kmax, r, lo, nb, cnt):  # pragma: no cover - compiled
+    """The 5 ratios ``r`` of the sorted separations ``e`` to the largest, and per ratio the
+    first bin ``lo`` and the number ``nb`` of bins within ±``eps`` (``cnt`` zeroed); returns
+    the number of bin combinations."""
+    ntot = 1
+    for q in range(5):
+        r[q] = e[q] / e[5]
+        l = int(math.floor((r[q] - eps) / bin_width))
+        h = int(math.floor((r[q] + eps) / bin_width))
+        if l < 0:
+            l = 0
+        if h > kmax:
+            h = kmax
+        lo[q] = l
+        nb[q] = h - l + 1
+        cnt[q] = 0
+        ntot *= nb[q]
+    return ntot
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _next_key(lo, nb, cnt, key_bits):  # pragma: no cover - compiled
+    """The quantised key of the bin combination ``lo + cnt``; advances ``cnt`` to the next
+    combination (mixed radix ``nb``)."""
+    key = 0
+    for q in range(5):
+        key |= (lo[q] + cnt[q]) << (key_bits * q)
+    for q in range(5):
+        cnt[q] += 1
+        if cnt[q] < nb[q]:
+            break
+        cnt[q] = 0
+    return key
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _worst_ratio_difference(e_c, r_i):  # pragma: no cover - compiled
+    """The largest difference between the ratios of the sorted separations ``e_c`` and ``r_i``."""
+    worst = 0.0
+    for q in range(5):
+        dr = abs(e_c[q] / e_c[5] - r_i[q])
+        if dr > worst:
+            worst = dr
+    return worst
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _found_before(out, first, m, pattern):  # pragma: no cover - compiled
+    """Whether ``pattern`` is among the hits ``out[first:m]`` (those of the current combo)."""
+    for k in range(first, m):
+        if out[k, 1] == pattern:
+            return True
+    return False
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _best_permutation(raw_i, raw_c, s, pairs, perms, pair_index):  # pragma: no cover - compiled
+    """The vertex correspondence: the permutation (row of ``perms``) of the pattern's vertices
+    that best maps the image separations ``raw_i`` × ``s`` on the catalogue's ``raw_c``."""
+    best = 1e300
+    bp = 0
+    for pp in range(24):
+        cost = 0.0
+        for p in range(6):
+            kk = pair_index[perms[pp, pairs[p, 0]], perms[pp, pairs[p, 1]]]
+            t = raw_i[p] * s - raw_c[kk]
+            cost += t * t
+        if cost < best:
+            best = cost
+            bp = pp
+    return bp
 
 
 @numba.njit(cache=True, nogil=True)
@@ -482,120 +578,41 @@ def _lookup_kernel(img_v, combos, star_v, patterns, starts, bits, bin_width, key
     combo's vertex i — and per row the scale ratio (catalogue / image largest separation) and
     the largest ratio difference.
     """
-    C = combos.shape[0]
-    cap = 256
-    out = np.empty((cap, 6), dtype=np.int64)
-    outf = np.empty((cap, 2), dtype=np.float64)
+    out = np.empty((256, 6), dtype=np.int64)
+    outf = np.empty((256, 2), dtype=np.float64)
     m = 0
-    e_i = np.empty(6)
-    ix_i = np.empty(6, dtype=np.int64)
-    e_c = np.empty(6)
-    ix_c = np.empty(6, dtype=np.int64)
-    raw_i = np.empty(6)
-    raw_c = np.empty(6)
-    r_i = np.empty(5)
-    lo = np.empty(5, dtype=np.int64)
-    nb = np.empty(5, dtype=np.int64)
-    cnt = np.empty(5, dtype=np.int64)
+    e_i, raw_i, e_c, raw_c, r_i = np.empty(6), np.empty(6), np.empty(6), np.empty(6), np.empty(5)
+    lo, nb, cnt = np.empty(5, dtype=np.int64), np.empty(5, dtype=np.int64), np.empty(5, dtype=np.int64)
     mult = np.uint64(0x9E3779B97F4A7C15)
     shift = np.uint64(64 - bits)
     kmax = (1 << key_bits) - 1
-    for c in range(C):
-        for p in range(6):
-            a = combos[c, pairs[p, 0]]
-            b = combos[c, pairs[p, 1]]
-            d = 0.0
-            for q in range(3):
-                t = img_v[a, q] - img_v[b, q]
-                d += t * t
-            raw_i[p] = math.sqrt(d)
-            e_i[p] = raw_i[p]
-            ix_i[p] = p
-        _sort6(e_i, ix_i)
+    for c in range(combos.shape[0]):
+        _sorted_separations(img_v, combos, c, pairs, raw_i, e_i)
         e6 = e_i[5]
         if e6 < min_edge or e_i[0] <= 0.0:
             continue
         eps = eps0 + eps_abs / e6
         if eps > max_eps:
             eps = max_eps
-        ntot = 1
-        for q in range(5):
-            r_i[q] = e_i[q] / e6
-            l = int(math.floor((r_i[q] - eps) / bin_width))
-            h = int(math.floor((r_i[q] + eps) / bin_width))
-            if l < 0:
-                l = 0
-            if h > kmax:
-                h = kmax
-            lo[q] = l
-            nb[q] = h - l + 1
-            cnt[q] = 0
-            ntot *= nb[q]
+        ntot = _code_bins(e_i, eps, bin_width, kmax, r_i, lo, nb, cnt)
         first_out = m
         for _t in range(ntot):
-            key = 0
-            for q in range(5):
-                key |= (lo[q] + cnt[q]) << (key_bits * q)
-            # next combination of bins (mixed radix)
-            for q in range(5):
-                cnt[q] += 1
-                if cnt[q] < nb[q]:
-                    break
-                cnt[q] = 0
+            key = _next_key(lo, nb, cnt, key_bits)
             bkt = np.int64((np.uint64(key) * mult) >> shift)
             for pi in range(starts[bkt], starts[bkt + 1]):
-                for p in range(6):
-                    a = patterns[pi, pairs[p, 0]]
-                    b = patterns[pi, pairs[p, 1]]
-                    d = 0.0
-                    for q in range(3):
-                        t = star_v[a, q] - star_v[b, q]
-                        d += t * t
-                    raw_c[p] = math.sqrt(d)
-                    e_c[p] = raw_c[p]
-                    ix_c[p] = p
-                _sort6(e_c, ix_c)
+                _sorted_separations(star_v, patterns, pi, pairs, raw_c, e_c)
                 s = e_c[5] / e6
                 if abs(s - 1.0) > scale_tol:
                     continue
-                worst = 0.0
-                for q in range(5):
-                    dr = abs(e_c[q] / e_c[5] - r_i[q])
-                    if dr > worst:
-                        worst = dr
-                if worst > eps:
+                worst = _worst_ratio_difference(e_c, r_i)
+                if worst > eps or _found_before(out, first_out, m, pi):
                     continue
-                dup = False
-                for k in range(first_out, m):
-                    if out[k, 1] == pi:
-                        dup = True
-                        break
-                if dup:
-                    continue
-                # vertex correspondence: the permutation that best maps the separations
-                best = 1e300
-                bp = 0
-                for pp in range(24):
-                    cost = 0.0
-                    for p in range(6):
-                        kk = pair_index[perms[pp, pairs[p, 0]], perms[pp, pairs[p, 1]]]
-                        t = raw_i[p] * s - raw_c[kk]
-                        cost += t * t
-                    if cost < best:
-                        best = cost
-                        bp = pp
-                if m == cap:
-                    new = np.empty((cap * 2, 6), dtype=np.int64)
-                    new[:cap] = out
-                    out = new
-                    newf = np.empty((cap * 2, 2), dtype=np.float64)
-                    newf[:cap] = outf
-                    outf = newf
-                    cap *= 2
+                bp = _best_permutation(raw_i, raw_c, s, pairs, perms, pair_index)
+                if m == len(out):
+                    out, outf = doubled_rows(out), doubled_rows(outf)
                 out[m, 0] = c
                 out[m, 1] = pi
-                for q in range(4):
-                    out[m, 2 + q] = perms[bp, q]
+                out[m, 2:] = perms[bp]
                 outf[m, 0] = s
                 outf[m, 1] = worst
                 m += 1
@@ -692,11 +709,7 @@ def _catalog_rows(cat: Catalog, catalog_id: np.ndarray) -> np.ndarray:
 
 def _check_input(xy_px, flux, scale_rad_per_px, center_px, shape):
     xy, fl = check_image_stars(xy_px, flux, "blind_identify")
-    if not (np.isfinite(scale_rad_per_px) and scale_rad_per_px > 0):
-        raise SolveError(f"blind_identify: scale_rad_per_px must be > 0, got {scale_rad_per_px}")
-    cp = np.asarray(center_px, dtype=float).reshape(-1)
-    if cp.shape != (2,) or not np.all(np.isfinite(cp)):
-        raise SolveError(f"blind_identify: center_px must be (x, y), got {cp.tolist()}")
+    cp = check_scale_and_center(scale_rad_per_px, center_px, "blind_identify")
     sh = tuple(int(s) for s in np.asarray(shape).reshape(-1))
     if len(sh) != 2 or min(sh) <= 0:
         raise SolveError(f"blind_identify: shape must be (ny, nx), got {shape!r}")
@@ -715,7 +728,7 @@ def _fit_pattern(u4: np.ndarray, v4: np.ndarray):
         for _ in range(3):
             zeta, _ = gnomonic(v4, tt)
             w = (zeta[:, 0] + 1j * zeta[:, 1])[None, :]
-            a, b = _similarity_from_points(z, w)
+            a, b = similarity_from_points(z, w)
             res = float(np.max(np.abs(w - (a[:, None] * z + b[:, None]))))
             tt = gnomonic_inverse(np.array([[b[0].real, b[0].imag]]), tt)[0]
         if best is None or res < best[3]:
@@ -723,27 +736,15 @@ def _fit_pattern(u4: np.ndarray, v4: np.ndarray):
     return best
 
 
-def blind_identify(
-    xy_px,
-    flux,
-    *,
-    scale_rad_per_px: float,
-    center_px,
-    shape,
-    catalog=None,
-    epoch_jyear: float | None = None,
-    fov_deg: float | None = None,
-    index: BlindIndex | None = None,
-    scale_tolerance: float = 0.03,
-    max_image_stars: int = 14,
-    max_log10_fmp: float = -9.0,
-    ratio_tolerance: float = 0.002,
-    centroid_error_px: float = 1.0,
-    max_verify: int = 40,
-    circle_shift: float = 0.3,
-    time_limit_s: float = 20.0,
-    cache_dir=None,
-) -> BlindResult:
+#: fewest image stars for a blind identification
+MIN_BLIND_STARS = 8
+
+
+def blind_identify(xy_px, flux, *, scale_rad_per_px: float, center_px, shape, catalog=None,
+                   epoch_jyear: float | None = None, fov_deg: float | None = None, index: BlindIndex | None = None,
+                   scale_tolerance: float = 0.03, max_image_stars: int = 14, max_log10_fmp: float = -9.0,
+                   ratio_tolerance: float = 0.002, centroid_error_px: float = 1.0, max_verify: int = 40,
+                   circle_shift: float = 0.3, time_limit_s: float = 20.0, cache_dir=None) -> BlindResult:
     """Identify a frame's stars without an approximate position.
 
     Parameters
@@ -791,168 +792,260 @@ def blind_identify(
     cache_dir : path, optional
         Where the index is cached (default ``$DZC_CACHE_DIR`` or ``~/.cache/dzc``).
 
-    Returns
-    -------
-    BlindResult
-        ``ok=False`` with a one-line ``reason`` when nothing is verified (never a guess).
-
-    Raises
-    ------
-    dzc.errors.SolveError
-        For malformed input.
+    Returns :class:`BlindResult`, ``ok=False`` with a one-line ``reason`` when nothing is
+    verified (never a guess); raises :class:`dzc.errors.SolveError` for malformed input.
     """
     t_start = time.perf_counter()
     xy, fl, scale, cpx, (ny, nx) = _check_input(xy_px, flux, scale_rad_per_px, center_px, shape)
-    N = len(xy)
+    if len(xy) < MIN_BLIND_STARS:
+        res = BlindResult(False, f"only {len(xy)} image stars (blind identification needs ≥ {MIN_BLIND_STARS})")
+    else:
+        cat = _open_catalog(catalog)
+        index = _frame_index(cat, index, (ny, nx), scale, fov_deg, cache_dir)
+        settings = _Settings(scale_tolerance, max_image_stars, max_log10_fmp, ratio_tolerance,
+                             2.0 * centroid_error_px * scale, max_verify, circle_shift, time_limit_s)
+        res = _search(_Frame.of(xy, fl, scale, cpx, (ny, nx)), cat, index, epoch_jyear, settings)
+    res.time_s = time.perf_counter() - t_start
+    res.n_image = len(xy)
+    res.epoch_jyear = epoch_jyear
+    return res
 
-    def done(res: BlindResult) -> BlindResult:
-        res.time_s = time.perf_counter() - t_start
-        res.n_image = N
-        res.epoch_jyear = epoch_jyear
-        return res
 
-    min_stars = 8
-    if N < min_stars:
-        return done(BlindResult(False, f"only {N} image stars (blind identification needs ≥ {min_stars})"))
-    cat = _open_catalog(catalog)
-    short_deg = math.degrees(min(nx, ny) * scale)
+def _frame_index(cat: Catalog, index, shape, scale: float, fov_deg, cache_dir) -> BlindIndex:
+    """The given ``index``, else the cached one of the frame's bucket; a :class:`SolveError`
+    when its fields do not fit the frame."""
+    short_deg = math.degrees(min(shape) * scale)
     if index is None:
         radius = index_radius_for_field_deg(short_deg if fov_deg is None else fov_deg)
         index = BlindIndex.open(cat, radius_deg=radius, cache_dir=cache_dir)
-    R = math.radians(index.radius_deg)
     if index.radius_deg > 0.5 * short_deg * 1.001:
         raise SolveError(f"blind_identify: the index radius {index.radius_deg}° does not fit the "
                          f"{short_deg:.3g}° frame")
+    return index
 
-    # image circles of the index radius: about the frame centre first, then shifted by
-    # ``circle_shift`` · R (the part beyond the frame acts like lost stars): each one meets
-    # other index fields, i.e. other sets of brightest stars
-    fc = np.array([(nx - 1) / 2.0, (ny - 1) / 2.0])
-    u_c = (xy - fc) * scale
-    img_dirs = gnomonic_inverse(u_c, np.array([0.0, 0.0, 1.0]))
-    shifts = [(0.0, 0.0)] + [(math.cos(a) * circle_shift * R, math.sin(a) * circle_shift * R)
-                             for a in np.radians(np.arange(0, 360, 45))] if circle_shift > 0 else [(0.0, 0.0)]
-    eps_abs = 2.0 * centroid_error_px * scale
-    base = dict(index_radius_deg=index.radius_deg)
 
-    def hits_of_circle(shift):
-        cdir = gnomonic_inverse(np.array([shift]), np.array([0.0, 0.0, 1.0]))[0]
-        inc = np.flatnonzero(img_dirs @ cdir >= math.cos(R))
-        bright = inc[np.argsort(-fl[inc], kind="stable")][:max_image_stars]
-        if len(bright) < 4:
-            return bright, None, None
-        combos = _combos_brightest_first(len(bright))
-        hits, _ = _lookup_kernel(np.ascontiguousarray(img_dirs[bright]), combos, index.star_dirs_icrs,
-                                 index.patterns, index.bucket_starts, index.hash_bits, index.bin_width, _KEY_BITS,
-                                 ratio_tolerance, eps_abs, 0.03, scale_tolerance, 0.15 * R, _PAIRS, _PERMS,
-                                 _PAIR_INDEX)
-        return bright, combos, hits
+class _Settings(NamedTuple):
+    """:func:`blind_identify`'s search settings (``eps_abs_rad``: the code tolerance's centroid
+    term, 2 · centroid_error_px in radians)."""
 
-    u_all = (xy - cpx) * scale
-    order_img = np.argsort(-fl, kind="stable")
-    n_q = min(N, 40)
-    q_idx = order_img[:n_q]
-    half_diag = 0.5 * math.hypot(nx, ny) * scale
-    tried_centres: list = []
+    scale_tolerance: float
+    max_image_stars: int
+    max_log10_fmp: float
+    ratio_tolerance: float
+    eps_abs_rad: float
+    max_verify: int
+    circle_shift: float
+    time_limit_s: float
+
+
+@dataclass
+class _Frame:
+    """The image stars of one :func:`blind_identify` call: positions, fluxes (NaN → −inf), the
+    nominal scale, ``center_px``, ``shape`` and derived: the frame centre (pixels), the
+    offsets from center_px ``u_all`` (radians), the directions about the frame centre as if it
+    were the pole, the brightest 40 stars ``q_idx`` of the quick check and the half diagonal."""
+
+    xy: np.ndarray
+    flux: np.ndarray
+    scale: float
+    center_px: np.ndarray
+    shape: tuple
+    frame_center_px: np.ndarray
+    u_all: np.ndarray
+    img_dirs: np.ndarray
+    q_idx: np.ndarray
+    half_diag_rad: float
+
+    @classmethod
+    def of(cls, xy, flux, scale, cpx, shape) -> "_Frame":
+        ny, nx = shape
+        fc = np.array([(nx - 1) / 2.0, (ny - 1) / 2.0])
+        img_dirs = gnomonic_inverse((xy - fc) * scale, np.array([0.0, 0.0, 1.0]))
+        q_idx = np.argsort(-flux, kind="stable")[:min(len(xy), 40)]
+        return cls(xy, flux, scale, cpx, (ny, nx), fc, (xy - cpx) * scale, img_dirs, q_idx,
+                   0.5 * math.hypot(nx, ny) * scale)
+
+
+@dataclass
+class _Progress:
+    """The count of the search: pattern hits tried (``n_candidates``) and verified, the
+    (centre, a, flip) of the verified ones, the best refused verification, why it stopped."""
+
+    n_pattern_stars_used: int = 0
+    n_candidates: int = 0
+    n_verified: int = 0
+    tried: list = field(default_factory=list)
     best_fail: BlindResult | None = None
-    n_verified = 0
-    n_cand = 0
-    n_used = 0
-    last_reason = "no pattern hit was confirmed by the stars around it"
-    timed_out = False
-    first = hits_of_circle(shifts[0])   # compiles the lookup kernel on a process' first call
+    last_reason: str = "no pattern hit was confirmed by the stars around it"
+    stopped: bool = False
+
+
+def _circle_shifts(circle_shift: float, R: float) -> list:
+    """Centres (standard coordinates about the frame centre, radians) of the image circles of
+    the index radius R: the frame centre first, then 8 shifted by ``circle_shift`` · R (the
+    part beyond the frame acts like lost stars): each one meets other index fields, i.e.
+    other sets of brightest stars."""
+    if circle_shift <= 0:
+        return [(0.0, 0.0)]
+    return [(0.0, 0.0)] + [(math.cos(a) * circle_shift * R, math.sin(a) * circle_shift * R)
+                           for a in np.radians(np.arange(0, 360, 45))]
+
+
+def _hits_of_circle(frame: _Frame, index: BlindIndex, settings: _Settings, shift):
+    """The brightest image stars in the circle about ``shift``, their 4-subsets (brightest
+    first) and the subsets' hits in the pattern table (None for fewer than 4 stars)."""
+    R = math.radians(index.radius_deg)
+    cdir = gnomonic_inverse(np.array([shift]), np.array([0.0, 0.0, 1.0]))[0]
+    inc = np.flatnonzero(frame.img_dirs @ cdir >= math.cos(R))
+    bright = inc[np.argsort(-frame.flux[inc], kind="stable")][:settings.max_image_stars]
+    if len(bright) < 4:
+        return bright, None, None
+    combos = _combos_brightest_first(len(bright))
+    hits, _ = _lookup_kernel(np.ascontiguousarray(frame.img_dirs[bright]), combos, index.star_dirs_icrs,
+                             index.patterns, index.bucket_starts, index.hash_bits, index.bin_width, _KEY_BITS,
+                             settings.ratio_tolerance, settings.eps_abs_rad, 0.03, settings.scale_tolerance,
+                             0.15 * R, _PAIRS, _PERMS, _PAIR_INDEX)
+    return bright, combos, hits
+
+
+def _search(frame: _Frame, cat: Catalog, index: BlindIndex, epoch_jyear, settings: _Settings) -> BlindResult:
+    """The pattern hits of the image circles in turn, each checked and verified: the first
+    accepted identification, else the best refused one (or why nothing was verified)."""
+    shifts = _circle_shifts(settings.circle_shift, math.radians(index.radius_deg))
+    base = dict(index_radius_deg=index.radius_deg)
+    first = _hits_of_circle(frame, index, settings, shifts[0])  # compiles the lookup kernel on a process' first call
     # the limit is the search's CPU time (not the index's build or load, nor the compilation):
     # wall-clock time would make a frame's identification depend on the machine's load
     t_search = time.thread_time()
+    progress = _Progress(n_pattern_stars_used=len(first[0]))
+    if len(first[0]) < 4:
+        return BlindResult(False, f"only {len(first[0])} image stars within {index.radius_deg:g}° of the "
+                                  f"frame centre (need ≥ 4)", **base)
     for ic, shift in enumerate(shifts):
-        bright, combos, hits = first if ic == 0 else hits_of_circle(shift)
-        if ic == 0:
-            n_used = len(bright)
-            if len(bright) < 4:
-                return done(BlindResult(False, f"only {len(bright)} image stars within {index.radius_deg:g}° of the "
-                                               f"frame centre (need ≥ 4)", **base))
+        bright, combos, hits = first if ic == 0 else _hits_of_circle(frame, index, settings, shift)
         if hits is None or not len(hits):
             continue
         for h in range(len(hits)):
-            if time.thread_time() - t_search > time_limit_s:
-                last_reason = f"time limit of {time_limit_s:g} s reached"
-                timed_out = True
+            if time.thread_time() - t_search > settings.time_limit_s:
+                progress.last_reason = f"time limit of {settings.time_limit_s:g} s reached"
+                progress.stopped = True
                 break
-            n_cand += 1
-            combo = bright[combos[hits[h, 0]]]
-            pat = index.patterns[hits[h, 1]].astype(np.int64)
-            v4 = index.star_dirs_icrs[pat[hits[h, 2:6]]]
-            c1, a, flip, res4 = _fit_pattern(u_all[combo], v4)
-            if abs(abs(a) - 1.0) > scale_tolerance + 0.01:
-                continue
-            # a hit at a place (and orientation) already verified: skip
-            if any(f_old == flip and float(angle_between_rad(c1, c_old)) < 0.02 * R and abs(a / a_old - 1) < 0.02
-                   for c_old, a_old, f_old in tried_centres):
-                continue
-            # quick check: coincidences of the brightest image stars with catalogue stars
-            ra_c, dec_c = dir_to_radec(c1)
-            r_cone = half_diag * (1.0 + scale_tolerance) * 1.05 + 0.05 * R
-            refs = cat.query_cone(float(ra_c), float(dec_c), math.degrees(r_cone))
-            if len(refs) < 4:
-                continue
-            refs = refs[np.argsort(np.where(np.isfinite(refs["mag"]), refs["mag"], np.inf), kind="stable")]
-            ref_dirs = radec_to_dir(refs["ra_deg"], refs["dec_deg"])
-            zeta, _ = gnomonic(ref_dirs, c1)
-            n_ref_q = min(len(refs), max(3 * n_q, 60))
-            size4 = float(np.max(np.abs(u_all[combo] - u_all[combo].mean(axis=0)))) + 1e-12
-            r_q = float(np.clip(3.0 * res4 * half_diag / size4 + 3.0 * scale, 3.0 * scale, 0.03 * half_diag))
-            z = u_all[q_idx, 0] + 1j * flip * u_all[q_idx, 1]
-            w = a * z
-            dist, _j = cKDTree(zeta[:n_ref_q]).query(np.column_stack([w.real, w.imag]), distance_upper_bound=r_q)
-            n_hit = int(np.count_nonzero(np.isfinite(dist)))
-            p_q = -math.expm1(-(n_ref_q / (math.pi * r_cone**2)) * math.pi * r_q**2)
-            if n_hit < 8 or _log10_binom_sf(n_hit, n_q, p_q) > -5.0:
-                continue
-            # full verification by the local identification with the hit as the prior
-            tried_centres.append((c1, a, flip))
-            n_verified += 1
-            if epoch_jyear is not None:
-                ra_e, dec_e = position_at_epoch(refs, float(epoch_jyear))
-                ref_dirs = radec_to_dir(ra_e, dec_e)
-            max_off = max(5.0 * r_q, 0.02 * half_diag)
-            ident = identify(xy, fl, ref_dirs, refs["mag"], center_dir=c1, scale_rad_per_px=scale * abs(a),
-                             center_px=cpx, max_offset_rad=max_off, shape=(ny, nx))
-            H = n_cand
-            l10 = (ident.log10_false_match_probability + math.log10(H)) if ident.transform is not None else 0.0
-            if ident.ok and l10 <= max_log10_fmp:
-                tf = ident.transform
-                scale_fit = tf.scale_arcsec_per_px / ARCSEC_PER_RAD
-                if abs(scale_fit / scale - 1.0) <= scale_tolerance + 0.01:
-                    cdir = tf.pixel_to_dir(fc[None, :])[0]
-                    ra, dec = dir_to_radec(cdir)
-                    matched = refs[ident.ref_idx]
-                    return done(BlindResult(
-                        True, "ok", ra_deg=float(ra), dec_deg=float(dec), center_dir_icrs=cdir,
-                        rotation_deg=float(tf.rotation_deg), parity=int(tf.parity),
-                        scale_arcsec_per_px=float(tf.scale_arcsec_per_px), img_idx=ident.img_idx.astype(np.int64),
-                        catalog_row=_catalog_rows(cat, matched["catalog_id"]),
-                        catalog_id=matched["catalog_id"].copy(), ref_stars=matched,
-                        ref_dirs_icrs=ref_dirs[ident.ref_idx], log10_false_match_probability=float(l10),
-                        n_hypotheses=H, identification=ident, transform=tf, n_verified=n_verified,
-                        n_candidates=n_cand, n_pattern_stars_used=n_used, **base))
-            why = (f"best verified hit: {ident.reason}" if not ident.ok else
-                   f"best verified hit: false-match probability 10^{l10:.1f} with {H} hypotheses "
-                   f"(need ≤ 10^{max_log10_fmp:g})")
-            if best_fail is None or ident.n_matched > best_fail.identification.n_matched:
-                best_fail = BlindResult(False, why, log10_false_match_probability=float(l10), n_hypotheses=H,
-                                        identification=ident, **base)
-            if n_verified >= max_verify:
-                last_reason = f"{n_verified} pattern hits verified in vain"
-                timed_out = True
+            found = _try_hit(frame, cat, index, epoch_jyear, settings, progress, bright[combos[hits[h, 0]]], hits[h])
+            if found is not None:
+                return found
+            if progress.stopped:
                 break
-        if timed_out:
+        if progress.stopped:
             break
-    if best_fail is not None:
-        best_fail.n_verified, best_fail.n_candidates, best_fail.n_pattern_stars_used = n_verified, n_cand, n_used
-        return done(best_fail)
-    if n_cand == 0:
-        return done(BlindResult(False, f"no catalogue pattern matches the brightest image stars "
-                                       f"({len(shifts)} circles of {index.radius_deg:g}°)", n_pattern_stars_used=n_used,
-                                **base))
-    return done(BlindResult(False, f"{last_reason} ({n_cand} pattern hits, {n_verified} verified)",
-                            n_verified=n_verified, n_candidates=n_cand, n_pattern_stars_used=n_used, **base))
+    return _refusal(progress, len(shifts), index.radius_deg)
+
+
+def _refusal(progress: _Progress, n_circles: int, radius_deg: float) -> BlindResult:
+    """The result when no hit was accepted: the best refused verification, else the reason."""
+    counts = dict(n_verified=progress.n_verified, n_candidates=progress.n_candidates,
+                  n_pattern_stars_used=progress.n_pattern_stars_used)
+    if progress.best_fail is not None:
+        for k, v in counts.items():
+            setattr(progress.best_fail, k, v)
+        return progress.best_fail
+    if progress.n_candidates == 0:
+        return BlindResult(False, f"no catalogue pattern matches the brightest image stars "
+                                  f"({n_circles} circles of {radius_deg:g}°)",
+                           n_pattern_stars_used=progress.n_pattern_stars_used, index_radius_deg=radius_deg)
+    return BlindResult(False, f"{progress.last_reason} ({progress.n_candidates} pattern hits, "
+                              f"{progress.n_verified} verified)", index_radius_deg=radius_deg, **counts)
+
+
+def _try_hit(frame: _Frame, cat: Catalog, index: BlindIndex, epoch_jyear, settings: _Settings,
+             progress: _Progress, combo: np.ndarray, hit: np.ndarray) -> BlindResult | None:
+    """One pattern hit (image stars ``combo`` ⇄ a catalogue pattern): the similarity it implies,
+    a quick count of coincidences, then the local identification about its centre.  Returns
+    the accepted result, or None (``progress`` updated)."""
+    progress.n_candidates += 1
+    pat = index.patterns[hit[1]].astype(np.int64)
+    v4 = index.star_dirs_icrs[pat[hit[2:6]]]
+    c1, a, flip, res4 = _fit_pattern(frame.u_all[combo], v4)
+    if abs(abs(a) - 1.0) > settings.scale_tolerance + 0.01:
+        return None
+    R = math.radians(index.radius_deg)
+    # a hit at a place (and orientation) already verified: skip
+    if any(f_old == flip and float(angle_between_rad(c1, c_old)) < 0.02 * R and abs(a / a_old - 1) < 0.02
+           for c_old, a_old, f_old in progress.tried):
+        return None
+    quick = _quick_check(frame, cat, settings, R, c1, a, flip, res4, combo)
+    if quick is None:
+        return None
+    refs, ref_dirs, r_q = quick
+    # full verification by the local identification with the hit as the prior
+    progress.tried.append((c1, a, flip))
+    progress.n_verified += 1
+    if epoch_jyear is not None:
+        ra_e, dec_e = position_at_epoch(refs, float(epoch_jyear))
+        ref_dirs = radec_to_dir(ra_e, dec_e)
+    max_off = max(5.0 * r_q, 0.02 * frame.half_diag_rad)
+    ident = identify(frame.xy, frame.flux, ref_dirs, refs["mag"], center_dir=c1, scale_rad_per_px=frame.scale * abs(a),
+                     center_px=frame.center_px, max_offset_rad=max_off, shape=frame.shape)
+    return _verdict(frame, cat, index, settings, progress, refs, ref_dirs, ident)
+
+
+def _quick_check(frame: _Frame, cat: Catalog, settings: _Settings, R: float, c1, a, flip, res4, combo):
+    """Coincidences of the brightest image stars with catalogue stars under the hit's
+    similarity (centre ``c1``, ``a``, ``flip``; ``res4`` its residual on the pattern): the
+    catalogue stars about ``c1`` (brightest first), their directions and the coincidence radius
+    when at least 8 coincide and chance would hardly do that (10⁻⁵); else None."""
+    u_all, half_diag, scale, n_q = frame.u_all, frame.half_diag_rad, frame.scale, len(frame.q_idx)
+    ra_c, dec_c = dir_to_radec(c1)
+    r_cone = half_diag * (1.0 + settings.scale_tolerance) * 1.05 + 0.05 * R
+    refs = cat.query_cone(float(ra_c), float(dec_c), math.degrees(r_cone))
+    if len(refs) < 4:
+        return None
+    refs = refs[np.argsort(np.where(np.isfinite(refs["mag"]), refs["mag"], np.inf), kind="stable")]
+    ref_dirs = radec_to_dir(refs["ra_deg"], refs["dec_deg"])
+    zeta, _ = gnomonic(ref_dirs, c1)
+    n_ref_q = min(len(refs), max(3 * n_q, 60))
+    size4 = float(np.max(np.abs(u_all[combo] - u_all[combo].mean(axis=0)))) + 1e-12
+    r_q = float(np.clip(3.0 * res4 * half_diag / size4 + 3.0 * scale, 3.0 * scale, 0.03 * half_diag))
+    z = u_all[frame.q_idx, 0] + 1j * flip * u_all[frame.q_idx, 1]
+    w = a * z
+    dist, _j = cKDTree(zeta[:n_ref_q]).query(np.column_stack([w.real, w.imag]), distance_upper_bound=r_q)
+    n_hit = int(np.count_nonzero(np.isfinite(dist)))
+    p_q = -math.expm1(-(n_ref_q / (math.pi * r_cone**2)) * math.pi * r_q**2)
+    if n_hit < 8 or log10_binom_sf(n_hit, n_q, p_q) > -5.0:
+        return None
+    return refs, ref_dirs, r_q
+
+
+def _verdict(frame: _Frame, cat: Catalog, index: BlindIndex, settings: _Settings, progress: _Progress,
+             refs, ref_dirs, ident: Identification) -> BlindResult | None:
+    """The accepted result of a verifying identification (its false-match probability times
+    the hypotheses tried within ``max_log10_fmp``, its scale within the tolerance); else None,
+    the best refusal kept in ``progress`` (which stops after ``max_verify`` verifications)."""
+    H = progress.n_candidates
+    l10 = (ident.log10_false_match_probability + math.log10(H)) if ident.transform is not None else 0.0
+    base = dict(index_radius_deg=index.radius_deg)
+    if ident.ok and l10 <= settings.max_log10_fmp:
+        tf = ident.transform
+        scale_fit = tf.scale_arcsec_per_px / ARCSEC_PER_RAD
+        if abs(scale_fit / frame.scale - 1.0) <= settings.scale_tolerance + 0.01:
+            cdir = tf.pixel_to_dir(frame.frame_center_px[None, :])[0]
+            ra, dec = dir_to_radec(cdir)
+            matched = refs[ident.ref_idx]
+            return BlindResult(
+                True, "ok", ra_deg=float(ra), dec_deg=float(dec), center_dir_icrs=cdir,
+                rotation_deg=float(tf.rotation_deg), parity=int(tf.parity),
+                scale_arcsec_per_px=float(tf.scale_arcsec_per_px), img_idx=ident.img_idx.astype(np.int64),
+                catalog_row=_catalog_rows(cat, matched["catalog_id"]),
+                catalog_id=matched["catalog_id"].copy(), ref_stars=matched,
+                ref_dirs_icrs=ref_dirs[ident.ref_idx], log10_false_match_probability=float(l10),
+                n_hypotheses=H, identification=ident, transform=tf, n_verified=progress.n_verified,
+                n_candidates=progress.n_candidates, n_pattern_stars_used=progress.n_pattern_stars_used, **base)
+    why = (f"best verified hit: {ident.reason}" if not ident.ok else
+           f"best verified hit: false-match probability 10^{l10:.1f} with {H} hypotheses "
+           f"(need ≤ 10^{settings.max_log10_fmp:g})")
+    if progress.best_fail is None or ident.n_matched > progress.best_fail.identification.n_matched:
+        progress.best_fail = BlindResult(False, why, log10_false_match_probability=float(l10), n_hypotheses=H,
+                                         identification=ident, **base)
+    if progress.n_verified >= settings.max_verify:
+        progress.last_reason = f"{progress.n_verified} pattern hits verified in vain"
+        progress.stopped = True
+    return None

@@ -68,10 +68,10 @@ def frame_outliers(data, *, k_sigma: float = PIXEL_K_SIGMA) -> FrameOutliers:
     column and row offsets (medians of ``data - background`` over every 16th row / column) of
     one frame."""
     from . import _extract_kernels as K
-    from .extract import _background, _prepare
+    from .extract import background_cells, prepare_frame
 
-    arr = _prepare(data)
-    g = _background(arr)
+    arr = prepare_frame(data)
+    g = background_cells(arr)
     idx, n = K.outlier_pixels(arr, g.level, g.ycent, g.xcent, g.rms, g.cell, float(k_sigma), float(k_sigma), _CAP)
     H, W = arr.shape
     v = arr.reshape(-1)[idx].astype(np.float64)
@@ -295,11 +295,11 @@ def cache_path(instrument: str) -> Path:
     (default ``~/.cache/dzc/defects``)."""
     import os
 
-    from .catalog import _cache_dir
+    from .catalog import cache_dir
 
     h = hashlib.sha1(instrument.encode()).hexdigest()[:8]
     base = os.environ.get("DZC_DEFECTS_DIR")
-    return (Path(base) if base else _cache_dir() / "defects") / f"{instrument}-{h}.json"
+    return (Path(base) if base else cache_dir() / "defects") / f"{instrument}-{h}.json"
 
 
 def load_cached(instrument: str, shape) -> DefectMap | None:

@@ -108,20 +108,47 @@ class ExtractInfo(NamedTuple):
     lines: tuple = ()         # masked straight lines (trails, hot columns): (x0, y0, dx, dy, half_width_px)
 
 
-class _Grid(NamedTuple):
+class BackgroundCells(NamedTuple):
+    """The background on its grid of cells (:func:`background_cells`), as the kernels use it."""
+
     level: np.ndarray     # (ny, nx) float64, smoothed
     rms: np.ndarray       # (ny, nx) float64, smoothed
     ycent: np.ndarray     # cell-centre rows
     xcent: np.ndarray     # cell-centre columns
-    cell: int
+    cell: int             # cell size (px)
     noise: float          # median rms
     sky: float            # median level
+
+
+class _Candidates(NamedTuple):
+    """Detection maxima (parallel arrays)."""
+
+    y: np.ndarray         # rows (int32)
+    x: np.ndarray         # columns
+    box_sum: np.ndarray   # box sums above the background (float32)
+    z: np.ndarray         # their significance (sigma)
+
+    def select(self, which) -> "_Candidates":
+        """The candidates ``which`` (index or boolean array)."""
+        return _Candidates(self.y[which], self.x[which], self.box_sum[which], self.z[which])
+
+
+class _Detection(NamedTuple):
+    """Result of the detection stage (:func:`_detect_stars`)."""
+
+    arr: np.ndarray       # the frame to measure (hot columns and rows levelled)
+    det_arr: np.ndarray   # the frame the detection ran on (NaNs replaced by the background)
+    cand: _Candidates     # the maxima (those on trails and hot columns dropped)
+    r: int                # half size of the detection box
+    sigma: float          # PSF sigma (px): measured unless the FWHM was given
+    sat: float            # saturation level (inf: none)
+    lines: list           # straight lines found (:func:`_find_lines`)
 
 
 # ----------------------------------------------------------------------------------------------
 # input
 # ----------------------------------------------------------------------------------------------
-def _prepare(data, mask=None, path=None) -> np.ndarray:
+def prepare_frame(data, mask=None, path=None) -> np.ndarray:
     """A C-contiguous native-endian ``uint16`` or ``float32`` view/copy of the frame.
 
     Masked pixels (``mask`` True) become NaN (forcing a float32 copy).
@@ -159,6 +186,7 @@ def _prepare(data, mask=None, path=None) -> np.ndarray:
 
 
 def _cell_centres(n: int, cell: int) -> np.ndarray:
+    """Centres of the cells of ``cell`` px along an axis of n px (the last cell may be partial)."""
     starts = np.arange(0, n, cell)
     ends = np.minimum(starts + cell, n)
     return 0.5 * (starts + ends - 1).astype(np.float64)
@@ -189,7 +217,9 @@ def _fill_and_smooth(grid: np.ndarray, stat_err=None) -> np.ndarray:
     return np.where(out, med, grid)
 
 
-def _background(arr: np.ndarray, cell: int = _DEFAULT_CELL_PX) -> _Grid:
+def background_cells(arr: np.ndarray, cell: int = _DEFAULT_CELL_PX) -> BackgroundCells:
+    """The background of a prepared frame (:func:`prepare_frame`) on a grid of ``cell`` px cells:
+    sigma-clipped levels and rms, outlier cells replaced (:func:`_fill_and_smooth`)."""
     H, W = arr.shape
     cell = int(max(8, min(cell, max(H, W))))
     step = 4 if cell >= 64 else 2 if cell >= 32 else 1  # >= 256 samples per cell
@@ -206,10 +236,10 @@ def _background(arr: np.ndarray, cell: int = _DEFAULT_CELL_PX) -> _Grid:
         # thresholds meaningful; use the quantisation step of integer data
         noise = 1.0 if arr.dtype.kind in "ui" else max(1e-6, float(np.nanmax(np.abs(level))) * 1e-6)
     rms = np.where(np.isfinite(rms) & (rms > 0), rms, noise)
-    return _Grid(level=np.ascontiguousarray(level, dtype=np.float64),
-                 rms=np.ascontiguousarray(rms, dtype=np.float64),
-                 ycent=_cell_centres(H, cell), xcent=_cell_centres(W, cell), cell=cell,
-                 noise=noise, sky=float(np.median(level)))
+    return BackgroundCells(level=np.ascontiguousarray(level, dtype=np.float64),
+                           rms=np.ascontiguousarray(rms, dtype=np.float64),
+                           ycent=_cell_centres(H, cell), xcent=_cell_centres(W, cell), cell=cell,
+                           noise=noise, sky=float(np.median(level)))
 
 
 def estimate_background(data, *, mask=None, cell_px: int = _DEFAULT_CELL_PX) -> Background:
@@ -223,8 +253,8 @@ def estimate_background(data, *, mask=None, cell_px: int = _DEFAULT_CELL_PX) -> 
     Returns :class:`Background` ``(level_adu, noise_adu)``: a float32 map with the frame's shape
     and the median of the cells' clipped rms (ADU).
     """
-    arr = _prepare(data, mask)
-    g = _background(arr, cell_px)
+    arr = prepare_frame(data, mask)
+    g = background_cells(arr, cell_px)
     level = K.background_map(arr.shape, g.level, g.ycent, g.xcent)
     return Background(level, g.noise)
 
@@ -238,10 +268,11 @@ def _box_radius(fwhm_px: float) -> int:
 
 
 def _window_half(fwhm_px: float) -> int:
+    """Half size of the measuring window: +-1.5 FWHM, 3 to 20 px."""
     return int(min(20, max(3, math.ceil(1.5 * fwhm_px))))
 
 
-def _effective_gain(g: _Grid, gain_e_per_adu) -> float:
+def _effective_gain(g: BackgroundCells, gain_e_per_adu) -> float:
     """Gain used for the photon-noise weights; estimated as sky / rms^2 when not given.
 
     The estimate assumes the sky level is photons (no bias pedestal, read noise small); it only
@@ -257,16 +288,14 @@ def _effective_gain(g: _Grid, gain_e_per_adu) -> float:
     return 0.0
 
 
-def _deblend(arr, g: _Grid, r: int, ys, xs, S, sigma_px: float, thr_s: float, gain: float):
+def _deblend(arr, g: BackgroundCells, r: int, ys, xs, S, sigma_px: float, thr_s: float, gain: float):
     """Merge maxima that are one star; group the close pairs that are kept.
 
-    Returns (keep index array, group label per kept candidate (-1 = alone), and per candidate the
-    index of the brighter candidate it was merged into (-1 = kept)).
+    Returns (keep index array, group label per kept candidate (-1 = alone)).
     """
     n = ys.size
-    merged_into = np.full(n, -1)
     if n < 2:
-        return np.arange(n), np.full(n, -1), merged_into
+        return np.arange(n), np.full(n, -1)
     # extent of each candidate: where a Gaussian of its peak drops to the threshold
     ext = sigma_px * np.sqrt(2.0 * np.log(np.maximum(S / thr_s, 1.0)))
     radius = np.maximum(2.5 * sigma_px * FWHM_PER_SIGMA, 1.5 * ext + 1.0)
@@ -283,14 +312,14 @@ def _deblend(arr, g: _Grid, r: int, ys, xs, S, sigma_px: float, thr_s: float, ga
                 ia.append(a)
                 ib.append(b)
     if not ia:
-        return np.arange(n), np.full(n, -1), merged_into
+        return np.arange(n), np.full(n, -1)
     ia = np.asarray(ia)
     ib = np.asarray(ib)
     dips = K.saddle_dips(arr, g.level, g.ycent, g.xcent, r, ys[ia].astype(np.int64), xs[ia].astype(np.int64),
                          ys[ib].astype(np.int64), xs[ib].astype(np.int64))
     adjacent = np.maximum(np.abs(ys[ia] - ys[ib]), np.abs(xs[ia] - xs[ib])) <= 1
     dips = np.where(adjacent, S[ib], dips)
-    rms = g.rms[np.minimum(ys[ib] // g.cell, g.rms.shape[0] - 1), np.minimum(xs[ib] // g.cell, g.rms.shape[1] - 1)]
+    rms = _cell_rms(g, ys[ib], xs[ib])
     n_box = (2 * r + 1) ** 2
     sig_s = np.sqrt(n_box * rms**2 + (np.maximum(dips, 0.0) / gain if gain > 0 else 0.0))
     separate = (S[ib] - dips) > np.maximum(3.0 * sig_s, 0.1 * S[ib])
@@ -299,7 +328,6 @@ def _deblend(arr, g: _Grid, r: int, ys, xs, S, sigma_px: float, thr_s: float, ga
     for k in np.argsort(rank[ia], kind="stable"):
         if not separate[k] and alive[ib[k]]:
             alive[ib[k]] = False
-            merged_into[ib[k]] = ia[k]
     # groups: close separate pairs among survivors (union-find)
     parent = np.arange(n)
 
@@ -320,13 +348,13 @@ def _deblend(arr, g: _Grid, r: int, ys, xs, S, sigma_px: float, thr_s: float, ga
     uniq, counts = np.unique(roots, return_counts=True)
     multi = dict((u, j) for j, u in enumerate(uniq[counts > 1]))
     group = np.array([multi.get(rt, -1) for rt in roots], dtype=int)
-    return keep, group, merged_into
+    return keep, group
 
 
 _NO_MASK = (np.zeros(0, np.int64), np.zeros(0, np.int64))
 
 
-def _measure(arr, g: _Grid, ys, xs, group, sat, gain, sigma_px, h, masks=None):
+def _measure(arr, g: BackgroundCells, ys, xs, group, sat, gain, sigma_px, h, masks=None):
     """Run the measuring kernel with the group members contiguous; returns rows in input order.
 
     ``masks``: ``(mfirst, mlast, my, mx)``, per candidate the range of its artefact pixels in
@@ -334,7 +362,7 @@ def _measure(arr, g: _Grid, ys, xs, group, sat, gain, sigma_px, h, masks=None):
     """
     n = ys.size
     if n == 0:
-        return np.zeros((0, 14))
+        return np.zeros((0, K.N_COLUMNS))
     if masks is None:
         mfirst = mlast = np.zeros(n, np.int64)
         my, mx = _NO_MASK
@@ -362,18 +390,17 @@ def _measure(arr, g: _Grid, ys, xs, group, sat, gain, sigma_px, h, masks=None):
     return out
 
 
-def _detect(arr, g: _Grid, r: int, threshold_sigma: float):
+def _detect(arr, g: BackgroundCells, r: int, threshold_sigma: float) -> _Candidates:
     """One detection pass (integer running sums for 16-bit frames)."""
     W = arr.shape[1]
     if arr.dtype == np.uint16 and (2 * r + 1) ** 2 * 65535 < 2**31:
-        dt, lo, hi = np.int32, np.iinfo(np.int32).min + 1, np.iinfo(np.int32).max - 1
+        dt, lo = np.int32, np.iinfo(np.int32).min + 1
     else:
-        dt, lo, hi = np.float64, -np.inf, np.inf
+        dt, lo = np.float64, -np.inf
     col = np.zeros(W, dt)
     S = np.zeros((3, W), dt)
-    T = np.zeros((3, W), dt)
-    return K.detect(arr, g.level, g.ycent, g.xcent, g.rms, g.cell, int(r), float(threshold_sigma), 4096,
-                    col, S, T, dt(lo), dt(hi))
+    return _Candidates(*K.detect(arr, g.level, g.ycent, g.xcent, g.rms, g.cell, int(r), float(threshold_sigma),
+                                 4096, col, S, dt(lo)))
 
 
 def _estimate_sigma(arr, g, ys, xs, S, z, sat, gain, sigma_guess):
@@ -387,13 +414,14 @@ def _estimate_sigma(arr, g, ys, xs, S, z, sat, gain, sigma_guess):
     idx = idx[np.argsort(-S[idx])][:80]
     h = _window_half(sigma_guess * FWHM_PER_SIGMA * 1.5)
     res = _measure(arr, g, ys[idx], xs[idx], np.full(idx.size, -1), sat, gain, sigma_guess, h)
-    good = (res[:, 9] == 0) & (res[:, 10] < 0.9) & (res[:, 6] > 0.3) & (res[:, 6] < 15.0)
+    width = res[:, K.COL_SIGMA]
+    good = (res[:, K.COL_STATUS] == K.STATUS_FIT) & (res[:, K.COL_SHARP] < 0.9) & (width > 0.3) & (width < 15.0)
     if good.sum() < 3:
         return None
-    return float(np.median(res[good, 6]))
+    return float(np.median(width[good]))
 
 
-def _suspect(res, g: _Grid, ys, xs, sigma, gain, threshold_sigma):
+def _suspect(res, g: BackgroundCells, ys, xs, sigma, gain, threshold_sigma):
     """Objects sharper than the PSF, significantly so (hot pixels, cosmic-ray tracks).
 
     Sharpness = 1 - (mean of the two neighbours of the peak pixel along x, or along y) / peak,
@@ -402,15 +430,16 @@ def _suspect(res, g: _Grid, ys, xs, sigma, gain, threshold_sigma):
     shrank the Gaussian below half the PSF's width at a good SNR.  Saturated objects are not tested.
     """
     e0 = K.gaussian_sharpness(sigma)
-    sharp = res[:, 10]
-    peak = res[:, 5]
-    rms = g.rms[np.minimum(ys // g.cell, g.rms.shape[0] - 1), np.minimum(xs // g.cell, g.rms.shape[1] - 1)]
+    sharp = res[:, K.COL_SHARP]
+    peak = res[:, K.COL_PEAK]
+    rms = _cell_rms(g, ys, xs)
     var_d = 1.5 * rms**2 + (np.maximum(peak, 0) * 1.5 / gain if gain > 0 else 0.0)
     sharp_lim = e0 + 0.5 * (1.0 - e0)
     with np.errstate(invalid="ignore"):
         too_sharp = (sharp > sharp_lim) & ((sharp - e0) * peak > 4.0 * np.sqrt(var_d))
-        tiny = (res[:, 9] == 0) & (res[:, 6] < 0.5 * sigma) & (res[:, 7] > 2.0 * threshold_sigma)
-    return (too_sharp | tiny) & (res[:, 11] == 0)
+        tiny = ((res[:, K.COL_STATUS] == K.STATUS_FIT) & (res[:, K.COL_SIGMA] < 0.5 * sigma)
+                & (res[:, K.COL_SNR] > 2.0 * threshold_sigma))
+    return (too_sharp | tiny) & (res[:, K.COL_NSAT] == 0)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -426,11 +455,13 @@ _PLATEAU_MARGIN = 0.95
 _SATURATED_WING_FRACTION = 0.25
 
 
-def _cell_rms(g: _Grid, ys, xs) -> np.ndarray:
+def _cell_rms(g: BackgroundCells, ys, xs) -> np.ndarray:
+    """The rms of the cells holding the pixels (ys, xs) (nearest cell)."""
     return g.rms[np.minimum(ys // g.cell, g.rms.shape[0] - 1), np.minimum(xs // g.cell, g.rms.shape[1] - 1)]
 
 
-def _bkg_at(g: _Grid, ys, xs) -> np.ndarray:
+def _bkg_at(g: BackgroundCells, ys, xs) -> np.ndarray:
+    """The background at the pixels (ys, xs) (bilinear between cell centres)."""
     return K.bkg_at_points(g.level, g.ycent, g.xcent, np.asarray(ys, np.int64), np.asarray(xs, np.int64))
 
 
@@ -439,7 +470,7 @@ def _windows(arr, ys, xs, h: int) -> np.ndarray:
     return K.gather_windows(arr, np.asarray(ys, np.int64), np.asarray(xs, np.int64), int(h))
 
 
-def _plateau_saturation(arr, g: _Grid, ys, xs, S, gain: float, threshold_sigma: float) -> float | None:
+def _plateau_saturation(arr, g: BackgroundCells, ys, xs, S, gain: float, threshold_sigma: float) -> float | None:
     """The saturation level from the frame's clipped star cores, or None when it has none.
 
     A clipped core (the ADC ceiling, or the full well with or without bleeding along the columns)
@@ -508,7 +539,7 @@ def _plateau_saturation(arr, g: _Grid, ys, xs, S, gain: float, threshold_sigma: 
     return b + _PLATEAU_MARGIN * (L - b)
 
 
-def _saturation_level(arr: np.ndarray, g: _Grid, ys, xs, S, gain, threshold_sigma, saturation_adu) -> float:
+def _saturation_level(arr: np.ndarray, g: BackgroundCells, ys, xs, S, gain, threshold_sigma, saturation_adu) -> float:
     """The user's (or header's) value, else the level of the frame's clipped star cores
     (:func:`_plateau_saturation`), else the top of the data type (65535 for 16-bit data), else none.
     Never the level of single bright pixels: hot pixels clip at levels of their own."""
@@ -544,7 +575,145 @@ def _saturated_area(arr, sat: float, yc: int, xc: int, r_max: int = 512):
         R *= 2
 
 
-def _saturated_objects(arr, g: _Grid, ys, xs, sat: float):
+def _connected_labels(n: int, a, b) -> np.ndarray:
+    """Label of the connected component of each of n nodes, the edges joining ``a[i]`` and ``b[i]``."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    _, lab = connected_components(coo_matrix((np.ones(a.size, np.int8), (a, b)), shape=(n, n)), directed=False)
+    return lab
+
+
+def _lone_hot_pixels(arr, cy, cx, sat: float, wing_min) -> np.ndarray:
+    """Candidates that are a lone saturated pixel (of their 3 x 3) whose brightest neighbour is
+    below ``wing_min``: most hot pixels."""
+    n = cy.size
+    w3 = _windows(arr, cy, cx, 1)
+    satw = w3 >= sat
+    lone = satw.reshape(n, -1).sum(axis=1) <= 1
+    with np.errstate(invalid="ignore"):
+        nb = np.where(satw, -np.inf, np.nan_to_num(w3, nan=-np.inf)).reshape(n, -1).max(axis=1)
+    return lone & (nb < wing_min)
+
+
+class _SaturatedPixels(NamedTuple):
+    """The saturated pixels near some candidates, joined into 8-connected areas."""
+
+    lin: np.ndarray    # linear indices y * W + x (sorted)
+    py: np.ndarray     # rows
+    px: np.ndarray     # columns
+    comp: np.ndarray   # the area of each pixel
+
+
+def _saturated_pixels_near(arr, sat: float, cy, cx, h: int) -> _SaturatedPixels:
+    """The saturated pixels within h px of the candidates (cy, cx), joined into 8-connected areas at once."""
+    H, W = arr.shape
+    win = _windows(arr, cy, cx, h)
+    kk, jj, ii = np.nonzero(np.nan_to_num(win, nan=-np.inf) >= sat)
+    lin = np.unique((cy[kk] + jj - h) * W + (cx[kk] + ii - h))
+    py_all, px_all = np.divmod(lin, W)
+    a_idx, b_idx = [], []
+    for dy, dx in ((0, 1), (1, -1), (1, 0), (1, 1)):
+        ny_, nx_ = py_all + dy, px_all + dx
+        ok = (nx_ >= 0) & (nx_ < W) & (ny_ < H)
+        tgt = ny_ * W + nx_
+        pos = np.searchsorted(lin, tgt)
+        hit = ok & (pos < lin.size) & (lin[np.minimum(pos, lin.size - 1)] == tgt)
+        a_idx.append(np.flatnonzero(hit))
+        b_idx.append(pos[hit])
+    comp = _connected_labels(lin.size, np.concatenate(a_idx), np.concatenate(b_idx))
+    return _SaturatedPixels(lin, py_all, px_all, comp)
+
+
+def _area_of_candidates(sp: _SaturatedPixels, cy, cx, W: int) -> np.ndarray:
+    """Each candidate's area: the one holding a saturated pixel of its 3 x 3 (centre first); -1: none."""
+    cand_comp = np.full(cy.size, -1)
+    for dy, dx in ((1, 1), (1, -1), (-1, 1), (-1, -1), (0, 1), (1, 0), (0, -1), (-1, 0), (0, 0)):
+        tgt = (cy + dy) * W + (cx + dx)
+        pos = np.minimum(np.searchsorted(sp.lin, tgt), sp.lin.size - 1)
+        hit = sp.lin[pos] == tgt
+        cand_comp[hit] = sp.comp[pos[hit]]
+    return cand_comp
+
+
+class _Areas(NamedTuple):
+    """Per saturated area (:func:`_area_sizes`)."""
+
+    n_px: np.ndarray   # pixels
+    mx: np.ndarray     # mean column, row
+    my: np.ndarray
+    owner: np.ndarray  # the first candidate in it (-1: none)
+    big: dict          # area -> (rows, columns) of the areas labelled on their own (bleeds)
+
+
+def _area_sizes(arr, sat: float, sp: _SaturatedPixels, cand_comp, todo, cy, cx, h: int) -> _Areas:
+    """Size, centre and owner of each area; areas reaching the edge of the search window (h px)
+    are larger (a bleed): labelled on their own (:func:`_saturated_area`)."""
+    comp = sp.comp
+    nc = int(comp.max()) + 1
+    # per area: size, centre, extent from the candidate that found it (vectorised)
+    n_px = np.bincount(comp, minlength=nc).astype(float)
+    mx_ = np.bincount(comp, weights=sp.px, minlength=nc) / np.maximum(n_px, 1)
+    my_ = np.bincount(comp, weights=sp.py, minlength=nc) / np.maximum(n_px, 1)
+    has = cand_comp >= 0
+    ucomp, first = np.unique(cand_comp[has], return_index=True)
+    k_first = todo[has][first]            # the first candidate of each area
+    owner = np.full(nc, -1)
+    owner[ucomp] = k_first
+    ext = np.zeros(nc)
+    reach = np.maximum(np.abs(sp.py - cy[owner[comp]]), np.abs(sp.px - cx[owner[comp]]))
+    np.maximum.at(ext, comp, reach * (owner[comp] >= 0))
+    big = {}
+    for c in ucomp[ext[ucomp] >= h - 1]:
+        k = owner[c]
+        py, px = _saturated_area(arr, sat, int(cy[k]), int(cx[k]))
+        big[int(c)] = (py, px)
+        n_px[c], mx_[c], my_[c] = py.size, float(np.mean(px)), float(np.mean(py))
+    return _Areas(n_px, mx_, my_, owner, big)
+
+
+def _wing_counts(arr, sp: _SaturatedPixels, small, wing_min_of_area) -> np.ndarray:
+    """Per area the unsaturated pixels touching it at or above ``wing_min_of_area`` (counted for
+    the ``small`` areas only, 0 for the others)."""
+    H, W = arr.shape
+    lin, comp = sp.lin, sp.comp
+    nc = small.size
+    sel = small[comp]
+    if not sel.any():
+        return np.zeros(nc)
+    ry, rx, rc = [], [], []
+    for dy in (-1, 0, 1):
+        for dx in (-1, 0, 1):
+            if dy or dx:
+                ry.append(sp.py[sel] + dy)
+                rx.append(sp.px[sel] + dx)
+                rc.append(comp[sel])
+    ry, rx, rc = np.concatenate(ry), np.concatenate(rx), np.concatenate(rc).astype(np.int64)
+    ok = (ry >= 0) & (ry < H) & (rx >= 0) & (rx < W)
+    key = np.unique(rc[ok] * (H * W) + ry[ok] * W + rx[ok])
+    rc, rp = key // (H * W), key % (H * W)
+    pos = np.minimum(np.searchsorted(lin, rp), lin.size - 1)
+    outside = lin[pos] != rp       # not itself saturated
+    ry, rx = np.divmod(rp, W)
+    vals = np.where(outside, np.nan_to_num(arr[ry, rx].astype(np.float64), nan=-np.inf), -np.inf)
+    bright = vals >= wing_min_of_area[rc]
+    return np.bincount(rc[bright], minlength=nc)
+
+
+def _area_cores(areas: _Areas):
+    """The core pixel of each area: the widest row of a big area (its middle column), the centre
+    pixel of a small one.  Returns (rows, columns)."""
+    core_y = np.round(areas.my).astype(np.int64)
+    core_x = np.round(areas.mx).astype(np.int64)
+    for c, (py, px) in areas.big.items():
+        rows, counts = np.unique(py, return_counts=True)
+        widest = rows[counts == counts.max()]
+        r0 = int(widest[len(widest) // 2])
+        core_y[c], core_x[c] = r0, int(round(float(np.mean(px[py == r0]))))
+    return core_y, core_x
+
+
+def _saturated_objects(arr, g: BackgroundCells, ys, xs, sat: float):
     """Saturated candidates: which are defects, which share one clipped area, and its core pixel.
 
     Returns ``(defect, region, core_y, core_x, centroid)`` per candidate: ``defect`` when the saturated
@@ -556,110 +725,35 @@ def _saturated_objects(arr, g: _Grid, ys, xs, sat: float):
     ``centroid`` (x, y, number of pixels) of the saturated area (NaN for lone pixels).
     """
     n = ys.size
-    defect = np.zeros(n, bool)
     region = np.arange(n)
     cy, cx = ys.astype(np.int64).copy(), xs.astype(np.int64).copy()
     centroid = np.full((n, 3), np.nan)
     if n == 0:
-        return defect, region, cy, cx, centroid
-    H, W = arr.shape
+        return np.zeros(n, bool), region, cy, cx, centroid
     bkg = _bkg_at(g, cy, cx)
     wing_min = bkg + _SATURATED_WING_FRACTION * (sat - bkg)
     # fast path: a lone saturated pixel with low neighbours (most hot pixels)
-    w3 = _windows(arr, cy, cx, 1)
-    satw = w3 >= sat
-    lone = satw.reshape(n, -1).sum(axis=1) <= 1
-    with np.errstate(invalid="ignore"):
-        nb = np.where(satw, -np.inf, np.nan_to_num(w3, nan=-np.inf)).reshape(n, -1).max(axis=1)
-    defect |= lone & (nb < wing_min)
-    todo = np.flatnonzero(~(lone & (nb < wing_min)))
+    defect = _lone_hot_pixels(arr, cy, cx, sat, wing_min)
+    todo = np.flatnonzero(~defect)
     if todo.size == 0:
         return defect, region, cy, cx, centroid
-    # the saturated pixels within 6 px of these candidates, joined into 8-connected areas at once
     h = 6
-    win = _windows(arr, cy[todo], cx[todo], h)
-    kk, jj, ii = np.nonzero(np.nan_to_num(win, nan=-np.inf) >= sat)
-    lin = np.unique((cy[todo][kk] + jj - h) * W + (cx[todo][kk] + ii - h))
-    py_all, px_all = np.divmod(lin, W)
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-
-    a_idx, b_idx = [], []
-    for dy, dx in ((0, 1), (1, -1), (1, 0), (1, 1)):
-        ny_, nx_ = py_all + dy, px_all + dx
-        ok = (nx_ >= 0) & (nx_ < W) & (ny_ < H)
-        tgt = ny_ * W + nx_
-        pos = np.searchsorted(lin, tgt)
-        hit = ok & (pos < lin.size) & (lin[np.minimum(pos, lin.size - 1)] == tgt)
-        a_idx.append(np.flatnonzero(hit))
-        b_idx.append(pos[hit])
-    a_idx, b_idx = np.concatenate(a_idx), np.concatenate(b_idx)
-    _, comp = connected_components(coo_matrix((np.ones(a_idx.size, np.int8), (a_idx, b_idx)),
-                                              shape=(lin.size, lin.size)), directed=False)
-    # each candidate's area: the one holding a saturated pixel of its 3 x 3 (centre first)
-    cand_comp = np.full(todo.size, -1)
-    for dy, dx in ((1, 1), (1, -1), (-1, 1), (-1, -1), (0, 1), (1, 0), (0, -1), (-1, 0), (0, 0)):
-        tgt = (cy[todo] + dy) * W + (cx[todo] + dx)
-        pos = np.minimum(np.searchsorted(lin, tgt), lin.size - 1)
-        hit = lin[pos] == tgt
-        cand_comp[hit] = comp[pos[hit]]
-    nc = int(comp.max()) + 1
-    # per area: size, centre, extent from the candidate that found it (vectorised)
-    n_px = np.bincount(comp, minlength=nc).astype(float)
-    mx_ = np.bincount(comp, weights=px_all, minlength=nc) / np.maximum(n_px, 1)
-    my_ = np.bincount(comp, weights=py_all, minlength=nc) / np.maximum(n_px, 1)
-    has = cand_comp >= 0
-    ucomp, first = np.unique(cand_comp[has], return_index=True)
-    k_first = todo[has][first]            # the first candidate of each area
-    owner = np.full(nc, -1)
-    owner[ucomp] = k_first
-    # areas reaching the edge of the search window are larger (a bleed): labelled on their own
-    ext = np.zeros(nc)
-    np.maximum.at(ext, comp, np.maximum(np.abs(py_all - cy[owner[comp]]), np.abs(px_all - cx[owner[comp]])) * (owner[comp] >= 0))
-    big = {}
-    for c in ucomp[ext[ucomp] >= h - 1]:
-        k = owner[c]
-        py, px = _saturated_area(arr, sat, int(cy[k]), int(cx[k]))
-        big[int(c)] = (py, px)
-        n_px[c], mx_[c], my_[c] = py.size, float(np.mean(px)), float(np.mean(py))
+    sp = _saturated_pixels_near(arr, sat, cy[todo], cx[todo], h)
+    cand_comp = _area_of_candidates(sp, cy[todo], cx[todo], arr.shape[1])
+    areas = _area_sizes(arr, sat, sp, cand_comp, todo, cy, cx, h)
     # defects: small areas (<= 9 px) with fewer than 3 bright unsaturated neighbours
-    small = (n_px <= 9) & (owner >= 0)
-    sel = small[comp]
-    ring_cnt = np.zeros(nc)
-    if sel.any():
-        ry, rx, rc = [], [], []
-        for dy in (-1, 0, 1):
-            for dx in (-1, 0, 1):
-                if dy or dx:
-                    ry.append(py_all[sel] + dy)
-                    rx.append(px_all[sel] + dx)
-                    rc.append(comp[sel])
-        ry, rx, rc = np.concatenate(ry), np.concatenate(rx), np.concatenate(rc).astype(np.int64)
-        ok = (ry >= 0) & (ry < H) & (rx >= 0) & (rx < W)
-        key = np.unique(rc[ok] * (H * W) + ry[ok] * W + rx[ok])
-        rc, rp = key // (H * W), key % (H * W)
-        pos = np.minimum(np.searchsorted(lin, rp), lin.size - 1)
-        outside = lin[pos] != rp       # not itself saturated
-        ry, rx = np.divmod(rp, W)
-        vals = np.where(outside, np.nan_to_num(arr[ry, rx].astype(np.float64), nan=-np.inf), -np.inf)
-        bright = vals >= wing_min[owner[rc]]
-        ring_cnt = np.bincount(rc[bright], minlength=nc)
+    small = (areas.n_px <= 9) & (areas.owner >= 0)
+    ring_cnt = _wing_counts(arr, sp, small, wing_min[areas.owner])
     area_defect = small & (ring_cnt < 3)   # a PSF's saturated core has wings all round
-    # the core pixel: the widest row of the area (its middle column); the centre pixel for small areas
-    core_y = np.round(my_).astype(np.int64)
-    core_x = np.round(mx_).astype(np.int64)
-    for c, (py, px) in big.items():
-        rows, counts = np.unique(py, return_counts=True)
-        widest = rows[counts == counts.max()]
-        r0 = int(widest[len(widest) // 2])
-        core_y[c], core_x[c] = r0, int(round(float(np.mean(px[py == r0]))))
+    core_y, core_x = _area_cores(areas)
+    has = cand_comp >= 0
     k, c = todo[has], cand_comp[has]
-    region[k], defect[k], cy[k], cx[k] = owner[c], area_defect[c], core_y[c], core_x[c]
-    centroid[k] = np.column_stack([mx_[c], my_[c], n_px[c]])
+    region[k], defect[k], cy[k], cx[k] = areas.owner[c], area_defect[c], core_y[c], core_x[c]
+    centroid[k] = np.column_stack([areas.mx[c], areas.my[c], areas.n_px[c]])
     return defect, region, cy, cx, centroid
 
 
-def _saturated_defects(arr, g: _Grid, ys, xs, sat: float, r: int):
+def _saturated_defects(arr, g: BackgroundCells, ys, xs, sat: float, r: int):
     """Candidates whose box holds saturated pixels without PSF wings: hot pixels and clusters of
     up to 3 x 3 saturated pixels with fewer than 3 unsaturated neighbours above
     :data:`_SATURATED_WING_FRACTION` of the saturation level (a saturated star has wings all round).  ``r``: half size of the detection
@@ -693,7 +787,7 @@ def _saturated_defects(arr, g: _Grid, ys, xs, sat: float, r: int):
     return lone, my, mx
 
 
-def _sharp_pixels(arr, g: _Grid, ys, xs, r: int, sigma: float, gain: float, k_sigma: float = 8.0):
+def _sharp_pixels(arr, g: BackgroundCells, ys, xs, r: int, sigma: float, gain: float, k_sigma: float = 8.0):
     """Hot pixels at any level next to the candidates: pixels far above the background
     (``k_sigma`` rms) whose brightest neighbour (of 8) is, by 4 sigma of its noise, below 80 % of
     what the PSF's nearest pixel holds (``1 - sharpness`` of the pixel-integrated Gaussian times
@@ -724,7 +818,7 @@ def _mask_tree(masks) -> cKDTree:
     return hit[2]
 
 
-def _only_defect(arr, g: _Grid, ys, xs, S, r: int, masks, threshold_sigma: float) -> np.ndarray:
+def _only_defect(arr, g: BackgroundCells, ys, xs, S, r: int, masks, threshold_sigma: float) -> np.ndarray:
     """Candidates whose box sum falls below the detection threshold without the masked pixels."""
     my, mx = masks
     lists = _mask_tree(masks).query_ball_point(np.column_stack([ys, xs]).astype(float), r=r * math.sqrt(2.0) + 0.01)
@@ -748,7 +842,8 @@ def _masks_near(ys, xs, masks, h: int):
     if masks is None or masks[0].size == 0 or ys.size == 0:
         return None
     my, mx = masks
-    lists = _mask_tree(masks).query_ball_point(np.column_stack([ys, xs]).astype(float), r=(h + 1) * math.sqrt(2.0) + 1.0)
+    lists = _mask_tree(masks).query_ball_point(np.column_stack([ys, xs]).astype(float),
+                                               r=(h + 1) * math.sqrt(2.0) + 1.0)
     counts = np.fromiter((len(li) for li in lists), np.int64, len(lists))
     if counts.sum() == 0:
         return None
@@ -757,12 +852,12 @@ def _masks_near(ys, xs, masks, h: int):
     return (mlast - counts, mlast, my[flat], mx[flat])
 
 
-def _settle_saturated(arr, g: _Grid, res, ys, xs, S, group, sat, gain, sigma, h) -> np.ndarray:
+def _settle_saturated(arr, g: BackgroundCells, res, ys, xs, S, group, sat, gain, sigma, h) -> np.ndarray:
     """Saturated objects, in place in ``res``: defects are returned (to be flagged suspect), the
     maxima of one clipped area become one star measured about the area's core (the others get
     status 3, dropped)."""
     defect_out = np.zeros(res.shape[0], bool)
-    so = np.flatnonzero(res[:, 11] > 0)
+    so = np.flatnonzero(res[:, K.COL_NSAT] > 0)
     if so.size == 0:
         return defect_out
     defect, region, cy, cx, centroid = _saturated_objects(arr, g, ys[so], xs[so], sat)
@@ -772,7 +867,7 @@ def _settle_saturated(arr, g: _Grid, res, ys, xs, S, group, sat, gain, sigma, h)
     o = live[np.lexsort((-S[so[live]], region[live]))]
     first = np.ones(o.size, bool)
     first[1:] = region[o[1:]] != region[o[:-1]]
-    res[so[o[~first]], 9] = 3
+    res[so[o[~first]], K.COL_STATUS] = K.STATUS_FAILED
     best = o[first]
     n_members = np.diff(np.flatnonzero(np.r_[first, True]))
     moved = (n_members > 1) | (cy[best] != ys[so[best]]) | (cx[best] != xs[so[best]])
@@ -783,19 +878,121 @@ def _settle_saturated(arr, g: _Grid, res, ys, xs, S, group, sat, gain, sigma, h)
     # a clipped area of >= 5 pixels leaves too little of the PSF for a fit: the star is at the
     # centre of the area (clipping is symmetric about the star; so is bleeding up and down the
     # column); its uncertainty is 0.25 px x sqrt(area) (the solver down-weights it further)
-    big = np.flatnonzero(~defect & (res[so, 9] != 3) & (centroid[:, 2] >= _PLATEAU_MIN_PX))
+    big = np.flatnonzero(~defect & (res[so, K.COL_STATUS] != K.STATUS_FAILED) & (centroid[:, 2] >= _PLATEAU_MIN_PX))
     if big.size:
         rows_ = so[big]
-        res[rows_, 0] = centroid[big, 0]
-        res[rows_, 1] = centroid[big, 1]
+        res[rows_, K.COL_X] = centroid[big, 0]
+        res[rows_, K.COL_Y] = centroid[big, 1]
         # the larger the area, the less certain its centre (a bleed rarely spills evenly)
         sig_area = np.maximum(0.3, 0.25 * np.sqrt(centroid[big, 2]))
-        res[rows_, 2] = np.maximum(np.nan_to_num(res[rows_, 2], nan=0.0), sig_area)
-        res[rows_, 3] = np.maximum(np.nan_to_num(res[rows_, 3], nan=0.0), sig_area)
-        res[rows_, 9] = 2
-        bad_flux = ~(res[rows_, 4] > 0)
-        res[rows_[bad_flux], 4] = 1.0
+        for col in (K.COL_SIGMA_X, K.COL_SIGMA_Y):
+            res[rows_, col] = np.maximum(np.nan_to_num(res[rows_, col], nan=0.0), sig_area)
+        res[rows_, K.COL_STATUS] = K.STATUS_SATURATED
+        bad_flux = ~(res[rows_, K.COL_FLUX] > 0)
+        res[rows_[bad_flux], K.COL_FLUX] = 1.0
     return defect_out
+
+
+class _LineFinder(NamedTuple):
+    """What the steps of :func:`_find_lines` share."""
+
+    pts: np.ndarray       # (x, y) of the maxima
+    fwhm: float
+    thin: float           # largest minor axis (rms across) of a line's maxima
+    saturated: np.ndarray | None  # per maximum: saturated (or None)
+
+
+def _segment(lf: _LineFinder, idx):
+    """``([centre, direction, idx], length)`` when the maxima ``idx`` lie on a thin straight
+    segment, else ``(None, length)``."""
+    p = lf.pts[idx]
+    mu = p.mean(axis=0)
+    q = p - mu
+    evals, evecs = np.linalg.eigh(q.T @ q / len(p))
+    d = evecs[:, 1]
+    t = q @ d
+    length = float(t.max() - t.min())
+    minor = math.sqrt(max(float(evals[0]), 0.0))
+    if length < 10.0 * lf.fwhm or minor > lf.thin or length < 10.0 * max(minor, 0.3):
+        return None, length
+    if lf.saturated is not None and lf.saturated[idx].mean() > 0.25 and abs(d[0]) < 0.02:
+        return None, length   # a bleeding star: its maxima lie on its saturated column
+    return [mu, d, idx], length
+
+
+def _ransac_inliers(lf: _LineFinder, p, rng):
+    """The points of p within ``thin`` of the best of 64 lines through random pairs of them
+    (at least 3 FWHM apart); None when no pair qualifies."""
+    best = None
+    for _ in range(64):
+        i, j = rng.choice(len(p), 2, replace=False)
+        dv = p[j] - p[i]
+        L = math.hypot(dv[0], dv[1])
+        if L < 3.0 * lf.fwhm:
+            continue
+        inl = np.abs((p - p[i]) @ np.array([-dv[1], dv[0]]) / L) <= lf.thin
+        if best is None or inl.sum() > best.sum():
+            best = inl
+    return best
+
+
+def _ransac_segments(lf: _LineFinder, idx, rng) -> list:
+    """Crossing trails (or a trail through a cluster of stars) in one linked group: up to 4
+    segments, one by one (RANSAC)."""
+    segs = []
+    rest = idx
+    for _ in range(4):
+        if rest.size < 8:
+            break
+        best = _ransac_inliers(lf, lf.pts[rest], rng)
+        if best is None or best.sum() < 8:
+            break
+        sg, _ = _segment(lf, rest[best])
+        if sg is None:
+            break
+        segs.append(sg)
+        rest = rest[~best]
+    return segs
+
+
+def _join_segments(lf: _LineFinder, segs) -> list:
+    """The segments of one line joined (the union must stay thin and keep the direction):
+    ``[centre, direction, idx]`` per line."""
+    lines: list = []
+    for mu, d, idx in sorted(segs, key=lambda sg: -sg[2].size):
+        for ln in lines:
+            if abs(d @ ln[1]) < math.cos(math.radians(5.0)):
+                continue
+            q = lf.pts[np.concatenate([ln[2], idx])]
+            q = q - q.mean(axis=0)
+            ev, evec = np.linalg.eigh(q.T @ q / len(q))
+            if math.sqrt(max(float(ev[0]), 0.0)) <= lf.thin:
+                ln[2] = np.concatenate([ln[2], idx])
+                ln[1] = evec[:, 1]
+                break
+        else:
+            lines.append([mu, d, idx])
+    return lines
+
+
+def _fit_line(lf: _LineFinder, idx) -> tuple:
+    """The line through its own maxima ``idx`` (stars linked to the chain are dropped, 3 passes):
+    ``(x0, y0, dx, dy, half_width_px)``."""
+    p = lf.pts[idx]
+    keep = np.ones(len(p), bool)
+    for _ in range(3):
+        mu = p[keep].mean(axis=0)
+        q = p[keep] - mu
+        evals, evecs = np.linalg.eigh(q.T @ q / len(q))
+        perp = (p - mu) @ evecs[:, 0]
+        s_perp = 1.4826 * float(np.median(np.abs(perp[keep])))
+        new = np.abs(perp) <= max(3.0 * s_perp, 0.5)
+        if new.sum() < 6 or (new == keep).all():
+            break
+        keep = new
+    d = evecs[:, 1]
+    hw = 1.5 * lf.fwhm + 3.0 * float(np.std(perp[keep]))
+    return (float(mu[0]), float(mu[1]), float(d[0]), float(d[1]), hw)
 
 
 def _find_lines(ys, xs, fwhm: float, shape, saturated=None):
@@ -816,96 +1013,21 @@ def _find_lines(ys, xs, fwhm: float, shape, saturated=None):
     pairs = cKDTree(pts).query_pairs(link, output_type="ndarray")
     if pairs.shape[0] < 5:
         return []
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-
-    graph = coo_matrix((np.ones(pairs.shape[0], np.int8), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
-    _, lab = connected_components(graph, directed=False)
+    lab = _connected_labels(n, pairs[:, 0], pairs[:, 1])
     counts = np.bincount(lab)
-    thin = max(1.0, 0.8 * fwhm)
-
-    def segment(idx):
-        """[centre, direction, idx] when the maxima ``idx`` lie on a thin straight segment."""
-        p = pts[idx]
-        mu = p.mean(axis=0)
-        q = p - mu
-        evals, evecs = np.linalg.eigh(q.T @ q / len(p))
-        d = evecs[:, 1]
-        t = q @ d
-        length = float(t.max() - t.min())
-        minor = math.sqrt(max(float(evals[0]), 0.0))
-        if length < 10.0 * fwhm or minor > thin or length < 10.0 * max(minor, 0.3):
-            return None, length
-        if saturated is not None and saturated[idx].mean() > 0.25 and abs(d[0]) < 0.02:
-            return None, length   # a bleeding star: its maxima lie on its saturated column
-        return [mu, d, idx], length
-
+    lf = _LineFinder(pts, fwhm, max(1.0, 0.8 * fwhm), saturated)
     segs = []
     rng = np.random.default_rng(0)   # (deterministic: the same frame gives the same lines)
     for c in np.flatnonzero(counts >= 6):
         idx = np.flatnonzero(lab == c)
-        sg, length = segment(idx)
+        sg, length = _segment(lf, idx)
         if sg is not None:
             segs.append(sg)
         elif length >= 10.0 * fwhm and idx.size >= 12:
-            # crossing trails (or a trail through a cluster of stars): lines one by one (RANSAC)
-            rest = idx
-            for _ in range(4):
-                if rest.size < 8:
-                    break
-                p = pts[rest]
-                best = None
-                for _ in range(64):
-                    i, j = rng.choice(rest.size, 2, replace=False)
-                    dv = p[j] - p[i]
-                    L = math.hypot(dv[0], dv[1])
-                    if L < 3.0 * fwhm:
-                        continue
-                    inl = np.abs((p - p[i]) @ np.array([-dv[1], dv[0]]) / L) <= thin
-                    if best is None or inl.sum() > best.sum():
-                        best = inl
-                if best is None or best.sum() < 8:
-                    break
-                sg, _ = segment(rest[best])
-                if sg is None:
-                    break
-                segs.append(sg)
-                rest = rest[~best]
+            segs += _ransac_segments(lf, idx, rng)
     if not segs:
         return []
-    # join the segments of one line: the union must stay thin and keep the direction
-    lines: list = []
-    for mu, d, idx in sorted(segs, key=lambda sg: -sg[2].size):
-        for ln in lines:
-            if abs(d @ ln[1]) < math.cos(math.radians(5.0)):
-                continue
-            q = pts[np.concatenate([ln[2], idx])]
-            q = q - q.mean(axis=0)
-            ev, evec = np.linalg.eigh(q.T @ q / len(q))
-            if math.sqrt(max(float(ev[0]), 0.0)) <= thin:
-                ln[2] = np.concatenate([ln[2], idx])
-                ln[1] = evec[:, 1]
-                break
-        else:
-            lines.append([mu, d, idx])
-    out = []
-    for _, _, idx in lines:
-        p = pts[idx]
-        keep = np.ones(len(p), bool)
-        for _ in range(3):   # the line through its own maxima: stars linked to the chain are dropped
-            mu = p[keep].mean(axis=0)
-            q = p[keep] - mu
-            evals, evecs = np.linalg.eigh(q.T @ q / len(q))
-            perp = (p - mu) @ evecs[:, 0]
-            s_perp = 1.4826 * float(np.median(np.abs(perp[keep])))
-            new = np.abs(perp) <= max(3.0 * s_perp, 0.5)
-            if new.sum() < 6 or (new == keep).all():
-                break
-            keep = new
-        d = evecs[:, 1]
-        hw = 1.5 * fwhm + 3.0 * float(np.std(perp[keep]))
-        out.append((float(mu[0]), float(mu[1]), float(d[0]), float(d[1]), hw))
-    return out
+    return [_fit_line(lf, idx) for _, _, idx in _join_segments(lf, segs)]
 
 
 def _axis_aligned(line) -> bool:
@@ -917,7 +1039,7 @@ def _axis_aligned(line) -> bool:
 _LEVEL_BLOCK_PX = 128
 
 
-def _level_lines(arr, det_arr, g: _Grid, lines):
+def _level_lines(arr, det_arr, g: BackgroundCells, lines):
     """Subtract the offset of the columns (rows) under axis-aligned lines, block by block: the
     median of ``data - background`` over 128 rows (columns), where it exceeds 5 times its error.
     Returns ``(arr, det_arr, levelled)`` (float32 copies when anything was levelled)."""
@@ -989,8 +1111,8 @@ def extract(data, *, gain_e_per_adu=None, saturation_adu=None, threshold_sigma: 
     data : 2-D array ``data[y, x]``, any integer or float dtype; NaNs are bad pixels.
     gain_e_per_adu : electrons per ADU (photon-noise weights and uncertainties of bright stars);
         default: sky / rms^2 of the frame (assumes no bias pedestal).
-    saturation_adu : raw value at and above which a pixel is saturated; default: the frame maximum
-        if at least 3 pixels share it, else 65535 for 16-bit data, else none.
+    saturation_adu : raw value at and above which a pixel is saturated; default: the level of the
+        frame's clipped star cores if it has any, else 65535 for 16-bit data, else none.
     threshold_sigma : detection threshold, in units of the noise of the matched-filtered frame.
     fwhm_px : the stars' FWHM; default: measured on the brightest stars.
     max_stars : return at most this many (the brightest).
@@ -1005,143 +1127,32 @@ def extract(data, *, gain_e_per_adu=None, saturation_adu=None, threshold_sigma: 
     ``np.ndarray`` of :data:`STAR_DTYPE`, sorted by flux, brightest first; pixel origin 0.
     A frame without stars gives an empty array.  With ``return_info``: ``(stars, info)``.
     """
-    if not (threshold_sigma > 0 and math.isfinite(threshold_sigma)):
-        raise FrameError(f"threshold_sigma must be positive, got {threshold_sigma!r}")
-    if fwhm_px is not None and not (0.5 <= float(fwhm_px) <= 50.0):
-        raise FrameError(f"fwhm_px must be between 0.5 and 50 px, got {fwhm_px!r}")
-    if max_stars is not None and int(max_stars) < 0:
-        raise FrameError(f"max_stars must be >= 0, got {max_stars!r}")
-    arr = _prepare(data, mask)
-    H, W = arr.shape
-    g = _background(arr, background_cell_px)
+    _check_options(threshold_sigma, fwhm_px, max_stars)
+    arr = prepare_frame(data, mask)
+    g = background_cells(arr, background_cell_px)
     gain = _effective_gain(g, gain_e_per_adu)
-    fwhm0 = float(fwhm_px) if fwhm_px is not None else _DEFAULT_FWHM_PX
-    r = _box_radius(fwhm0)
-    det_arr = arr
-    if arr.dtype.kind == "f":
-        # NaN pixels (masked defects, a calibration's bad pixels): detect on a copy with the NaNs
-        # replaced by the background there (NaN would poison the running sums)
-        bad = np.flatnonzero(np.isnan(arr).reshape(-1))
-        if bad.size == arr.size:
-            raise FrameError("the frame has no valid pixel (all NaN or masked)")
-        if bad.size:
-            det_arr = arr.copy()
-            by, bx = np.divmod(bad, W)
-            det_arr.reshape(-1)[bad] = _bkg_at(g, by, bx)
-            del by, bx
-        del bad
-    ys, xs, S, z, vmax, nmax, nnan = _detect(det_arr, g, r, threshold_sigma)
-    sat = _saturation_level(det_arr, g, ys, xs, S, gain, threshold_sigma, saturation_adu)
-    # trails and hot columns (found with the assumed FWHM first, so that their maxima cannot set
-    # the PSF's width): their maxima are dropped, their band is masked (NaN) below
-    lines = _find_lines(ys, xs, fwhm0, arr.shape, det_arr[ys, xs] >= sat) if ys.size else []
-    if any(_axis_aligned(ln) for ln in lines):
-        # hot (cold) columns and rows: levelled, not masked (stars across them stay whole)
-        arr, det_arr, levelled = _level_lines(arr, det_arr, g, [ln for ln in lines if _axis_aligned(ln)])
-        if levelled:
-            ys, xs, S, z, vmax, nmax, _ = _detect(det_arr, g, r, threshold_sigma)
-            lines = _find_lines(ys, xs, fwhm0, arr.shape, det_arr[ys, xs] >= sat) if ys.size else []
-    if lines:
-        on = _on_lines(ys, xs, lines)
-        ys, xs, S, z = ys[~on], xs[~on], S[~on], z[~on]
-    sigma = fwhm0 / FWHM_PER_SIGMA
-    if fwhm_px is None and ys.size:
-        est = _estimate_sigma(arr, g, ys, xs, S, z, sat, gain, sigma)
-        if est is not None:
-            sigma = est
-            r_new = _box_radius(sigma * FWHM_PER_SIGMA)
-            ratio = sigma * FWHM_PER_SIGMA / fwhm0
-            if r_new != r and (ratio > 1.6 or ratio < 0.6):
-                # a much wider (or sharper) PSF than assumed: detect again with the matching box
-                # (within that range the box keeps >= 75 % of the optimal filter's SNR)
-                r = r_new
-                ys, xs, S, z, vmax, nmax, _ = _detect(det_arr, g, r, threshold_sigma)
-                lines = _find_lines(ys, xs, sigma * FWHM_PER_SIGMA, arr.shape, det_arr[ys, xs] >= sat) if ys.size else []
-                if lines:
-                    on = _on_lines(ys, xs, lines)
-                    ys, xs, S, z = ys[~on], xs[~on], S[~on], z[~on]
+    arr, det_arr, cand, r, sigma, sat, lines = _detect_stars(arr, g, gain, threshold_sigma, fwhm_px, saturation_adu)
     fwhm = sigma * FWHM_PER_SIGMA
     if lines:
-        arr = arr.astype(np.float32, copy=True)
-        for ln in lines:
-            arr[_line_mask_rows(ln, arr.shape)] = np.nan
+        arr = _mask_lines(arr, lines)
     info = ExtractInfo(noise_adu=g.noise, background_adu=g.sky, fwhm_px=fwhm, saturation_adu=sat,
                        gain_e_per_adu=gain if gain > 0 else None, gain_estimated=gain_e_per_adu is None,
                        box_px=2 * r + 1, lines=tuple(lines))
-    if ys.size == 0:
+    if cand.y.size == 0:
         empty = np.zeros(0, STAR_DTYPE)
         return (empty, info) if return_info else empty
-    h = _window_half(fwhm)
-    # saturated hot pixels and small clusters: not candidates, and no weight in their neighbours' fits
     # hot pixels at any level, and saturated hot pixels and small clusters: masked (no weight in
     # any fit); a candidate that was only the defect is dropped (and searched again around below)
-    masks = None
-    lone_yx = (ys[:0], xs[:0])
-    my, mx = _sharp_pixels(arr, g, ys, xs, r, sigma, gain)
-    lone = np.zeros(ys.size, bool)
-    if sat < math.inf:
-        lone, sy, sx = _saturated_defects(arr, g, ys, xs, sat, r)
-        my, mx = np.concatenate([my, sy]), np.concatenate([mx, sx])
-    if my.size:
-        masks = (my, mx)
-        lone |= _only_defect(arr, g, ys, xs, S, r, masks, threshold_sigma)
+    masks, lone = _defect_masks(arr, g, cand, r, sigma, gain, sat, threshold_sigma)
+    lone_cand = cand.select(lone)
     if lone.any():
-        lone_yx = (ys[lone], xs[lone])
-        ys, xs, S, z = ys[~lone], xs[~lone], S[~lone], z[~lone]
+        cand = cand.select(~lone)
     thr_s = float(threshold_sigma) * (2 * r + 1) * g.noise
-    keep, group, merged_into = _deblend(det_arr, g, r, ys, xs, S, sigma, thr_s, gain)
-    del det_arr
-    res = _measure(arr, g, ys[keep], xs[keep], group, sat, gain, sigma, h,
-                   masks=_masks_near(ys[keep], xs[keep], masks, h))
-    cand = keep.copy()  # candidate index of each measured object
-    suspect = _suspect(res, g, ys[keep], xs[keep], sigma, gain, threshold_sigma)
-    if sat < math.inf:
-        suspect |= _settle_saturated(arr, g, res, ys[keep], xs[keep], S[keep], group, sat, gain, sigma, h)
-    # stars hidden by a hot pixel or cosmic-ray hit (their own maximum merged into the artefact's,
-    # or none left): mask the artefact's pixels, detect again around it and measure on the rest
-    # (the saturated defects dropped before the deblending too: a star's maximum can be hidden by one)
-    n_c = ys.size
-    ys_r, xs_r = np.concatenate([ys, lone_yx[0]]), np.concatenate([xs, lone_yx[1]])
-    sus_idx = np.concatenate([keep[suspect], np.arange(n_c, n_c + lone_yx[0].size)])
-    if sus_idx.size:
-        res2, cand2 = _redetect(arr, g, r, threshold_sigma, ys_r, xs_r, keep, suspect, sus_idx, sat, gain, sigma, h)
-        if res2.shape[0]:
-            res = np.vstack([res, res2])
-            suspect = np.concatenate([suspect, np.zeros(res2.shape[0], bool)])
-            group = np.concatenate([group, np.full(res2.shape[0], -1)])
-            cand = np.concatenate([cand, cand2])
-    status = res[:, 9]
-    good = (status < 3) & np.isfinite(res[:, 0]) & (res[:, 4] > 0)
-    # a fit far below the detection threshold is a noise peak.  The SNR of the flux with the width
-    # fixed (x, y, flux free: the matched filter's SNR) separates faint stars from noise peaks
-    # best: with the width free the flux of a faint star is much less certain (flux and width
-    # correlate).  A fit that widened far beyond the PSF (a wing or noise) needs the plain SNR.
-    snr4 = res[:, 7]
-    snr3 = np.where(np.isfinite(res[:, 13]), res[:, 13], snr4)
-    good &= (status == 2) | ((status == 0) & (snr3 >= threshold_sigma) & ((res[:, 6] < 2.0 * sigma) | (snr4 >= 0.8 * threshold_sigma))) \
-        | ((status == 1) & (snr4 >= 0.8 * threshold_sigma))
-    res, group, suspect = res[good], group[good], suspect[good]
-
-    flags = np.zeros(res.shape[0], np.uint16)
-    flags[res[:, 11] > 0] |= FLAG_SATURATED
-    flags[(res[:, 12].astype(int) & 1) > 0] |= FLAG_EDGE
-    flags[group >= 0] |= FLAG_BLENDED
-    flags[suspect] |= FLAG_SUSPECT
-
-    stars = np.zeros(res.shape[0], STAR_DTYPE)
-    stars["x_px"] = res[:, 0]
-    stars["y_px"] = res[:, 1]
-    stars["sigma_x_px"] = res[:, 2]
-    stars["sigma_y_px"] = res[:, 3]
-    stars["flux"] = res[:, 4]
-    stars["peak"] = res[:, 5]
-    stars["fwhm_px"] = res[:, 6] * FWHM_PER_SIGMA
-    stars["snr"] = res[:, 7]
-    stars["npix"] = res[:, 8]
-    stars["flags"] = flags
-    # inside the frame only
-    inside = (stars["x_px"] > -0.5) & (stars["x_px"] < W - 0.5) & (stars["y_px"] > -0.5) & (stars["y_px"] < H - 0.5)
-    stars = stars[inside]
+    keep, group = _deblend(det_arr, g, r, cand.y, cand.x, cand.box_sum, sigma, thr_s, gain)
+    del det_arr   # (not needed any more: the memory is free for the measurement)
+    res, group, suspect = _measure_stars(arr, g, cand, keep, group, lone_cand, masks, r, sigma, gain, sat,
+                                         threshold_sigma)
+    stars = _star_rows(res, group, suspect, sigma, threshold_sigma, arr.shape)
     if not keep_suspect:
         stars = stars[(stars["flags"] & FLAG_SUSPECT) == 0]
     elif masks is not None:
@@ -1154,14 +1165,182 @@ def extract(data, *, gain_e_per_adu=None, saturation_adu=None, threshold_sigma: 
     return (stars, info) if return_info else stars
 
 
-def _defect_rows(arr, g: _Grid, my, mx) -> np.ndarray:
+def _check_options(threshold_sigma, fwhm_px, max_stars) -> None:
+    """FrameError for an option of :func:`extract` out of its range."""
+    if not (threshold_sigma > 0 and math.isfinite(threshold_sigma)):
+        raise FrameError(f"threshold_sigma must be positive, got {threshold_sigma!r}")
+    if fwhm_px is not None and not (0.5 <= float(fwhm_px) <= 50.0):
+        raise FrameError(f"fwhm_px must be between 0.5 and 50 px, got {fwhm_px!r}")
+    if max_stars is not None and int(max_stars) < 0:
+        raise FrameError(f"max_stars must be >= 0, got {max_stars!r}")
+
+
+def _detection_frame(arr, g: BackgroundCells) -> np.ndarray:
+    """The frame to detect on: ``arr``, or for NaN pixels (masked defects, a calibration's bad
+    pixels) a copy with the NaNs replaced by the background there (NaN would poison the running
+    sums)."""
+    if arr.dtype.kind != "f":
+        return arr
+    bad = np.flatnonzero(np.isnan(arr).reshape(-1))
+    if bad.size == arr.size:
+        raise FrameError("the frame has no valid pixel (all NaN or masked)")
+    if not bad.size:
+        return arr
+    det_arr = arr.copy()
+    by, bx = np.divmod(bad, arr.shape[1])
+    det_arr.reshape(-1)[bad] = _bkg_at(g, by, bx)
+    return det_arr
+
+
+def _lines_of(cand: _Candidates, fwhm: float, det_arr, sat: float) -> list:
+    """:func:`_find_lines` in the candidates (saturated: the detection frame's value at the maximum)."""
+    if not cand.y.size:
+        return []
+    return _find_lines(cand.y, cand.x, fwhm, det_arr.shape, det_arr[cand.y, cand.x] >= sat)
+
+
+def _off_lines(cand: _Candidates, lines) -> _Candidates:
+    """The candidates that are not on one of the lines."""
+    if not lines:
+        return cand
+    return cand.select(~_on_lines(cand.y, cand.x, lines))
+
+
+def _detect_stars(arr, g: BackgroundCells, gain: float, threshold_sigma: float, fwhm_px, saturation_adu) -> _Detection:
+    """Detection: the candidates, the saturation level, the straight lines (hot columns and rows
+    levelled; the maxima on lines dropped) and the PSF's width, measured on the brightest
+    candidates unless ``fwhm_px`` is given (a much wider or sharper PSF than assumed: detected
+    again with the matching box)."""
+    fwhm0 = float(fwhm_px) if fwhm_px is not None else _DEFAULT_FWHM_PX
+    r = _box_radius(fwhm0)
+    det_arr = _detection_frame(arr, g)
+    cand = _detect(det_arr, g, r, threshold_sigma)
+    sat = _saturation_level(det_arr, g, cand.y, cand.x, cand.box_sum, gain, threshold_sigma, saturation_adu)
+    # trails and hot columns (found with the assumed FWHM first, so that their maxima cannot set
+    # the PSF's width): their maxima are dropped, their band is masked (NaN) before measuring
+    lines = _lines_of(cand, fwhm0, det_arr, sat)
+    if any(_axis_aligned(ln) for ln in lines):
+        # hot (cold) columns and rows: levelled, not masked (stars across them stay whole)
+        arr, det_arr, levelled = _level_lines(arr, det_arr, g, [ln for ln in lines if _axis_aligned(ln)])
+        if levelled:
+            cand = _detect(det_arr, g, r, threshold_sigma)
+            lines = _lines_of(cand, fwhm0, det_arr, sat)
+    cand = _off_lines(cand, lines)
+    sigma = fwhm0 / FWHM_PER_SIGMA
+    if fwhm_px is None and cand.y.size:
+        est = _estimate_sigma(arr, g, cand.y, cand.x, cand.box_sum, cand.z, sat, gain, sigma)
+        if est is not None:
+            sigma = est
+            r_new = _box_radius(sigma * FWHM_PER_SIGMA)
+            ratio = sigma * FWHM_PER_SIGMA / fwhm0
+            if r_new != r and (ratio > 1.6 or ratio < 0.6):
+                # a much wider (or sharper) PSF than assumed: detect again with the matching box
+                # (within that range the box keeps >= 75 % of the optimal filter's SNR)
+                r = r_new
+                cand = _detect(det_arr, g, r, threshold_sigma)
+                lines = _lines_of(cand, sigma * FWHM_PER_SIGMA, det_arr, sat)
+                cand = _off_lines(cand, lines)
+    return _Detection(arr, det_arr, cand, r, sigma, sat, lines)
+
+
+def _mask_lines(arr, lines) -> np.ndarray:
+    """A float32 copy of the frame with the bands of the lines NaN."""
+    arr = arr.astype(np.float32, copy=True)
+    for ln in lines:
+        arr[_line_mask_rows(ln, arr.shape)] = np.nan
+    return arr
+
+
+def _defect_masks(arr, g: BackgroundCells, cand: _Candidates, r: int, sigma: float, gain: float, sat: float,
+                  threshold_sigma: float):
+    """The defect pixels next to the candidates, masked before measuring: hot pixels at any level
+    (:func:`_sharp_pixels`), saturated hot pixels and small clusters (:func:`_saturated_defects`).
+
+    Returns ``(masks, lone)``: ``(rows, columns)`` of the masked pixels (None: none), and per
+    candidate True when it was only the defect (its box sum without them is below the threshold).
+    """
+    my, mx = _sharp_pixels(arr, g, cand.y, cand.x, r, sigma, gain)
+    lone = np.zeros(cand.y.size, bool)
+    if sat < math.inf:
+        lone, sy, sx = _saturated_defects(arr, g, cand.y, cand.x, sat, r)
+        my, mx = np.concatenate([my, sy]), np.concatenate([mx, sx])
+    if not my.size:
+        return None, lone
+    masks = (my, mx)
+    lone |= _only_defect(arr, g, cand.y, cand.x, cand.box_sum, r, masks, threshold_sigma)
+    return masks, lone
+
+
+def _measure_stars(arr, g: BackgroundCells, cand: _Candidates, keep, group, lone: _Candidates, masks, r: int,
+                   sigma: float, gain: float, sat: float, threshold_sigma: float):
+    """Measure the kept candidates (:func:`_measure`), flag the suspects, settle the saturated
+    objects, and find the stars hidden by artefacts around the suspects and the dropped
+    defects ``lone``.  Returns ``(res, group, suspect)`` per measured object."""
+    h = _window_half(sigma * FWHM_PER_SIGMA)
+    ys, xs = cand.y[keep], cand.x[keep]
+    res = _measure(arr, g, ys, xs, group, sat, gain, sigma, h, masks=_masks_near(ys, xs, masks, h))
+    suspect = _suspect(res, g, ys, xs, sigma, gain, threshold_sigma)
+    if sat < math.inf:
+        suspect |= _settle_saturated(arr, g, res, ys, xs, cand.box_sum[keep], group, sat, gain, sigma, h)
+    # stars hidden by a hot pixel or cosmic-ray hit (their own maximum merged into the artefact's,
+    # or none left): mask the artefact's pixels, detect again around it and measure on the rest
+    # (the saturated defects dropped before the deblending too: a star's maximum can be hidden by one)
+    n_c = cand.y.size
+    ys_r, xs_r = np.concatenate([cand.y, lone.y]), np.concatenate([cand.x, lone.x])
+    sus_idx = np.concatenate([keep[suspect], np.arange(n_c, n_c + lone.y.size)])
+    if sus_idx.size:
+        res2 = _redetect(arr, g, r, threshold_sigma, ys_r, xs_r, keep, suspect, sus_idx, sat, gain, sigma, h)
+        if res2.shape[0]:
+            res = np.vstack([res, res2])
+            suspect = np.concatenate([suspect, np.zeros(res2.shape[0], bool)])
+            group = np.concatenate([group, np.full(res2.shape[0], -1)])
+    return res, group, suspect
+
+
+def _good_measurements(res, sigma: float, threshold_sigma: float) -> np.ndarray:
+    """The measured objects that are stars: measured, positive flux, and not a noise peak."""
+    status = res[:, K.COL_STATUS]
+    good = (status < K.STATUS_FAILED) & np.isfinite(res[:, K.COL_X]) & (res[:, K.COL_FLUX] > 0)
+    # a fit far below the detection threshold is a noise peak.  The SNR of the flux with the width
+    # fixed (x, y, flux free: the matched filter's SNR) separates faint stars from noise peaks
+    # best: with the width free the flux of a faint star is much less certain (flux and width
+    # correlate).  A fit that widened far beyond the PSF (a wing or noise) needs the plain SNR.
+    snr4 = res[:, K.COL_SNR]
+    snr3 = np.where(np.isfinite(res[:, K.COL_SNR_FIXED_WIDTH]), res[:, K.COL_SNR_FIXED_WIDTH], snr4)
+    fit_ok = (snr3 >= threshold_sigma) & ((res[:, K.COL_SIGMA] < 2.0 * sigma) | (snr4 >= 0.8 * threshold_sigma))
+    good &= ((status == K.STATUS_SATURATED) | ((status == K.STATUS_FIT) & fit_ok)
+             | ((status == K.STATUS_MOMENTS) & (snr4 >= 0.8 * threshold_sigma)))
+    return good
+
+
+def _star_rows(res, group, suspect, sigma: float, threshold_sigma: float, shape) -> np.ndarray:
+    """The stars (:data:`STAR_DTYPE`) of the good measurements inside the frame, with their flags."""
+    good = _good_measurements(res, sigma, threshold_sigma)
+    res, group, suspect = res[good], group[good], suspect[good]
+    flags = np.zeros(res.shape[0], np.uint16)
+    flags[res[:, K.COL_NSAT] > 0] |= FLAG_SATURATED
+    flags[(res[:, K.COL_FLAGS].astype(int) & K.MEASURE_EDGE) > 0] |= FLAG_EDGE
+    flags[group >= 0] |= FLAG_BLENDED
+    flags[suspect] |= FLAG_SUSPECT
+    stars = np.zeros(res.shape[0], STAR_DTYPE)
+    for name, col in (("x_px", K.COL_X), ("y_px", K.COL_Y), ("sigma_x_px", K.COL_SIGMA_X),
+                      ("sigma_y_px", K.COL_SIGMA_Y), ("flux", K.COL_FLUX), ("peak", K.COL_PEAK),
+                      ("snr", K.COL_SNR), ("npix", K.COL_NPIX)):
+        stars[name] = res[:, col]
+    stars["fwhm_px"] = res[:, K.COL_SIGMA] * FWHM_PER_SIGMA
+    stars["flags"] = flags
+    # inside the frame only
+    H, W = shape
+    x, y = stars["x_px"], stars["y_px"]
+    return stars[(x > -0.5) & (x < W - 0.5) & (y > -0.5) & (y < H - 0.5)]
+
+
+def _defect_rows(arr, g: BackgroundCells, my, mx) -> np.ndarray:
     """Rows for ``keep_suspect`` of the pixels masked as defects before measuring (hot pixels,
     cosmic-ray hits, small saturated clusters): one row per connected group (8-connectivity),
     at its flux-weighted centre (origin 0), with FLAG_SUSPECT; ``flux`` = the group's sum above
     the local background, ``peak`` its brightest pixel, ``npix`` its pixels, no width, and a
     position σ of a uniform pixel (1/√12 px)."""
-    from scipy import ndimage
-
     my, mx = np.asarray(my, np.intp), np.asarray(mx, np.intp)
     if not my.size:
         return np.zeros(0, STAR_DTYPE)
@@ -1191,35 +1370,36 @@ def _defect_rows(arr, g: _Grid, my, mx) -> np.ndarray:
     return out
 
 
-def _redetect(arr, g: _Grid, r, threshold_sigma, ys, xs, keep, suspect, sus_idx, sat, gain, sigma, h):
+def _redetect(arr, g: BackgroundCells, r, threshold_sigma, ys, xs, keep, suspect, sus_idx, sat, gain, sigma, h):
     """Local detection and measurement around rejected artefacts, with their pixels masked.
 
-    Returns (measured rows of the star-like new objects, their parent candidate index).
+    Returns the measured rows (:func:`_measure`) of the star-like new objects.
     """
     fwhm = sigma * FWHM_PER_SIGMA
     R = 2 * r + 2 + int(math.ceil(fwhm))  # a maximum can be hidden ~ one box + the PSF away
-    ny, nx, nS, nz, par, mfirst, mlast, my, mx = K.redetect_masked(
+    new_y, new_x, _, _, par, mfirst, mlast, my, mx = K.redetect_masked(
         arr, g.level, g.ycent, g.xcent, g.rms, g.cell, ys[sus_idx].astype(np.int64),
         xs[sus_idx].astype(np.int64), int(r), float(threshold_sigma), int(R),
         float(K.gaussian_sharpness(sigma)), float(K.gaussian_sharpness_diag(sigma)), float(gain), float(sat))
-    empty = (np.zeros((0, 14)), np.zeros(0, int))
-    if ny.size == 0:
+    empty = np.zeros((0, K.N_COLUMNS))
+    if new_y.size == 0:
         return empty
     # not the maxima of stars measured already
     others = keep[~suspect]
     if others.size:
         d, _ = cKDTree(np.column_stack([ys[others], xs[others]]).astype(float)).query(
-            np.column_stack([ny, nx]).astype(float), distance_upper_bound=1.5)
+            np.column_stack([new_y, new_x]).astype(float), distance_upper_bound=1.5)
         new = ~np.isfinite(d)
-        ny, nx, par = ny[new], nx[new], par[new]
-    if ny.size == 0:
+        new_y, new_x, par = new_y[new], new_x[new], par[new]
+    if new_y.size == 0:
         return empty
-    res2 = _measure(arr, g, ny, nx, np.full(ny.size, -1), sat, gain, sigma, h,
+    res2 = _measure(arr, g, new_y, new_x, np.full(new_y.size, -1), sat, gain, sigma, h,
                     masks=(mfirst[par], mlast[par], my, mx))
-    sus2 = _suspect(res2, g, ny, nx, sigma, gain, threshold_sigma)
-    starlike = ((res2[:, 9] == 0) & (res2[:, 6] > 0.6 * sigma) & (res2[:, 6] < 1.6 * sigma) & ~sus2
-                & (np.hypot(res2[:, 0] - nx, res2[:, 1] - ny) < 1.5))
-    return res2[starlike], sus_idx[par[starlike]]
+    sus2 = _suspect(res2, g, new_y, new_x, sigma, gain, threshold_sigma)
+    width = res2[:, K.COL_SIGMA]
+    starlike = ((res2[:, K.COL_STATUS] == K.STATUS_FIT) & (width > 0.6 * sigma) & (width < 1.6 * sigma) & ~sus2
+                & (np.hypot(res2[:, K.COL_X] - new_x, res2[:, K.COL_Y] - new_y) < 1.5))
+    return res2[starlike]
 
 
 def _drop_duplicates(stars: np.ndarray, dist_px: float) -> np.ndarray:

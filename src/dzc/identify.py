@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numba
 import numpy as np
@@ -192,6 +193,13 @@ def _triangles(pts: np.ndarray, k: int):
     return tri[good], sides[good], orient[good]
 
 
+@numba.njit(cache=True, nogil=True)
+def doubled_rows(rows):  # pragma: no cover - compiled
+    """``rows`` (n, k) followed by n uninitialised rows: the growth step of the compiled
+    kernels' output buffers (here and in :mod:`dzc.blind`)."""
+    return np.concatenate((rows, np.empty_like(rows)))
+
+
 @numba.njit(cache=True, nogil=True, error_model="numpy")
 def _match_ref_triangles(pr, nb, icode, ent, starts, G, tol, log_tol):  # pragma: no cover - compiled
     """Triangles of each reference point with pairs of its neighbours ``nb`` (n, K), matched
@@ -207,8 +215,7 @@ def _match_ref_triangles(pr, nb, icode, ent, starts, G, tol, log_tol):  # pragma
     lc_hi = np.max(icode[:, 2]) + log_tol
     c_lo = math.exp(lc_lo)
     c_hi = math.exp(lc_hi)
-    cap = 1024
-    out = np.empty((cap, 5), dtype=np.int64)
+    out = np.empty((1024, 5), dtype=np.int64)
     m = 0
     invt = 1.0 / tol
     for i in range(n):
@@ -255,11 +262,8 @@ def _match_ref_triangles(pr, nb, icode, ent, starts, G, tol, log_tol):  # pragma
                         continue
                     cr = ((pr[v1, 0] - pr[v0, 0]) * (pr[v2, 1] - pr[v0, 1])
                           - (pr[v1, 1] - pr[v0, 1]) * (pr[v2, 0] - pr[v0, 0]))
-                    if m == cap:
-                        new = np.empty((cap * 2, 5), dtype=np.int64)
-                        new[:cap] = out
-                        out = new
-                        cap *= 2
+                    if m == len(out):
+                        out = doubled_rows(out)
                     out[m, 0] = t
                     out[m, 1] = v0
                     out[m, 2] = v1
@@ -269,7 +273,9 @@ def _match_ref_triangles(pr, nb, icode, ent, starts, G, tol, log_tol):  # pragma
     return out[:m]
 
 
-def _similarity_from_points(z: np.ndarray, w: np.ndarray):
+
+
+def similarity_from_points(z: np.ndarray, w: np.ndarray):
     """Least-squares complex similarity w ≈ a z + b for point sets (H, K) (vectorised)."""
     zm = z.mean(axis=1, keepdims=True)
     wm = w.mean(axis=1, keepdims=True)
@@ -281,25 +287,29 @@ def _similarity_from_points(z: np.ndarray, w: np.ndarray):
 
 # --------------------------------------------------------------------------- model fitting
 
+def _similarity_coef(a, b, flip: int) -> np.ndarray:
+    """Coefficients (2, 5) of the similarity ξ + iη = a (uₓ + i·flip·u_y) + b."""
+    coef = np.zeros((2, 5))
+    coef[0, :3] = [a.real, -a.imag * flip, b.real]
+    coef[1, :3] = [a.imag, a.real * flip, b.imag]
+    return coef
+
+
 def _fit_stage(u: np.ndarray, zeta: np.ndarray, stage: str, flip: int) -> np.ndarray:
     """Coefficients (2, 5) of the rough model of ``stage`` fitted to pairs u → ζ."""
-    coef = np.zeros((2, 5))
     if stage == "similarity":
         z = u[:, 0] + 1j * flip * u[:, 1]
         w = zeta[:, 0] + 1j * zeta[:, 1]
-        a, b = _similarity_from_points(z[None, :], w[None, :])
-        a, b = a[0], b[0]
-        # ξ + iη = a (uₓ + i·flip·u_y) + b
-        coef[0, :3] = [a.real, -a.imag * flip, b.real]
-        coef[1, :3] = [a.imag, a.real * flip, b.imag]
-        return coef
+        a, b = similarity_from_points(z[None, :], w[None, :])
+        return _similarity_coef(a[0], b[0], flip)
+    coef = np.zeros((2, 5))
     X = _basis(u, stage)
     sol, *_ = np.linalg.lstsq(X, zeta, rcond=None)
     coef[:, : X.shape[1]] = sol.T
     return coef
 
 
-def _log10_binom_sf(n: int, N: int, p: float) -> float:
+def log10_binom_sf(n: int, N: int, p: float) -> float:
     """log10 P(Binomial(N, p) ≥ n), robust far in the tail."""
     if n <= 0:
         return 0.0
@@ -316,45 +326,115 @@ def _log10_binom_sf(n: int, N: int, p: float) -> float:
     return float(logterm / math.log(10.0))
 
 
-# --------------------------------------------------------------------------- main entry
+# --------------------------------------------------------------------------- input checks
+
+def _check_rows(rows, values, width: int, who: str, rows_name: str, count_name: str, values_name: str):
+    """``(rows, values)`` as float arrays, or a one-line :class:`SolveError` naming ``who``:
+    ``rows`` of shape (n, ``width``), all finite, and one of ``values`` per row."""
+    arr = np.asarray(rows, dtype=float)
+    if arr.ndim != 2 or arr.shape[1] != width:
+        raise SolveError(f"{who}: {rows_name} must have shape ({count_name}, {width}), got {arr.shape}")
+    vals = np.asarray(values, dtype=float).reshape(-1)
+    if vals.shape != (len(arr),):
+        raise SolveError(f"{who}: {values_name} must have shape ({len(arr)},), got {vals.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise SolveError(f"{who}: {rows_name} contain NaN/inf")
+    return arr, vals
+
 
 def check_image_stars(xy_px, flux, who: str, flux_name: str = "flux"):
     """``(xy, flux)`` as float arrays, or a one-line :class:`SolveError` naming ``who``: positions
     of shape (N, 2), all finite; one flux per star (the local and the blind identification)."""
-    xy = np.asarray(xy_px, dtype=float)
-    if xy.ndim != 2 or xy.shape[1] != 2:
-        raise SolveError(f"{who}: image star positions must have shape (N, 2), got {xy.shape}")
-    flux = np.asarray(flux, dtype=float).reshape(-1)
-    if flux.shape != (len(xy),):
-        raise SolveError(f"{who}: {flux_name} must have shape ({len(xy)},), got {flux.shape}")
-    if not np.all(np.isfinite(xy)):
-        raise SolveError(f"{who}: image star positions contain NaN/inf")
-    return xy, flux
+    return _check_rows(xy_px, flux, 2, who, "image star positions", "N", flux_name)
+
+
+def check_scale_and_center(scale_rad_per_px, center_px, who: str) -> np.ndarray:
+    """``center_px`` as a float array (x, y), or a one-line :class:`SolveError` naming ``who``
+    when it or the plate scale ``scale_rad_per_px`` (must be > 0) is not usable."""
+    if not (np.isfinite(scale_rad_per_px) and scale_rad_per_px > 0):
+        raise SolveError(f"{who}: scale_rad_per_px must be > 0, got {scale_rad_per_px}")
+    cp = np.asarray(center_px, dtype=float).reshape(-1)
+    if cp.shape != (2,) or not np.all(np.isfinite(cp)):
+        raise SolveError(f"{who}: center_px must be (x, y), got {cp.tolist()}")
+    return cp
 
 
 def _check(xy_px, flux, ref_dirs, ref_mag, center_dir, scale_rad_per_px, center_px, max_offset_rad):
+    """:func:`identify`'s inputs checked and normalised: ``(xy, flux, unit reference directions,
+    magnitudes, unit center_dir, center_px)``; NaN fluxes rank last, NaN magnitudes faintest."""
     xy, flux = check_image_stars(xy_px, flux, "identify", "weights_or_flux")
-    ref = np.asarray(ref_dirs, dtype=float)
-    if ref.ndim != 2 or ref.shape[1] != 3:
-        raise SolveError(f"identify: reference directions must have shape (M, 3), got {ref.shape}")
-    mag = np.asarray(ref_mag, dtype=float).reshape(-1)
-    if mag.shape != (len(ref),):
-        raise SolveError(f"identify: ref_mag must have shape ({len(ref)},), got {mag.shape}")
-    if not np.all(np.isfinite(ref)):
-        raise SolveError("identify: reference directions contain NaN/inf")
+    ref, mag = _check_rows(ref_dirs, ref_mag, 3, "identify", "reference directions", "M", "ref_mag")
     c = np.asarray(center_dir, dtype=float).reshape(-1)
     if c.shape != (3,) or not np.all(np.isfinite(c)) or np.linalg.norm(c) == 0:
         raise SolveError(f"identify: center_dir must be a direction (3,), got {c.tolist()}")
-    if not (np.isfinite(scale_rad_per_px) and scale_rad_per_px > 0):
-        raise SolveError(f"identify: scale_rad_per_px must be > 0, got {scale_rad_per_px}")
-    cp = np.asarray(center_px, dtype=float).reshape(-1)
-    if cp.shape != (2,) or not np.all(np.isfinite(cp)):
-        raise SolveError(f"identify: center_px must be (x, y), got {cp.tolist()}")
+    cp = check_scale_and_center(scale_rad_per_px, center_px, "identify")
     if not (np.isfinite(max_offset_rad) and max_offset_rad >= 0):
         raise SolveError(f"identify: max_offset_rad must be ≥ 0, got {max_offset_rad}")
     flux = np.where(np.isfinite(flux), flux, -np.inf)
     mag = np.where(np.isfinite(mag), mag, np.inf)
     return xy, flux, ref / np.linalg.norm(ref, axis=1, keepdims=True), mag, c / np.linalg.norm(c), cp
+
+
+# --------------------------------------------------------------------------- main entry
+
+class _Field(NamedTuple):
+    """The image box (pixel corners ``lo``, ``hi``), the angle from center_px to its farthest
+    corner ``radius_rad`` and its area ``area_rad2``, at the approximate scale."""
+
+    lo: np.ndarray
+    hi: np.ndarray
+    radius_rad: float
+    area_rad2: float
+
+
+def _field_of(xy: np.ndarray, shape, cpx: np.ndarray, scale_rad_per_px: float) -> _Field:
+    """The field of the image ``shape`` = (ny, nx), or of the stars' bounding box (None)."""
+    if shape is not None:
+        ny, nx = int(shape[0]), int(shape[1])
+        lo, hi = np.array([-0.5, -0.5]), np.array([nx - 0.5, ny - 0.5])
+    else:
+        lo, hi = xy.min(axis=0), xy.max(axis=0)
+    corners = np.array([[lo[0], lo[1]], [hi[0], lo[1]], [lo[0], hi[1]], [hi[0], hi[1]]])
+    r_img = float(np.max(np.hypot(*(corners - cpx).T))) * scale_rad_per_px  # rad, centre → farthest corner
+    area_img = float(np.prod(np.maximum(hi - lo, 1.0))) * scale_rad_per_px**2
+    return _Field(lo, hi, r_img, area_img)
+
+
+@dataclass
+class _Problem:
+    """What all attempts and hypotheses of one :func:`identify` call share: the image stars
+    (``u_all``: offsets from ``center_px`` scaled to radians; ``order_img``: brightest first),
+    the field, the references (``ref`` all, ``sel`` those that can fall in the field, brightest
+    first, ``zeta_sel`` their standard coordinates about ``center_dir``, ``area_ref`` the area
+    they cover) and the settings."""
+
+    u_all: np.ndarray
+    order_img: np.ndarray
+    center_px: np.ndarray
+    scale: float
+    field: _Field
+    ref: np.ndarray
+    sel: np.ndarray
+    zeta_sel: np.ndarray
+    area_ref: float
+    center_dir: np.ndarray
+    max_offset_rad: float
+    scale_tolerance: float
+    min_match_radius_px: float
+    allow_radial: bool
+
+
+def _reference_plane(ref: np.ndarray, mag: np.ndarray, sel: np.ndarray, c0: np.ndarray, area_img: float):
+    """The selected references brightest first, their standard coordinates about ``c0`` and
+    the area they cover (at least the image's)."""
+    sel = sel[np.argsort(mag[sel], kind="stable")]
+    zeta_sel, _ = gnomonic(ref[sel], c0)
+    try:
+        # the hull of the brightest 2000 (spread like all of them) is as good and much cheaper
+        area_ref = float(ConvexHull(zeta_sel[:2000]).volume) if len(sel) >= 3 else 0.0
+    except Exception:  # degenerate (collinear) reference set
+        area_ref = 0.0
+    return sel, zeta_sel, max(area_ref, area_img)
 
 
 def identify(
@@ -391,41 +471,36 @@ def identify(
     xy, flux, ref, mag, c0, cpx = _check(xy_px, weights_or_flux, ref_dirs, ref_mag, center_dir,
                                          scale_rad_per_px, center_px, max_offset_rad)
     N = len(xy)
-    empty = np.zeros(0, dtype=int)
-
-    def fail(reason, **kw):
-        return Identification(False, reason, empty, empty, n_image=N, **kw)
-
     if N < 4:
-        return fail(f"only {N} image stars (need ≥ 4)")
-    if shape is not None:
-        ny, nx = int(shape[0]), int(shape[1])
-        lo, hi = np.array([-0.5, -0.5]), np.array([nx - 0.5, ny - 0.5])
-    else:
-        lo, hi = xy.min(axis=0), xy.max(axis=0)
-    corners = np.array([[lo[0], lo[1]], [hi[0], lo[1]], [lo[0], hi[1]], [hi[0], hi[1]]])
-    r_img = float(np.max(np.hypot(*(corners - cpx).T))) * scale_rad_per_px  # rad, centre → farthest corner
-    area_img = float(np.prod(np.maximum(hi - lo, 1.0))) * scale_rad_per_px**2
-    if area_img <= 0:
-        return fail("image stars span no area")
-
+        return _failure(f"only {N} image stars (need ≥ 4)", N)
+    fld = _field_of(xy, shape, cpx, scale_rad_per_px)
+    if fld.area_rad2 <= 0:
+        return _failure("image stars span no area", N)
     # reference stars that can fall in the field
-    r_sel = min(max_offset_rad + r_img * (1 + scale_tolerance) * 1.05, math.radians(80.0))
+    r_sel = min(max_offset_rad + fld.radius_rad * (1 + scale_tolerance) * 1.05, math.radians(80.0))
     sel = np.flatnonzero(ref @ c0 >= math.cos(r_sel))
     if len(sel) < 4:
-        return fail(f"only {len(sel)} reference stars within {math.degrees(max_offset_rad + r_img):.2f}° of the approximate centre")
-    sel = sel[np.argsort(mag[sel], kind="stable")]
-    zeta_sel, _ = gnomonic(ref[sel], c0)
-    try:
-        # the hull of the brightest 2000 (spread like all of them) is as good and much cheaper
-        area_ref = float(ConvexHull(zeta_sel[:2000]).volume) if len(sel) >= 3 else 0.0
-    except Exception:  # degenerate (collinear) reference set
-        area_ref = 0.0
-    area_ref = max(area_ref, area_img)
+        return _failure(f"only {len(sel)} reference stars within "
+                        f"{math.degrees(max_offset_rad + fld.radius_rad):.2f}° of the approximate centre", N)
+    sel, zeta_sel, area_ref = _reference_plane(ref, mag, sel, c0, fld.area_rad2)
+    problem = _Problem(u_all=(xy - cpx[None, :]) * scale_rad_per_px, order_img=np.argsort(-flux, kind="stable"),
+                       center_px=cpx, scale=scale_rad_per_px, field=fld, ref=ref, sel=sel, zeta_sel=zeta_sel,
+                       area_ref=area_ref, center_dir=c0, max_offset_rad=max_offset_rad,
+                       scale_tolerance=scale_tolerance, min_match_radius_px=min_match_radius_px,
+                       allow_radial=allow_radial)
+    return _search(problem, min_matches, max_log10_fmp)
 
-    u_all = (xy - cpx[None, :]) * scale_rad_per_px
-    order_img = np.argsort(-flux, kind="stable")
 
+def _failure(reason: str, n_image: int, **kw) -> Identification:
+    """A refused identification without matches."""
+    empty = np.zeros(0, dtype=int)
+    return Identification(False, reason, empty, empty, n_image=n_image, **kw)
+
+
+def _search(problem: _Problem, min_matches: int, max_log10_fmp: float) -> Identification:
+    """The attempts of :data:`ATTEMPTS` in turn, each one's hypotheses refined best first: the
+    first acceptable identification, else the one with the most matches (or the reason)."""
+    N = len(problem.u_all)
     best_fail = None
     attempts = []
     n_hyp_total = 0
@@ -433,35 +508,24 @@ def identify(
         n_i = min(N, n_bright)
         if attempts and n_i == attempts[-1][0]:
             continue
-        n_r = int(min(len(sel), math.ceil(density * n_i * area_ref / area_img)))
-        img_b = order_img[:n_i]
-        ref_b = np.arange(n_r)  # indices into sel (sorted by magnitude)
+        n_r = int(min(len(problem.sel), math.ceil(density * n_i * problem.area_ref / problem.field.area_rad2)))
         attempts.append((n_i, n_r))
-        res = _attempt(u_all, img_b, zeta_sel, ref_b, order_img, density, c0, cpx, scale_rad_per_px,
-                       r_img, max_offset_rad, scale_tolerance)
+        res = _attempt(problem, n_i, n_r, density)
         if res is None:
             best_fail = best_fail or "no consistent triangle match between image and reference stars"
             continue
         hyps, n_hyp = res
         n_hyp_total += n_hyp
         for hyp in hyps:
-            out = _refine(hyp, u_all, xy, ref, sel, c0, cpx, scale_rad_per_px, r_img, lo, hi, area_img,
-                          min_match_radius_px, allow_radial, n_hyp_total)
+            out = _refine(problem, hyp, n_hyp_total)
             if out is None:
                 continue
             out.n_image = N
             out.attempts = list(attempts)
-            ambiguous = out.random_match_probability > MAX_RANDOM_MATCH_PROBABILITY
-            if (out.n_matched >= min_matches and out.log10_false_match_probability <= max_log10_fmp
-                    and not ambiguous):
+            why = _rejection(out, min_matches, max_log10_fmp)
+            if why is None:
                 out.ok, out.reason = True, "ok"
                 return out
-            why = (f"best match has {out.n_matched} stars (need {min_matches})" if out.n_matched < min_matches
-                   else f"false-match probability 10^{out.log10_false_match_probability:.1f} too high "
-                        f"(need ≤ 10^{max_log10_fmp:g}) with {out.n_matched} matches"
-                   if out.log10_false_match_probability > max_log10_fmp
-                   else f"ambiguous: match radius {out.match_radius_arcsec:.1f}\" is too large for the "
-                        f"reference density (a random star matches with probability {out.random_match_probability:.2f})")
             if best_fail is None or not isinstance(best_fail, Identification) or out.n_matched > best_fail.n_matched:
                 out.reason = why
                 best_fail = out
@@ -469,24 +533,38 @@ def identify(
         best_fail.ok = False
         best_fail.attempts = attempts
         return best_fail
-    return fail(best_fail or "no consistent triangle match", attempts=attempts, n_hypotheses=n_hyp_total)
+    return _failure(best_fail or "no consistent triangle match", N, attempts=attempts, n_hypotheses=n_hyp_total)
 
 
-def _attempt(u_all, img_b, zeta_sel, ref_b, order_img, density, c0, cpx, scale, r_img, max_offset,
-             scale_tol, k_img=5, code_tol=0.012, max_verify=8):
-    """Triangle matching and hypothesis voting; returns verified hypotheses, best first."""
-    pi = u_all[img_b]
-    pr = zeta_sel[ref_b]
-    if len(pi) < 3 or len(pr) < 3:
+def _rejection(out: Identification, min_matches: int, max_log10_fmp: float) -> str | None:
+    """Why the refined hypothesis ``out`` is not accepted (None: it is)."""
+    ambiguous = out.random_match_probability > MAX_RANDOM_MATCH_PROBABILITY
+    if out.n_matched >= min_matches and out.log10_false_match_probability <= max_log10_fmp and not ambiguous:
         return None
-    t_i, s_i, o_i = _triangles(pi, k_img)
-    if len(t_i) == 0:
-        return None
-    k_ref = min(len(pr) - 1, int(math.ceil(density * k_img)) + 3)
-    if k_ref < 2:
-        return None
-    _, nb = cKDTree(pr).query(pr, k_ref + 1)
-    icode = np.column_stack([s_i[:, 0] / s_i[:, 2], s_i[:, 1] / s_i[:, 2], np.log(s_i[:, 2])])
+    if out.n_matched < min_matches:
+        return f"best match has {out.n_matched} stars (need {min_matches})"
+    if out.log10_false_match_probability > max_log10_fmp:
+        return (f"false-match probability 10^{out.log10_false_match_probability:.1f} too high "
+                f"(need ≤ 10^{max_log10_fmp:g}) with {out.n_matched} matches")
+    return (f"ambiguous: match radius {out.match_radius_arcsec:.1f}\" is too large for the "
+            f"reference density (a random star matches with probability {out.random_match_probability:.2f})")
+
+
+# --------------------------------------------------------------------------- hypotheses
+
+class _Hypothesis(NamedTuple):
+    """A similarity ξ + iη = a (uₓ + i·flip·u_y) + b found by triangle matching, and the radius
+    ``r_verify`` (rad) within which it superposed the bright stars."""
+
+    a: complex
+    b: complex
+    flip: int
+    r_verify: float
+
+
+def _code_cells(icode: np.ndarray, code_tol: float):
+    """The image triangle codes bucketed for :func:`_match_ref_triangles`: the grid size G, the
+    codes listed per cell (each code in its own cell and the 8 around it) and the cell starts."""
     G = int(math.ceil(1.0 / code_tol)) + 2
     g0 = (icode[:, 0] / code_tol).astype(np.int64)
     g1 = (icode[:, 1] / code_tol).astype(np.int64)
@@ -501,10 +579,41 @@ def _attempt(u_all, img_b, zeta_sel, ref_b, order_img, density, c0, cpx, scale, 
     order = np.argsort(cells, kind="stable")
     ent = owner[order].astype(np.int64)
     starts = np.searchsorted(cells[order], np.arange(G * G + 1)).astype(np.int64)
+    return G, ent, starts
+
+
+def _attempt(problem: _Problem, n_i: int, n_r: int, density: float, k_img=5, code_tol=0.012, max_verify=8):
+    """Triangle matching of the ``n_i`` brightest image stars with the ``n_r`` brightest
+    references, and hypothesis voting; returns (verified hypotheses, best first; the number
+    of hypotheses), or None."""
+    pi = problem.u_all[problem.order_img[:n_i]]
+    pr = problem.zeta_sel[np.arange(n_r)]
+    if len(pi) < 3 or len(pr) < 3:
+        return None
+    t_i, s_i, o_i = _triangles(pi, k_img)
+    if len(t_i) == 0:
+        return None
+    k_ref = min(len(pr) - 1, int(math.ceil(density * k_img)) + 3)
+    if k_ref < 2:
+        return None
+    _, nb = cKDTree(pr).query(pr, k_ref + 1)
+    icode = np.column_stack([s_i[:, 0] / s_i[:, 2], s_i[:, 1] / s_i[:, 2], np.log(s_i[:, 2])])
+    G, ent, starts = _code_cells(icode, code_tol)
     hits = _match_ref_triangles(pr, nb[:, 1:].astype(np.int64), np.ascontiguousarray(icode), ent,
-                                starts, G, code_tol, math.log1p(scale_tol))
+                                starts, G, code_tol, math.log1p(problem.scale_tolerance))
     if len(hits) == 0:
         return None
+    a, b, flip = _triangle_similarities(problem, pi, pr, t_i, s_i, o_i, hits, code_tol)
+    if len(a) == 0:
+        return None
+    cand, dens = _densest(a, b, flip, problem.field.radius_rad, max_verify)
+    hyps = _verified(problem, cand, dens, a, b, flip, n_i, n_r)
+    return (hyps, len(a)) if hyps else None
+
+
+def _triangle_similarities(problem: _Problem, pi, pr, t_i, s_i, o_i, hits, code_tol):
+    """The similarity (a, b, flip) of every matched triangle pair ``hits``, kept when its scale,
+    shift and fit residual are plausible."""
     qi = hits[:, 0]
     tri_r = hits[:, 1:4]
     o_r = hits[:, 4]
@@ -513,20 +622,22 @@ def _attempt(u_all, img_b, zeta_sel, ref_b, order_img, density, c0, cpx, scale, 
     zr = pr[tri_r]
     z = zi[..., 0] + 1j * zi[..., 1] * flip[:, None]
     w = zr[..., 0] + 1j * zr[..., 1]
-    a, b = _similarity_from_points(z, w)
+    a, b = similarity_from_points(z, w)
     resid = np.max(np.abs(w - (a[:, None] * z + b[:, None])), axis=1)
-    good = ((np.abs(np.log(np.abs(a))) <= math.log1p(scale_tol))
-            & (np.abs(b) <= math.tan(min(max_offset + 0.05 * r_img, 1.4)) + 0.05 * r_img)
+    r_img = problem.field.radius_rad
+    good = ((np.abs(np.log(np.abs(a))) <= math.log1p(problem.scale_tolerance))
+            & (np.abs(b) <= math.tan(min(problem.max_offset_rad + 0.05 * r_img, 1.4)) + 0.05 * r_img)
             & (resid <= 2 * code_tol * s_i[qi, 2]))
-    a, b, flip, qi = a[good], b[good], flip[good], qi[good]
-    H = len(a)
-    if H == 0:
-        return None
-    # transform-space density: same mirror, |Δa| < 0.02, |Δb| < 0.02 r_img
+    return a[good], b[good], flip[good]
+
+
+def _densest(a, b, flip, r_img: float, max_verify: int):
+    """Up to ``max_verify`` hypotheses from the most voted-for cells of the transform space
+    (same mirror, cells of 0.02 in a and 0.02 r_img in b), densest first, and every
+    hypothesis' vote count."""
     ra, rb = 0.02, 0.02 * r_img
-    feat = np.column_stack([(flip > 0) * 1e3, a.real / ra, a.imag / ra, b.real / rb, b.imag / rb])
     # votes: hypotheses falling in the same cell of the transform space (cells of size ra, rb)
-    q = np.floor(feat[:, 1:]).astype(np.int64)
+    q = np.floor(np.column_stack([a.real / ra, a.imag / ra, b.real / rb, b.imag / rb])).astype(np.int64)
     q -= q.min(axis=0)
     ext = q.max(axis=0) + 1
     key = ((((flip > 0).astype(np.int64) * ext[0] + q[:, 0]) * ext[1] + q[:, 1]) * ext[2] + q[:, 2]) * ext[3] + q[:, 3]
@@ -541,87 +652,119 @@ def _attempt(u_all, img_b, zeta_sel, ref_b, order_img, density, c0, cpx, scale, 
         cand.append(h)
         if len(cand) >= max_verify:
             break
-    # verification: how many of the brighter stars superpose within r_v
-    n_v_img = min(len(u_all), 3 * len(img_b))
-    n_v_ref = min(len(zeta_sel), 3 * len(ref_b))
-    vi = u_all[order_img[:n_v_img]]
-    vtree = cKDTree(zeta_sel[:n_v_ref])
-    r_v = 0.02 * r_img
+    return cand, dens
+
+
+def _verified(problem: _Problem, cand, dens, a, b, flip, n_i: int, n_r: int) -> list:
+    """The candidate hypotheses that superpose ≥ 4 of the brighter stars (3 n_i image, 3 n_r
+    reference) within 0.02 r_img, most coincidences (then votes) first."""
+    n_v_img = min(len(problem.u_all), 3 * n_i)
+    n_v_ref = min(len(problem.zeta_sel), 3 * n_r)
+    vi = problem.u_all[problem.order_img[:n_v_img]]
+    vtree = cKDTree(problem.zeta_sel[:n_v_ref])
+    r_v = 0.02 * problem.field.radius_rad
     scored = []
     for h in cand:
         zz = vi[:, 0] + 1j * vi[:, 1] * flip[h]
         ww = a[h] * zz + b[h]
         dist, j = vtree.query(np.column_stack([ww.real, ww.imag]), distance_upper_bound=r_v)
         m = np.isfinite(dist)
-        nm = len(np.unique(j[m]))
-        scored.append((nm, dens[h], h))
+        scored.append((len(np.unique(j[m])), dens[h], h))
     scored.sort(reverse=True)
-    hyps = [dict(a=a[h], b=b[h], flip=int(flip[h]), n_verify=nm, r_v=r_v) for nm, _, h in scored if nm >= 4]
-    return (hyps, H) if hyps else None
+    return [_Hypothesis(a=a[h], b=b[h], flip=int(flip[h]), r_verify=r_v) for nm, _, h in scored if nm >= 4]
 
 
-def _refine(hyp, u_all, xy, ref, sel, c0, cpx, scale, r_img, lo, hi, area_img, min_r_px, allow_radial, n_hyp):
+# --------------------------------------------------------------------------- refinement
+
+class _Fit(NamedTuple):
+    """A model of the refinement: ``coef`` (2, 5) of ``stage``, the match radius ``r`` and the
+    robust per-coordinate σ of the residuals (rad)."""
+
+    coef: np.ndarray
+    stage: str
+    r: float
+    sigma: float
+
+
+def _nearest_pairs(tree, pred: np.ndarray, r: float):
+    """One-to-one pairs of predicted image positions ``pred`` with the references of ``tree``
+    within ``r``: image rows (ascending), their references (each reference with its nearest
+    image star only), and how many image stars had a reference within ``r``."""
+    dist, j = tree.query(pred, distance_upper_bound=r)
+    m = np.flatnonzero(np.isfinite(dist))
+    o = m[np.argsort(dist[m], kind="stable")]
+    _, first = np.unique(j[o], return_index=True)
+    ii = np.sort(o[first])
+    return ii, j[ii], len(m)
+
+
+def _fit_with_sigma(u, zeta, B, stage: str, flip: int):
+    """The model of ``stage`` fitted to pairs u → ζ (``B`` the design rows of u), and the robust
+    per-coordinate σ of its residuals: the median of a 2-D normal residual norm is 1.1774 σ."""
+    coef = _fit_stage(u, zeta, stage, flip)
+    rr = np.hypot(*(B @ coef.T - zeta).T)
+    return coef, rr, float(np.median(rr)) / 1.1774
+
+
+def _iterate_matching(problem: _Problem, B_all, tree, zeta, coef, r: float, r_verify: float, flip: int):
+    """Nearest-neighbour matching alternated with fits of a growing model (similarity → affine →
+    cubic as matches accrue) and a shrinking radius, until the pairs and the radius settle."""
+    u_all = problem.u_all
+    r_min = problem.min_match_radius_px * problem.scale
+    prev = None
+    for _ in range(15):
+        ii, jj, n_within = _nearest_pairs(tree, B_all @ coef.T, r)
+        if n_within < 3:
+            return None
+        n = len(ii)
+        stage = "cubic" if (problem.allow_radial and n >= 30) else "affine" if n >= 8 else "similarity"
+        coef, rr, sigma = _fit_with_sigma(u_all[ii], zeta[jj], B_all[ii], stage, flip)
+        keep = rr <= max(4.0 * sigma, r_min)
+        if np.count_nonzero(keep) >= 3 and not np.all(keep):
+            coef, _, sigma = _fit_with_sigma(u_all[ii[keep]], zeta[jj[keep]], B_all[ii[keep]], stage, flip)
+        key = (stage, tuple(ii), tuple(jj))
+        r_new = min(r_verify, max(5.0 * sigma, r_min))
+        if key == prev and abs(r_new - r) <= 1e-3 * r:
+            break
+        prev = key
+        r = r_new
+    return _Fit(coef, stage, r, sigma)
+
+
+def _refine(problem: _Problem, hyp: _Hypothesis, n_hyp: int) -> Identification | None:
     """Iterative nearest-neighbour matching with a growing model, about the found centre.
 
     The candidates are the brightest ``max(8 N, 500)`` reference stars around the field (N image
     stars): fainter ones are hardly ever detected and would only add chance coincidences.
     """
-    a, b, flip = hyp["a"], hyp["b"], hyp["flip"]
-    coef = np.zeros((2, 5))
-    coef[0, :3] = [a.real, -a.imag * flip, b.real]
-    coef[1, :3] = [a.imag, a.real * flip, b.imag]
+    u_all, ref, sel, scale = problem.u_all, problem.ref, problem.sel, problem.scale
+    r_img = problem.field.radius_rad
+    r_min = problem.min_match_radius_px * scale
+    coef = _similarity_coef(hyp.a, hyp.b, hyp.flip)
     # re-project the references about the direction of center_px (removes the projection's
     # distortion of a distant tangent point); express the start model in the new plane
-    c1 = gnomonic_inverse(np.array([[b.real, b.imag]]), c0)[0]
+    c1 = gnomonic_inverse(np.array([[hyp.b.real, hyp.b.imag]]), problem.center_dir)[0]
     span = float(np.max(np.abs(u_all))) * 1.5 + 1e-9
     grid = np.column_stack([g.ravel() for g in np.meshgrid(np.linspace(-1, 1, 5), np.linspace(-1, 1, 5))]) * span / 1.5
-    r = hyp["r_v"]
-    r_min = min_r_px * scale
-    stage = "affine"
-    c_prev = c0
+    fit = _Fit(coef, "affine", hyp.r_verify, float("nan"))
+    c_prev = problem.center_dir
     B_all = _basis(u_all, "cubic")
-    sigma = float("nan")
     for _outer in range(4):
-        r_near = min(math.atan(r_img * 1.15) + 2 * hyp["r_v"], math.radians(80.0))
+        r_near = min(math.atan(r_img * 1.15) + 2 * hyp.r_verify, math.radians(80.0))
         near = sel[ref[sel] @ c1 >= math.cos(r_near)]
         near = near[: max(8 * len(u_all), 500)]
         if len(near) < 3:
             return None
         zeta, _ = gnomonic(ref[near], c1)
-        g_old = gnomonic(gnomonic_inverse(_basis(grid, "cubic") @ coef.T, c_prev), c1)[0]
-        coef = _fit_stage(grid, g_old, "cubic" if stage == "cubic" else "affine", flip)
+        g_old = gnomonic(gnomonic_inverse(_basis(grid, "cubic") @ fit.coef.T, c_prev), c1)[0]
+        coef = _fit_stage(grid, g_old, "cubic" if fit.stage == "cubic" else "affine", hyp.flip)
         tree = cKDTree(zeta)
-        prev = None
-        for _ in range(15):
-            pred = B_all @ coef.T
-            dist, j = tree.query(pred, distance_upper_bound=r)
-            m = np.flatnonzero(np.isfinite(dist))
-            if len(m) < 3:
-                return None
-            o = m[np.argsort(dist[m], kind="stable")]
-            _, first = np.unique(j[o], return_index=True)
-            ii = np.sort(o[first])
-            jj = j[ii]
-            n = len(ii)
-            stage = "cubic" if (allow_radial and n >= 30) else "affine" if n >= 8 else "similarity"
-            coef = _fit_stage(u_all[ii], zeta[jj], stage, flip)
-            rr = np.hypot(*(B_all[ii] @ coef.T - zeta[jj]).T)
-            # robust per-coordinate σ: the median of a 2-D normal residual norm is 1.1774 σ
-            sigma = float(np.median(rr)) / 1.1774
-            keep = rr <= max(4.0 * sigma, r_min)
-            if np.count_nonzero(keep) >= 3 and not np.all(keep):
-                coef = _fit_stage(u_all[ii[keep]], zeta[jj[keep]], stage, flip)
-                rr = np.hypot(*(B_all[ii[keep]] @ coef.T - zeta[jj[keep]]).T)
-                sigma = float(np.median(rr)) / 1.1774
-            key = (stage, tuple(ii), tuple(jj))
-            r_new = min(hyp["r_v"], max(5.0 * sigma, r_min))
-            if key == prev and abs(r_new - r) <= 1e-3 * r:
-                break
-            prev = key
-            r = r_new
+        fit = _iterate_matching(problem, B_all, tree, zeta, coef, fit.r, hyp.r_verify, hyp.flip)
+        if fit is None:
+            return None
         # re-centre: project about the direction of center_px under the current model, so
         # that the image's own gnomonic geometry is matched (matters for wide fields)
-        c_new = gnomonic_inverse(coef[:, 2][None, :], c1)[0]
+        c_new = gnomonic_inverse(fit.coef[:, 2][None, :], c1)[0]
         shift = float(angle_between_rad(c_new, c1))
         # moving the tangent point by δ changes the projected geometry across the field by
         # about δ·r_img² (the cubic model absorbs the rest): stop when that is < 0.05 px
@@ -629,29 +772,32 @@ def _refine(hyp, u_all, xy, ref, sel, c0, cpx, scale, r_img, lo, hi, area_img, m
             break
         c_prev, c1 = c1, c_new
     # final matching with the final radius and model
-    pred = B_all @ coef.T
-    dist, j = tree.query(pred, distance_upper_bound=r)
-    m = np.flatnonzero(np.isfinite(dist))
-    o = m[np.argsort(dist[m], kind="stable")]
-    _, first = np.unique(j[o], return_index=True)
-    ii = np.sort(o[first])
-    jj = j[ii]
+    ii, jj, _ = _nearest_pairs(tree, B_all @ fit.coef.T, fit.r)
+    return _identification(problem, fit, c1, near, zeta, ii, jj, n_hyp)
+
+
+def _identification(problem: _Problem, fit: _Fit, tangent, near, zeta, ii, jj, n_hyp: int) -> Identification:
+    """The refined match with its figures: the references in the field (their approximate
+    pixels, by the linear inverse, inside the image box), the chance p that a random position
+    finds a reference within the match radius, and the false-match probability
+    ``H · P(Binomial(N, p) ≥ n)``."""
+    coef, r, scale, fld = fit.coef, fit.r, problem.scale, problem.field
     n = len(ii)
-    # references in the field: their approximate pixels (linear inverse) inside the image box
     A = coef[:, :2]
     uref = np.linalg.solve(A, (zeta - coef[:, 2]).T).T
-    pref = uref / scale + cpx
-    inside = np.all((pref >= lo) & (pref <= hi), axis=1)
+    pref = uref / scale + problem.center_px
+    inside = np.all((pref >= fld.lo) & (pref <= fld.hi), axis=1)
     n_ref_field = int(np.count_nonzero(inside))
-    area_sky = area_img * abs(np.linalg.det(A))
+    area_sky = fld.area_rad2 * abs(np.linalg.det(A))
     rho = n_ref_field / area_sky if area_sky > 0 else 0.0
     p = -math.expm1(-rho * math.pi * r * r)
-    N = len(u_all)
-    log10_fmp = math.log10(max(n_hyp, 1)) + _log10_binom_sf(n, N, p)
-    tf = RoughTransform(tangent=c1, center_px=cpx.copy(), scale_rad_per_px=scale, coef=coef, stage=stage)
+    N = len(problem.u_all)
+    log10_fmp = math.log10(max(n_hyp, 1)) + log10_binom_sf(n, N, p)
+    tf = RoughTransform(tangent=tangent, center_px=problem.center_px.copy(), scale_rad_per_px=scale, coef=coef,
+                        stage=fit.stage)
     return Identification(
         ok=False, reason="", img_idx=ii, ref_idx=near[jj], log10_false_match_probability=float(log10_fmp),
         score=float(n / max(1, min(N, n_ref_field))), transform=tf,
-        match_radius_arcsec=float(r * ARCSEC_PER_RAD), rms_arcsec=float(sigma * ARCSEC_PER_RAD),
+        match_radius_arcsec=float(r * ARCSEC_PER_RAD), rms_arcsec=float(fit.sigma * ARCSEC_PER_RAD),
         n_reference_in_field=n_ref_field, n_hypotheses=int(n_hyp), random_match_probability=float(p),
     )

@@ -32,21 +32,19 @@ def register(sub) -> None:
 
 def _read(path):
     """Pixels (via dzc.frames) and the header values extract can use."""
-    try:
-        from ..frames import read_frame_data
-    except ImportError:  # pragma: no cover - dzc.frames is part of the package
-        read_frame_data = None
+    from ..frames import read_frame_data
+
+    data = read_frame_data(path)
+    return data, _header_values(path)
+
+
+def _header_values(path) -> dict:
+    """``gain`` (GAIN, else EGAIN) and ``saturation`` (SATURATE) from the header of the frame's
+    image (its first 2-D HDU), where they are positive numbers; none from an unreadable header."""
+    from astropy.io import fits
+
     hdr_vals = {}
-    if read_frame_data is not None:
-        data = read_frame_data(path)
-    else:  # pragma: no cover
-        from astropy.io import fits
-        try:
-            data = fits.getdata(path)
-        except (OSError, ValueError, TypeError) as exc:
-            raise FrameError(f"not a readable FITS file ({exc})", path) from None
     try:
-        from astropy.io import fits
         with fits.open(path, memmap=False, lazy_load_hdus=True) as hdul:
             for hdu in hdul:
                 if hdu.header.get("NAXIS", 0) == 2:
@@ -63,12 +61,7 @@ def _read(path):
                 hdr_vals["saturation"] = float(v)
     except (OSError, ValueError, TypeError):
         pass
-    return data, hdr_vals
-
-
-def _fmt_flags(f):
-    from ..extract import flag_names
-    return flag_names(int(f))
+    return hdr_vals
 
 
 def _write_csv(stars, out, path_label, info: dict) -> None:
