@@ -214,6 +214,14 @@ def dumps_json(obj: Any, *, indent: int | None = 1) -> str:
     return json.dumps(strict_json(obj), indent=indent, ensure_ascii=False, allow_nan=False) + "\n"
 
 
+def print_json(obj: Any, file=None) -> None:
+    """Print ``obj`` as strict JSON (:func:`dumps_json`, indent 2) to ``file`` (default standard
+    output): the ``--json`` output of every command."""
+    import sys
+
+    (file or sys.stdout).write(dumps_json(obj, indent=2))
+
+
 def write_json_atomic(path: str | os.PathLike, obj: Any, *, indent: int | None = 1, mkdir: bool = True,
                       fsync: bool = False) -> Path:
     """Write ``obj`` as strict JSON (:func:`dumps_json`) to ``path`` atomically; returns the path."""

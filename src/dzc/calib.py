@@ -27,12 +27,13 @@ import warnings
 from contextlib import ExitStack
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Sequence
+from typing import Callable, NamedTuple, Sequence
 
 import numpy as np
 from astropy.io import fits
 
 from .errors import DzcError, FrameError
+from .frames import image_header
 
 log = logging.getLogger("dzc.calib")
 
@@ -102,6 +103,9 @@ def _msg(exc) -> str:
 
 
 def _image_hdu_index(hdul, path) -> int:
+    """Index of the first image HDU with data.  Unlike :func:`dzc.frames.image_hdu_index` the
+    primary HDU counts only when it is a standard one (a file with ``SIMPLE = F`` holds no
+    image here)."""
     for i, hdu in enumerate(hdul):
         if isinstance(hdu, (fits.PrimaryHDU, fits.ImageHDU, fits.CompImageHDU)) and hdu.header.get("NAXIS", 0) > 0:
             return i
@@ -146,13 +150,7 @@ class _Frame:
             self.shape = (int(hdr["NAXIS2"]), int(hdr["NAXIS1"]))
             if min(self.shape) < 1:
                 raise FrameError(f"image is {self.shape[1]} x {self.shape[0]} pixels: empty", self.path)
-            header = hdr.copy()
-            if idx > 0:
-                for card in self._hdul[0].header.cards:
-                    if card.keyword and card.keyword not in header and card.keyword not in (
-                            "SIMPLE", "EXTEND", "NAXIS", "BITPIX", "COMMENT", "HISTORY", ""):
-                        header[card.keyword] = card.value
-            self.header = header
+            self.header = image_header(self._hdul, idx)
         except FrameError:
             self._hdul.close()
             raise
@@ -259,6 +257,67 @@ def _check_same_shape(frames: Sequence[_Frame], ref_shape=None, ref_name=None) -
     return shape
 
 
+def _read_block(frames: Sequence[_Frame], r0: int, r1: int, stack: np.ndarray, offsets, levels,
+                ceiling: np.ndarray | None) -> None:
+    """Rows ``r0:r1`` of every frame into ``stack`` (minus ``offsets[i]``, divided by
+    ``levels[i]`` when given), counting the pixels at each frame's ADC ceiling into ``ceiling``."""
+    for i, f in enumerate(frames):
+        blk = f.rows(r0, r1)
+        if ceiling is not None and f.ceiling_adu is not None:
+            ceiling[r0:r1] += blk >= np.float32(f.ceiling_adu - 0.5)
+        if offsets is not None and offsets[i] is not None:
+            blk -= offsets[i][r0:r1]
+        if levels is not None:
+            blk *= np.float32(1.0 / levels[i])
+        stack[i] = blk
+
+
+def _sigma_clipped(stack: np.ndarray, opts: BuildOptions) -> np.ndarray:
+    """The values of the stack kept by the clipping along the frame axis (rejected ones NaN),
+    in a new array; with fewer than 3 frames the stack itself (nothing clipped)."""
+    if len(stack) < 3:
+        return stack
+    from astropy.stats import sigma_clip
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # NaN inputs are "clipped" with a warning; fine
+        return sigma_clip(stack, sigma=opts.sigma, maxiters=opts.maxiters, cenfunc="median",
+                          stdfunc="mad_std", axis=0, masked=False, copy=True)
+
+
+def _combine_kept(kept: np.ndarray, combine: str, out: np.ndarray) -> None:
+    """The mean (or median) of the kept values per pixel into ``out``."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN pixels stay NaN
+        if combine == "median":
+            out[...] = np.nanmedian(kept, axis=0)
+        else:
+            out[...] = np.nanmean(kept, axis=0)
+
+
+def _scatter_without_extremes(stack: np.ndarray, master_rows: np.ndarray, out: np.ndarray) -> None:
+    """Per pixel the standard deviation between the frames after dropping the lowest and the
+    highest value (only the highest with 3 frames), into ``out``.  Overwrites ``stack``."""
+    n = len(stack)
+    d = stack
+    d -= master_rows
+    dmax = d.max(axis=0)
+    dmin = d.min(axis=0)
+    s1 = d.sum(axis=0)
+    d *= d
+    s2 = d.sum(axis=0)
+    if n >= 4:
+        m = n - 2
+        s1 -= dmax + dmin
+        s2 -= dmax * dmax + dmin * dmin
+    else:
+        m = n - 1
+        s1 -= dmax
+        s2 -= dmax * dmax
+    var = (s2 - s1 * s1 / m) / (m - 1)
+    np.sqrt(np.maximum(var, 0.0), out=out)
+
+
 def combine_frames(frames: Sequence[_Frame], opts: BuildOptions, *,
                    offsets: Sequence[np.ndarray | None] | None = None,
                    levels: Sequence[float] | None = None,
@@ -273,8 +332,6 @@ def combine_frames(frames: Sequence[_Frame], opts: BuildOptions, *,
     highest value (only the highest with 3 frames), which a single cosmic ray does not inflate
     but a pixel jumping between levels does.
     """
-    from astropy.stats import sigma_clip
-
     n = len(frames)
     ny, nx = _check_same_shape(frames)
     rows = int(max(1, min(ny, opts.block_mb * 1e6 / (4.0 * n * nx * 4.0))))  # ~4 copies of the stack
@@ -288,50 +345,16 @@ def combine_frames(frames: Sequence[_Frame], opts: BuildOptions, *,
         r1 = min(ny, r0 + rows)
         if stack is None or stack.shape[1] != r1 - r0:
             stack = np.empty((n, r1 - r0, nx), np.float32)
-        for i, f in enumerate(frames):
-            blk = f.rows(r0, r1)
-            if ceiling is not None and f.ceiling_adu is not None:
-                ceiling[r0:r1] += blk >= np.float32(f.ceiling_adu - 0.5)
-            if offsets is not None and offsets[i] is not None:
-                blk -= offsets[i][r0:r1]
-            if levels is not None:
-                blk *= np.float32(1.0 / levels[i])
-            stack[i] = blk
+        _read_block(frames, r0, r1, stack, offsets, levels, ceiling)
         finite_before = int(np.count_nonzero(np.isfinite(stack)))
+        kept = _sigma_clipped(stack, opts)
         if n >= 3:
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")  # NaN inputs are "clipped" with a warning; fine
-                kept = sigma_clip(stack, sigma=opts.sigma, maxiters=opts.maxiters, cenfunc="median",
-                                  stdfunc="mad_std", axis=0, masked=False, copy=True)
             n_clipped += finite_before - int(np.count_nonzero(np.isfinite(kept)))
-        else:
-            kept = stack
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN pixels stay NaN
-            if opts.combine == "median":
-                master[r0:r1] = np.nanmedian(kept, axis=0)
-            else:
-                master[r0:r1] = np.nanmean(kept, axis=0)
+        _combine_kept(kept, opts.combine, master[r0:r1])
         del kept
         n_values += finite_before
         if scatter is not None:
-            d = stack
-            d -= master[r0:r1]
-            dmax = d.max(axis=0)
-            dmin = d.min(axis=0)
-            s1 = d.sum(axis=0)
-            d *= d
-            s2 = d.sum(axis=0)
-            if n >= 4:
-                m = n - 2
-                s1 -= dmax + dmin
-                s2 -= dmax * dmax + dmin * dmin
-            else:
-                m = n - 1
-                s1 -= dmax
-                s2 -= dmax * dmax
-            var = (s2 - s1 * s1 / m) / (m - 1)
-            np.sqrt(np.maximum(var, 0.0), out=scatter[r0:r1])
+            _scatter_without_extremes(stack, master[r0:r1], scatter[r0:r1])
         if progress is not None:
             progress(r1, ny)
     return Combined(data=master, files=[f.path for f in frames], exptimes_s=[f.exptime_s for f in frames],
@@ -740,6 +763,319 @@ def _base_header(kind: str, n: int, opts: BuildOptions) -> fits.Header:
     return h
 
 
+#: the groups of input frames, in the order they are opened and combined, and their names
+_GROUP_ROLES = {"bias": "bias", "dark": "dark", "flat_dark": "flat dark", "flat": "flat"}
+
+
+def _input_files(src, role: str) -> list[Path] | None:
+    """The frames of one group: a folder (its FITS files) or a list of files; None: not given."""
+    if src is None:
+        return None
+    if isinstance(src, (str, bytes)) or hasattr(src, "__fspath__"):
+        return list_calib_files(src, role)
+    files = [Path(p) for p in src]
+    if not files:
+        raise DzcError(f"no {role} frames given")
+    return files
+
+
+def _open_groups(groups: dict, opts: BuildOptions, opened: dict) -> tuple[int, int]:
+    """Open every group's frames into ``opened`` (the caller closes them) and check that all
+    have one size; returns that shape."""
+    shape, ref = None, None
+    for key, files in groups.items():
+        if files is None:
+            continue
+        opened[key] = _open_all(files, _GROUP_ROLES[key], opts)
+        if shape is None:
+            shape, ref = opened[key][0].shape, opened[key][0].name
+        _check_same_shape(opened[key], shape, ref)
+    return shape
+
+
+def _group_summary(c: Combined, data: np.ndarray) -> dict:
+    """calib.json's entry for one master."""
+    finite = data[np.isfinite(data)]
+    return {"frames": len(c.files), "inputs": [p.name for p in c.files],
+            "exptime_s": sorted({t for t in c.exptimes_s if t is not None}),
+            "median": float(np.median(finite)) if finite.size else None,
+            "clipped_fraction": round(c.clipped_fraction, 6),
+            "clipped": len(c.files) >= 3}
+
+
+class _OffsetModel(NamedTuple):
+    """What is subtracted from the flats before their normalisation."""
+
+    calibration: Calibration | None     #: its offset(t) is the flats' offset; None: nothing
+    how: str                            #: in words (calib.json)
+    key: str                            #: for the DARKSUB header keyword
+
+
+def _flat_offsets(flats: Sequence[_Frame], model: Calibration | None) -> list:
+    """Each flat's offset (bias + dark scaled to its EXPTIME), or None without a model."""
+    offsets = []
+    for f in flats:
+        if model is None:
+            offsets.append(None)
+            continue
+        t = f.exptime_s
+        if model.dark is not None and t is None:
+            raise FrameError("missing header keyword EXPTIME (needed to scale the dark to the flat)", f.path)
+        offsets.append(model.offset(t, f.path))
+    return offsets
+
+
+def _flat_level(f: _Frame, offset) -> float:
+    """A flat's level: the median of (flat − offset), from a subsample."""
+    img = f.rows(0, f.shape[0])
+    if offset is not None:
+        img -= offset
+    sub = _subsample(img)
+    sub = sub[np.isfinite(sub)]
+    lev = float(np.median(sub)) if sub.size else float("nan")
+    if not (lev > 0):
+        raise FrameError(f"median level {lev:g} ADU after the dark/bias subtraction: not a flat field", f.path)
+    return lev
+
+
+def _normalise_flat(flat: np.ndarray, path) -> np.ndarray:
+    """Divide the combined flat (in place) by the median of its positive pixels; returns the
+    mask of those (finite, > 0) pixels."""
+    good = np.isfinite(flat) & (flat > 0)
+    sub = _subsample(np.where(good, flat, np.nan))
+    sub = sub[np.isfinite(sub)]
+    norm = float(np.median(sub)) if sub.size else float("nan")
+    if not (norm > 0):
+        raise FrameError("the combined flat has no positive pixels", path)
+    flat /= np.float32(norm)
+    return good
+
+
+def _flat_header(flat_c: Combined, levels: list, how_key: str, opts: BuildOptions) -> fits.Header:
+    h = _base_header("MASTER FLAT", len(flat_c.files), opts)
+    texp = [t for t in flat_c.exptimes_s if t is not None]
+    if texp:
+        h["EXPTIME"] = (float(np.median(texp)), "[s] median exposure time of the flats")
+    h["FLATLEV"] = (float(np.median(levels)), "[ADU] median level of the flats, offset removed")
+    h["FLATNORM"] = ("median", "normalised to median 1, each flat by its own")
+    h["DARKSUB"] = (how_key, "offset subtracted from the flats")
+    return h
+
+
+def _bad_pixel_header(n_bad: int, counts: dict, opts: BuildOptions, ceilings: list) -> fits.Header:
+    h = fits.Header()
+    h["IMAGETYP"] = ("BAD PIXEL MASK", "dzc calibration product: 1 = bad, 0 = good")
+    h["NBAD"] = (n_bad, "bad pixels (any kind)")
+    for key, kind, comment in (("NHOT", "hot", "hot in the master dark"),
+                               ("NCEIL", "ceiling", "at the ADC ceiling"),
+                               ("NFLATLO", "flat_low", "flat response below FLATLO"),
+                               ("NFLATHI", "flat_high", "flat response above FLATHI"),
+                               ("NUNSTAB", "unstable", "large scatter between darks"),
+                               ("NNONFIN", "non_finite", "non-finite master value")):
+        if counts[kind] is not None:
+            h[key] = (counts[kind], comment)
+    h["HOTSIG"] = (opts.hot_sigma, "hot: > local median + HOTSIG MAD-sigma")
+    h["UNSTSIG"] = (opts.unstable_sigma, "unstable: log scatter > UNSTSIG MAD-sigma")
+    h["FLATLO"] = (opts.flat_low, "bad below this fraction of the local flat")
+    h["FLATHI"] = (opts.flat_high, "bad above this fraction of the local flat")
+    h["LOCALBOX"] = (opts.local_box_px, "[px] box of the local median")
+    if ceilings:
+        h["SATURATE"] = (ceilings[0], "[ADU] ADC ceiling used")
+    return h
+
+
+class _Builder:
+    """One run of :func:`build_calibration`: the opened frames by group, the masters made so
+    far (in ``result``), calib.json's ``summary``, the ``notes`` and the bad pixels by kind."""
+
+    def __init__(self, opts: BuildOptions, opened: dict, shape, progress):
+        self.opts = opts
+        self.opened = opened
+        self.progress = progress
+        self.result = BuildResult(shape=shape)
+        self.result.inputs = [f.path for fr in opened.values() for f in fr]
+        self.summary: dict = {"shape": list(shape), "clipping": opts.clipping()}
+        self.notes: list[str] = []
+        self.kinds: dict[str, np.ndarray] = {}
+        self.bias: np.ndarray | None = None
+
+    def stage_progress(self, stage: str):
+        progress = self.progress
+        return (lambda i, n: progress(stage, i, n)) if progress is not None else None
+
+    def note_unclipped_groups(self) -> None:
+        for key, fr in self.opened.items():
+            if len(fr) < 3:
+                self.notes.append(f"only {len(fr)} {_GROUP_ROLES[key]} frame(s): combined without clipping (cosmic "
+                                  "rays are not rejected; 3 or more frames are needed, 10-20 recommended)")
+
+    def build_bias(self) -> None:
+        """The master bias."""
+        c = combine_frames(self.opened["bias"], self.opts, progress=self.stage_progress("bias"))
+        self.bias = self.result.bias = c.data
+        h = _base_header("MASTER BIAS", len(c.files), self.opts)
+        h["EXPTIME"] = (float(np.median([t for t in c.exptimes_s if t is not None])) if any(
+            t is not None for t in c.exptimes_s) else 0.0, "[s] exposure time of the bias frames")
+        self.result.headers["bias"] = h
+        self.summary["bias"] = _group_summary(c, c.data)
+
+    def build_dark(self) -> None:
+        """The master dark (bias-subtracted when there is a master bias) and its bad pixels."""
+        frames, bias = self.opened["dark"], self.bias
+        t_dark = _common_exptime(frames, "dark")
+        if t_dark <= 0:
+            raise FrameError("EXPTIME = 0 s: a dark needs a positive exposure time (give zero-second frames "
+                             "as --biases)", frames[0].path)
+        dark_c = combine_frames(frames, self.opts, want_scatter=True, progress=self.stage_progress("dark"))
+        dark_raw = dark_c.data   # with the bias
+        dark = dark_raw - bias if bias is not None else dark_raw
+        self.result.dark = dark
+        h = _base_header("MASTER DARK", len(dark_c.files), self.opts)
+        h["EXPTIME"] = (t_dark, "[s] exposure time the dark signal belongs to")
+        h["BIASSUB"] = (bias is not None, "T: master bias subtracted; F: bias included")
+        self.result.headers["dark"] = h
+        s = self.summary["dark"] = _group_summary(dark_c, dark)
+        s["exptime_s"] = t_dark
+        s["bias_subtracted"] = bias is not None
+        self.dark_bad_pixels(dark, dark_c, s)
+
+    def dark_bad_pixels(self, dark: np.ndarray, dark_c: Combined, s: dict) -> None:
+        """Hot pixels, pixels at the ADC ceiling, unstable and non-finite pixels of the dark."""
+        opts, kinds = self.opts, self.kinds
+        # hot pixels: robust outliers above the local median
+        resid = dark - local_median(dark, opts.local_box_px)
+        sig = _mad_sigma(_subsample(resid))
+        hot_thr = max(opts.hot_sigma * sig, 1.0)
+        with np.errstate(invalid="ignore"):
+            kinds["hot"] = resid > hot_thr
+        del resid
+        s["noise_mad_adu"] = round(sig, 4)
+        s["hot_threshold_adu"] = round(hot_thr, 4)
+        if dark_c.ceiling_count is not None:
+            kinds["ceiling"] = dark_c.ceiling_count > len(dark_c.files) // 2
+        if dark_c.scatter is not None:
+            self.unstable_pixels(dark_c.scatter, s)
+        else:
+            self.notes.append("fewer than 3 dark frames: unstable pixels not searched")
+        kinds["non_finite"] = ~np.isfinite(dark)
+
+    def unstable_pixels(self, scatter: np.ndarray, s: dict) -> None:
+        """Pixels whose scatter between the darks is far above the local median scatter."""
+        opts = self.opts
+        ref_s = local_median(scatter, opts.local_box_px)
+        # in log space the scatter's null distribution is nearly symmetric, and its width
+        # (hence the threshold) follows from the number of dark frames by itself
+        with np.errstate(invalid="ignore", divide="ignore"):
+            lr = np.log(np.maximum(scatter, 1e-12) / np.maximum(ref_s, 1e-12))
+        lsig = _mad_sigma(_subsample(lr))
+        with np.errstate(invalid="ignore"):
+            self.kinds["unstable"] = (lr > opts.unstable_sigma * lsig) & (scatter > 2.0 * ref_s)
+        s["unstable_threshold_factor"] = round(max(math.exp(opts.unstable_sigma * lsig), 2.0), 4)
+        del lr
+        s["median_scatter_adu"] = round(float(np.nanmedian(_subsample(scatter))), 4)
+
+    def flat_dark_model(self) -> Calibration:
+        """The flats' offset from the master flat dark (the dark signal without the bias when
+        there is a master bias; a zero-second flat dark is a bias)."""
+        bias = self.bias
+        t_fd = _common_exptime(self.opened["flat_dark"], "flat dark")
+        fd = combine_frames(self.opened["flat_dark"], self.opts, progress=self.stage_progress("flat dark"))
+        self.summary["flat_dark"] = _group_summary(fd, fd.data)
+        self.summary["flat_dark"]["exptime_s"] = t_fd
+        if t_fd <= 0:
+            return Calibration(bias=fd.data)
+        model = Calibration(dark=fd.data.copy(), dark_exptime_s=t_fd, dark_includes_bias=True)
+        if bias is not None:
+            model.dark -= bias
+            model.dark_includes_bias = False
+            model.bias = bias
+        return model
+
+    def flat_offset_model(self) -> _OffsetModel:
+        """What to subtract from the flats: the flat darks, else the master bias and dark, else
+        the bias, else nothing (with a note)."""
+        bias, result = self.bias, self.result
+        if "flat_dark" in self.opened:
+            model = self.flat_dark_model()
+            return _OffsetModel(model, "master flat dark" + (" (bias separate)" if bias is not None else ""), "FLATDARK")
+        if result.dark is not None:
+            model = Calibration(dark=result.dark, dark_exptime_s=float(result.headers["dark"]["EXPTIME"]),
+                                dark_includes_bias=bias is None, bias=bias)
+            how = "master bias + master dark scaled to EXPTIME" if bias is not None else "master dark (bias included)"
+            return _OffsetModel(model, how, "BIAS+DARK" if bias is not None else "DARK")
+        if bias is not None:
+            return _OffsetModel(Calibration(bias=bias), "master bias (dark current of the flats neglected)", "BIAS")
+        self.notes.append("flats not dark- or bias-subtracted (no --flat-darks, --darks or --biases): the "
+                          "offset level biases the normalisation")
+        return _OffsetModel(None, "none", "NONE")
+
+    def build_flat(self) -> None:
+        """The master flat: each flat minus its offset and divided by its level, combined,
+        normalised to median 1; and its bad pixels."""
+        flats_fr = self.opened["flat"]
+        model, how, how_key = self.flat_offset_model()
+        if model is not None:
+            model._quiet = True   # its notes are reported with the build's notes
+        offsets = _flat_offsets(flats_fr, model)
+        self.notes += [f"flats: {n}" for n in model.notes] if model is not None else []
+        levels = [_flat_level(f, off) for f, off in zip(flats_fr, offsets)]
+        flat_c = combine_frames(flats_fr, self.opts, offsets=offsets, levels=levels, progress=self.stage_progress("flat"))
+        flat = flat_c.data
+        good = _normalise_flat(flat, flats_fr[0].path)
+        self.result.flat = flat
+        self.result.headers["flat"] = _flat_header(flat_c, levels, how_key, self.opts)
+        self.summary["flat"] = _group_summary(flat_c, flat)
+        self.summary["flat"].update({"levels_adu": [round(v, 3) for v in levels], "offset_subtracted": how,
+                                     "normalisation": "each flat divided by its median, combined, the result "
+                                                      "divided by its median"})
+        self.flat_bad_pixels(flat, good, flat_c)
+
+    def flat_bad_pixels(self, flat: np.ndarray, good: np.ndarray, flat_c: Combined) -> None:
+        """Low and high response against the local flat, pixels at the ADC ceiling, non-finite."""
+        opts, kinds = self.opts, self.kinds
+        ratio = np.where(good, flat, 0.0) / local_median(np.where(good, flat, np.nan), opts.local_box_px)
+        with np.errstate(invalid="ignore"):
+            kinds["flat_low"] = ~(ratio >= opts.flat_low)   # includes flat <= 0 and non-finite
+            kinds["flat_high"] = ratio > opts.flat_high
+        del ratio
+        if flat_c.ceiling_count is not None:
+            sat = flat_c.ceiling_count > len(flat_c.files) // 2
+            kinds["ceiling"] = kinds["ceiling"] | sat if "ceiling" in kinds else sat
+        nf = ~np.isfinite(flat)
+        kinds["non_finite"] = kinds["non_finite"] | nf if "non_finite" in kinds else nf
+
+    def build_bad_pixels(self) -> None:
+        """The bad-pixel mask: pixels bad in any way."""
+        opts, kinds = self.opts, self.kinds
+        bad = np.zeros(self.result.shape, bool)
+        for m in kinds.values():
+            bad |= m
+        self.result.bad_pixels = bad.astype(np.uint8)
+        counts = {k: int(np.count_nonzero(kinds[k])) if k in kinds else None for k in BAD_KINDS}
+        ceilings = sorted({f.ceiling_adu for fr in self.opened.values() for f in fr if f.ceiling_adu is not None})
+        self.result.headers["bad_pixels"] = _bad_pixel_header(int(np.count_nonzero(bad)), counts, opts, ceilings)
+        self.summary["bad_pixels"] = {
+            "total": int(np.count_nonzero(bad)), "fraction": round(float(np.count_nonzero(bad)) / bad.size, 8),
+            "by_kind": {k: v for k, v in counts.items() if v is not None},
+            "thresholds": {"hot_sigma": opts.hot_sigma, "unstable_sigma": opts.unstable_sigma,
+                           "flat_low": opts.flat_low, "flat_high": opts.flat_high,
+                           "local_box_px": opts.local_box_px, "ceiling_adu": ceilings or None},
+        }
+
+    def finish(self) -> BuildResult:
+        """The result with calib.json's summary (version, time, the notes, logged)."""
+        from datetime import datetime, timezone
+
+        from . import __version__
+
+        self.result.summary = {"dzc_version": __version__,
+                               "created_utc": datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
+                               **self.summary, "notes": self.notes}
+        for n in self.notes:
+            log.warning("%s", n)
+        return self.result
+
+
 def build_calibration(*, darks=None, flats=None, biases=None, flat_darks=None,
                       options: BuildOptions | None = None,
                       progress: Callable[[str, int, int], None] | None = None) -> BuildResult:
@@ -752,245 +1088,21 @@ def build_calibration(*, darks=None, flats=None, biases=None, flat_darks=None,
     opts.check()
     if darks is None and flats is None and biases is None:
         raise DzcError("nothing to build: give --darks and/or --flats (and --biases)")
-
-    def files_of(src, role):
-        if src is None:
-            return None
-        if isinstance(src, (str, bytes)) or hasattr(src, "__fspath__"):
-            return list_calib_files(src, role)
-        files = [Path(p) for p in src]
-        if not files:
-            raise DzcError(f"no {role} frames given")
-        return files
-
-    groups = {"bias": files_of(biases, "bias"), "dark": files_of(darks, "dark"),
-              "flat_dark": files_of(flat_darks, "flat dark"), "flat": files_of(flats, "flat")}
-    roles = {"bias": "bias", "dark": "dark", "flat_dark": "flat dark", "flat": "flat"}
+    groups = {"bias": _input_files(biases, "bias"), "dark": _input_files(darks, "dark"),
+              "flat_dark": _input_files(flat_darks, "flat dark"), "flat": _input_files(flats, "flat")}
     opened: dict[str, list[_Frame]] = {}
-    notes: list[str] = []
     try:
-        shape, ref = None, None
-        for key, files in groups.items():
-            if files is None:
-                continue
-            opened[key] = _open_all(files, roles[key], opts)
-            if shape is None:
-                shape, ref = opened[key][0].shape, opened[key][0].name
-            _check_same_shape(opened[key], shape, ref)
-        result = BuildResult(shape=shape)
-        result.inputs = [f.path for fr in opened.values() for f in fr]
-        summary: dict = {"shape": list(shape), "clipping": opts.clipping()}
-
-        def prog(stage):
-            return (lambda i, n: progress(stage, i, n)) if progress is not None else None
-
-        def group_summary(c: Combined, data: np.ndarray, key: str) -> dict:
-            finite = data[np.isfinite(data)]
-            return {"frames": len(c.files), "inputs": [p.name for p in c.files],
-                    "exptime_s": sorted({t for t in c.exptimes_s if t is not None}),
-                    "median": float(np.median(finite)) if finite.size else None,
-                    "clipped_fraction": round(c.clipped_fraction, 6),
-                    "clipped": len(c.files) >= 3}
-
-        for key, fr in opened.items():
-            if len(fr) < 3:
-                notes.append(f"only {len(fr)} {roles[key]} frame(s): combined without clipping (cosmic rays are "
-                             "not rejected; 3 or more frames are needed, 10-20 recommended)")
-
-        # ---- bias
-        bias = None
+        builder = _Builder(opts, opened, _open_groups(groups, opts, opened), progress)
+        builder.note_unclipped_groups()
         if "bias" in opened:
-            c = combine_frames(opened["bias"], opts, progress=prog("bias"))
-            bias = c.data
-            result.bias = bias
-            h = _base_header("MASTER BIAS", len(c.files), opts)
-            h["EXPTIME"] = (float(np.median([t for t in c.exptimes_s if t is not None])) if any(
-                t is not None for t in c.exptimes_s) else 0.0, "[s] exposure time of the bias frames")
-            result.headers["bias"] = h
-            summary["bias"] = group_summary(c, bias, "bias")
-
-        # ---- dark
-        dark_c = None
-        kinds: dict[str, np.ndarray] = {}
+            builder.build_bias()
         if "dark" in opened:
-            t_dark = _common_exptime(opened["dark"], "dark")
-            if t_dark <= 0:
-                raise FrameError("EXPTIME = 0 s: a dark needs a positive exposure time (give zero-second frames "
-                                 "as --biases)", opened["dark"][0].path)
-            dark_c = combine_frames(opened["dark"], opts, want_scatter=True, progress=prog("dark"))
-            dark_raw = dark_c.data   # with the bias
-            dark = dark_raw - bias if bias is not None else dark_raw
-            result.dark = dark
-            h = _base_header("MASTER DARK", len(dark_c.files), opts)
-            h["EXPTIME"] = (t_dark, "[s] exposure time the dark signal belongs to")
-            h["BIASSUB"] = (bias is not None, "T: master bias subtracted; F: bias included")
-            result.headers["dark"] = h
-            summary["dark"] = group_summary(dark_c, dark, "dark")
-            summary["dark"]["exptime_s"] = t_dark
-            summary["dark"]["bias_subtracted"] = bias is not None
-            # hot pixels: robust outliers above the local median
-            resid = dark - local_median(dark, opts.local_box_px)
-            sig = _mad_sigma(_subsample(resid))
-            hot_thr = max(opts.hot_sigma * sig, 1.0)
-            with np.errstate(invalid="ignore"):
-                kinds["hot"] = resid > hot_thr
-            del resid
-            summary["dark"]["noise_mad_adu"] = round(sig, 4)
-            summary["dark"]["hot_threshold_adu"] = round(hot_thr, 4)
-            if dark_c.ceiling_count is not None:
-                kinds["ceiling"] = dark_c.ceiling_count > len(dark_c.files) // 2
-            if dark_c.scatter is not None:
-                s = dark_c.scatter
-                ref_s = local_median(s, opts.local_box_px)
-                # in log space the scatter's null distribution is nearly symmetric, and its width
-                # (hence the threshold) follows from the number of dark frames by itself
-                with np.errstate(invalid="ignore", divide="ignore"):
-                    lr = np.log(np.maximum(s, 1e-12) / np.maximum(ref_s, 1e-12))
-                lsig = _mad_sigma(_subsample(lr))
-                with np.errstate(invalid="ignore"):
-                    kinds["unstable"] = (lr > opts.unstable_sigma * lsig) & (s > 2.0 * ref_s)
-                summary["dark"]["unstable_threshold_factor"] = round(max(math.exp(opts.unstable_sigma * lsig), 2.0), 4)
-                del lr
-                summary["dark"]["median_scatter_adu"] = round(float(np.nanmedian(_subsample(s))), 4)
-            else:
-                notes.append("fewer than 3 dark frames: unstable pixels not searched")
-            kinds["non_finite"] = ~np.isfinite(dark)
-
-        # ---- flat
+            builder.build_dark()
         if "flat" in opened:
-            flats_fr = opened["flat"]
-            # the offset model for the flats
-            if "flat_dark" in opened:
-                t_fd = _common_exptime(opened["flat_dark"], "flat dark")
-                fd = combine_frames(opened["flat_dark"], opts, progress=prog("flat dark"))
-                summary["flat_dark"] = group_summary(fd, fd.data, "flat_dark")
-                summary["flat_dark"]["exptime_s"] = t_fd
-                if t_fd > 0:
-                    model = Calibration(dark=fd.data.copy(), dark_exptime_s=t_fd, dark_includes_bias=True)
-                    if bias is not None:
-                        model.dark -= bias
-                        model.dark_includes_bias = False
-                        model.bias = bias
-                else:
-                    model = Calibration(bias=fd.data)
-                how = "master flat dark" + (" (bias separate)" if bias is not None else "")
-                how_key = "FLATDARK"
-            elif result.dark is not None:
-                model = Calibration(dark=result.dark, dark_exptime_s=float(result.headers["dark"]["EXPTIME"]),
-                                    dark_includes_bias=bias is None, bias=bias)
-                how = "master bias + master dark scaled to EXPTIME" if bias is not None else "master dark (bias included)"
-                how_key = "BIAS+DARK" if bias is not None else "DARK"
-            elif bias is not None:
-                model = Calibration(bias=bias)
-                how = "master bias (dark current of the flats neglected)"
-                how_key = "BIAS"
-            else:
-                model = None
-                how = "none"
-                how_key = "NONE"
-                notes.append("flats not dark- or bias-subtracted (no --flat-darks, --darks or --biases): the "
-                             "offset level biases the normalisation")
-            if model is not None:
-                model._quiet = True   # its notes are reported with the build's notes
-            offsets = []
-            for f in flats_fr:
-                if model is None:
-                    offsets.append(None)
-                    continue
-                t = f.exptime_s
-                if model.dark is not None and t is None:
-                    raise FrameError("missing header keyword EXPTIME (needed to scale the dark to the flat)", f.path)
-                offsets.append(model.offset(t, f.path))
-            notes += [f"flats: {n}" for n in model.notes] if model is not None else []
-            # each flat's level: median of (flat − offset), from a subsample
-            levels = []
-            for f, off in zip(flats_fr, offsets):
-                img = f.rows(0, f.shape[0])
-                if off is not None:
-                    img -= off
-                sub = _subsample(img)
-                sub = sub[np.isfinite(sub)]
-                lev = float(np.median(sub)) if sub.size else float("nan")
-                if not (lev > 0):
-                    raise FrameError(f"median level {lev:g} ADU after the dark/bias subtraction: not a flat field", f.path)
-                levels.append(lev)
-                del img
-            flat_c = combine_frames(flats_fr, opts, offsets=offsets, levels=levels, progress=prog("flat"))
-            flat = flat_c.data
-            good = np.isfinite(flat) & (flat > 0)
-            sub = _subsample(np.where(good, flat, np.nan))
-            sub = sub[np.isfinite(sub)]
-            norm = float(np.median(sub)) if sub.size else float("nan")
-            if not (norm > 0):
-                raise FrameError("the combined flat has no positive pixels", flats_fr[0].path)
-            flat /= np.float32(norm)
-            result.flat = flat
-            h = _base_header("MASTER FLAT", len(flat_c.files), opts)
-            texp = [t for t in flat_c.exptimes_s if t is not None]
-            if texp:
-                h["EXPTIME"] = (float(np.median(texp)), "[s] median exposure time of the flats")
-            h["FLATLEV"] = (float(np.median(levels)), "[ADU] median level of the flats, offset removed")
-            h["FLATNORM"] = ("median", "normalised to median 1, each flat by its own")
-            h["DARKSUB"] = (how_key, "offset subtracted from the flats")
-            result.headers["flat"] = h
-            summary["flat"] = group_summary(flat_c, flat, "flat")
-            summary["flat"].update({"levels_adu": [round(v, 3) for v in levels], "offset_subtracted": how,
-                                    "normalisation": "each flat divided by its median, combined, the result divided by its median"})
-            ratio = np.where(good, flat, 0.0) / local_median(np.where(good, flat, np.nan), opts.local_box_px)
-            with np.errstate(invalid="ignore"):
-                kinds["flat_low"] = ~(ratio >= opts.flat_low)   # includes flat <= 0 and non-finite
-                kinds["flat_high"] = ratio > opts.flat_high
-            del ratio
-            if flat_c.ceiling_count is not None:
-                sat = flat_c.ceiling_count > len(flat_c.files) // 2
-                kinds["ceiling"] = kinds["ceiling"] | sat if "ceiling" in kinds else sat
-            nf = ~np.isfinite(flat)
-            kinds["non_finite"] = kinds["non_finite"] | nf if "non_finite" in kinds else nf
-
-        # ---- bad pixels
-        if kinds:
-            bad = np.zeros(shape, bool)
-            for m in kinds.values():
-                bad |= m
-            result.bad_pixels = bad.astype(np.uint8)
-            counts = {k: int(np.count_nonzero(kinds[k])) if k in kinds else None for k in BAD_KINDS}
-            h = fits.Header()
-            h["IMAGETYP"] = ("BAD PIXEL MASK", "dzc calibration product: 1 = bad, 0 = good")
-            h["NBAD"] = (int(np.count_nonzero(bad)), "bad pixels (any kind)")
-            for key, kind, comment in (("NHOT", "hot", "hot in the master dark"),
-                                       ("NCEIL", "ceiling", "at the ADC ceiling"),
-                                       ("NFLATLO", "flat_low", "flat response below FLATLO"),
-                                       ("NFLATHI", "flat_high", "flat response above FLATHI"),
-                                       ("NUNSTAB", "unstable", "large scatter between darks"),
-                                       ("NNONFIN", "non_finite", "non-finite master value")):
-                if counts[kind] is not None:
-                    h[key] = (counts[kind], comment)
-            h["HOTSIG"] = (opts.hot_sigma, "hot: > local median + HOTSIG MAD-sigma")
-            h["UNSTSIG"] = (opts.unstable_sigma, "unstable: log scatter > UNSTSIG MAD-sigma")
-            h["FLATLO"] = (opts.flat_low, "bad below this fraction of the local flat")
-            h["FLATHI"] = (opts.flat_high, "bad above this fraction of the local flat")
-            h["LOCALBOX"] = (opts.local_box_px, "[px] box of the local median")
-            ceilings = sorted({f.ceiling_adu for fr in opened.values() for f in fr if f.ceiling_adu is not None})
-            if ceilings:
-                h["SATURATE"] = (ceilings[0], "[ADU] ADC ceiling used")
-            result.headers["bad_pixels"] = h
-            summary["bad_pixels"] = {
-                "total": int(np.count_nonzero(bad)), "fraction": round(float(np.count_nonzero(bad)) / bad.size, 8),
-                "by_kind": {k: v for k, v in counts.items() if v is not None},
-                "thresholds": {"hot_sigma": opts.hot_sigma, "unstable_sigma": opts.unstable_sigma,
-                               "flat_low": opts.flat_low, "flat_high": opts.flat_high,
-                               "local_box_px": opts.local_box_px, "ceiling_adu": ceilings or None},
-            }
-        from . import __version__
-        from datetime import datetime, timezone
-
-        summary = {"dzc_version": __version__,
-                   "created_utc": datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"), **summary,
-                   "notes": notes}
-        result.summary = summary
-        for n in notes:
-            log.warning("%s", n)
-        return result
+            builder.build_flat()
+        if builder.kinds:
+            builder.build_bad_pixels()
+        return builder.finish()
     finally:
         for fr in opened.values():
             for f in fr:

@@ -27,12 +27,13 @@ import csv
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
 from .errors import FrameError, SolveError
 from .geometry import wrap_deg
-from .trajectory import _size, axis_from_plates, fit_trajectory, on_sensor, rigorous_predict
+from .trajectory import Trajectory, axis_from_plates, fit_trajectory, on_sensor, rigorous_predict, sensor_size_px
 
 __all__ = [
     "FillResult",
@@ -42,6 +43,7 @@ __all__ = [
     "read_star_csv",
     "write_filled_csv",
     "default_center",
+    "common_star_indices",
     "PIXEL_ORIGIN_COMMENT",
 ]
 
@@ -50,7 +52,7 @@ PIXEL_ORIGIN_COMMENT = "# pixel origin 0: centre of the first pixel"
 
 def default_center(size) -> tuple[float, float]:
     """The sensor centre ``((NX − 1)/2, (NY − 1)/2)`` in dzc pixels (origin 0)."""
-    nx, ny = _size(size)
+    nx, ny = sensor_size_px(size)
     return ((nx - 1) / 2.0, (ny - 1) / 2.0)
 
 
@@ -101,6 +103,7 @@ class FillResult:
 
 
 def _frame(d, what: str):
+    """A frame dict's ids (N,) and xy (N, 2), checked (unique ids, matching lengths)."""
     if not isinstance(d, dict) or "ids" not in d or "xy" not in d:
         raise SolveError(f"{what} must be a dict with 'ids' and 'xy'")
     ids = np.asarray(d["ids"]).reshape(-1)
@@ -114,13 +117,20 @@ def _frame(d, what: str):
     return ids, xy
 
 
-def _common(ids_a, ids_b):
-    """Indices (ia, ib) of the ids common to a and b."""
+def common_star_indices(ids_a, ids_b):
+    """Indices (ia, ib) of the catalogue ids common to a and b (each without repeats):
+    ``ids_a[ia] == ids_b[ib]``."""
     _, ia, ib = np.intersect1d(ids_a, ids_b, assume_unique=True, return_indices=True)
     return ia, ib
 
 
+def _id_key(v):
+    """A catalogue id as a dict key: a Python int or str rather than a numpy scalar."""
+    return v.item() if hasattr(v, "item") else v
+
+
 def _rigorous_inputs(target, neighbors, size, axis_itrs):
+    """The neighbours' plates and the rotation axis (given, else from the first two plates)."""
     for k in ("rotation_deg", "t_mid"):
         if k not in target:
             raise SolveError(f"rigorous filling needs the target's {k!r}")
@@ -147,6 +157,161 @@ def _clipped_shift(r: np.ndarray, k: float = 4.0):
         keep = new
     m = r[keep].mean(axis=0)
     return m, r[keep] - m
+
+
+class _FillInputs(NamedTuple):
+    """The checked inputs of :func:`fill_frame`."""
+
+    ids: np.ndarray           #: (N,) the target's catalogue ids
+    xy: np.ndarray            #: (N, 2) its star positions (px)
+    center: tuple             #: origin of the trajectory's centred coordinates (px)
+    plates: list | None       #: per neighbour its plate solution or None (rigorous only)
+    axis: np.ndarray | None   #: the instrument's rotation axis in ITRS (rigorous only)
+
+
+class _Match(NamedTuple):
+    """The stars of the target and of one neighbour: the common ones and the neighbour's
+    stars the target lacks."""
+
+    target_xy: np.ndarray     #: (N, 2) the target's stars (px)
+    neighbor_xy: np.ndarray   #: (M, 2) the neighbour's stars (px)
+    in_target: np.ndarray     #: indices into the target of the common stars
+    in_neighbor: np.ndarray   #: indices into the neighbour of the same stars
+    missing: np.ndarray       #: (M,) bool: the neighbour's stars missing from the target
+
+
+class _Prediction(NamedTuple):
+    """One neighbour's predictions of the stars the target lacks (``xy_px`` None: not used)."""
+
+    trajectory: Trajectory | None   #: the paper's fitted trajectory (None: rigorous or not used)
+    check_rms_px: float             #: RMS length of the prediction of the common stars (px)
+    note: str                       #: "ok", "ok (shift …)" or why the neighbour was not used
+    xy_px: np.ndarray | None = None     #: (K, 2) predicted positions of the missing stars
+    sigma_px: np.ndarray | None = None  #: (K,) their per-coordinate σ (px)
+
+
+class _Merged(NamedTuple):
+    """The filled stars: the neighbours' predictions combined per star (lists, one per star)."""
+
+    ids: list
+    xy: list
+    contributors: list        #: bit k set: neighbour k contributed
+    sigma_px: list
+    n_disagree: int           #: stars left out because the neighbours disagreed
+
+
+def _fill_inputs(target, neighbors, size, center, method, axis_itrs) -> _FillInputs:
+    """Check the arguments of :func:`fill_frame`; the centre defaults to the sensor centre and,
+    for the rigorous predictor, the axis to that of the first two neighbours' plates."""
+    if method not in ("paper", "rigorous"):
+        raise SolveError(f"unknown filling method {method!r} (use 'paper' or 'rigorous')")
+    t_ids, t_xy = _frame(target, "target")
+    if center is None:
+        center = default_center(size)
+    sensor_size_px(size)
+    if len(neighbors) == 0:
+        raise SolveError("filling needs at least one neighbour frame")
+    if len(neighbors) > 30:
+        raise SolveError("at most 30 neighbour frames")
+    plates, axis = _rigorous_inputs(target, neighbors, size, axis_itrs) if method == "rigorous" else (None, None)
+    return _FillInputs(t_ids, t_xy, center, plates, axis)
+
+
+def _paper_prediction(m: _Match, center, min_common: int, clip_sigma) -> _Prediction:
+    """The paper's model: the trajectory (eqs. 7–8) fitted on the common stars carries the
+    missing ones into the target."""
+    if len(m.in_target) < min_common:
+        return _Prediction(None, float("nan"), f"only {len(m.in_target)} stars in common (need {min_common})")
+    traj = fit_trajectory(m.neighbor_xy[m.in_neighbor], m.target_xy[m.in_target], center, clip_sigma=clip_sigma)
+    p = traj.predict(m.neighbor_xy[m.missing])
+    s = traj.predict_sigma(m.neighbor_xy[m.missing])
+    return _Prediction(traj, traj.rms_px, "ok", p, s)
+
+
+def _shift_from_common(r: np.ndarray, min_common: int, rigorous_shift):
+    """The mean offset (observed − predicted, 4σ-clipped) of the common stars' residuals ``r``
+    and the residuals after it, when ``rigorous_shift`` asks for it (see :func:`fill_frame`);
+    else ``(None, r)``."""
+    if rigorous_shift and len(r) >= min_common:
+        sh, r_sh = _clipped_shift(r)
+        se = np.sqrt(np.mean(np.sum(r_sh ** 2, axis=1)) / max(len(r_sh) - 1, 1))
+        if rigorous_shift != "auto" or np.hypot(*sh) > 3.0 * se:
+            return sh, r_sh
+    return None, r
+
+
+def _rigorous_prediction(m: _Match, target, nb, plate, axis, *, min_common: int,
+                         refraction_arcsec: float, rigorous_shift) -> _Prediction:
+    """The rigorous predictor through the neighbour's plate, the encoder turn and the Earth's
+    rotation (:func:`dzc.trajectory.rigorous_predict`), checked on (and, with
+    ``rigorous_shift``, shifted to) the common stars."""
+    if plate is None or "rotation_deg" not in nb or "t_mid" not in nb:
+        return _Prediction(None, float("nan"), "no plate solution, rotation_deg or t_mid")
+    args = (nb["rotation_deg"], target["rotation_deg"], nb["t_mid"], target["t_mid"], axis)
+    p = rigorous_predict(plate, m.neighbor_xy[m.missing], *args, refraction_arcsec=refraction_arcsec)
+    if not len(m.in_target):
+        return _Prediction(None, float("nan"), "ok", p, np.full(len(p), np.nan))
+    pc = rigorous_predict(plate, m.neighbor_xy[m.in_neighbor], *args, refraction_arcsec=refraction_arcsec)
+    r = m.target_xy[m.in_target] - pc                              # observed − predicted
+    shift, r = _shift_from_common(r, min_common, rigorous_shift)
+    if shift is not None:
+        p = p + shift
+    check = float(np.sqrt(np.mean(np.sum(r ** 2, axis=1))))
+    s = np.full(len(p), check / math.sqrt(2.0))
+    note = "ok" if shift is None or not np.any(shift) else f"ok (shift {shift[0]:+.3f},{shift[1]:+.3f} px)"
+    return _Prediction(None, check, note, p, s)
+
+
+def _add_on_sensor(preds: dict, k: int, ids: np.ndarray, part: _Prediction, size, margin_px: float) -> None:
+    """Add neighbour ``k``'s predictions that fall on the sensor (eq. 9) to ``preds``
+    (id → list of (k, xy, σ))."""
+    p, s = part.xy_px, part.sigma_px
+    keep = on_sensor(p, size, margin_px) if len(p) else np.zeros(0, bool)   # eq. 9
+    for i, xy_i, s_i in zip(ids[keep], p[keep], s[keep]):
+        preds.setdefault(_id_key(i), []).append((k, xy_i, s_i))
+
+
+def _check_neighbours_used(parts: list, method: str) -> None:
+    """SolveError when no neighbour could be used."""
+    notes = [p.note for p in parts]
+    if all(p.trajectory is None for p in parts) and method == "paper":
+        raise SolveError("no neighbour has enough stars in common with the frame to fit the "
+                         f"trajectory ({'; '.join(notes)})")
+    if method == "rigorous" and not any(n.startswith("ok") for n in notes):
+        raise SolveError(f"no neighbour usable for rigorous filling ({'; '.join(notes)})")
+
+
+def _merge_predictions(preds: dict, max_disagreement_px: float) -> _Merged:
+    """Per star the mean of the neighbours' predictions (the paper), unless they disagree by
+    more than ``max_disagreement_px``; σ of the mean from the predictions' σ."""
+    f_ids, f_xy, f_src, f_sig = [], [], [], []
+    n_disagree = 0
+    for i in sorted(preds, key=lambda v: (str(type(v)), v)):
+        lst = preds[i]
+        pts = np.array([p for _, p, _ in lst])
+        if len(pts) > 1:
+            spread = np.max(np.linalg.norm(pts[:, None, :] - pts[None, :, :], axis=2))
+            if spread > max_disagreement_px:
+                n_disagree += 1
+                continue
+        sig = np.array([s for _, _, s in lst], float)
+        f_ids.append(i)
+        f_xy.append(pts.mean(axis=0))                       # the paper's mean
+        f_src.append(sum(1 << k for k, _, _ in lst))
+        f_sig.append(float(np.sqrt(np.sum(sig ** 2))) / len(sig))
+    return _Merged(f_ids, f_xy, f_src, f_sig, n_disagree)
+
+
+def _fill_result(t_ids, t_xy, merged: _Merged, parts: list, method: str) -> FillResult:
+    """The target's own stars followed by the filled ones."""
+    nf = len(merged.ids)
+    ids = np.concatenate([t_ids, np.asarray(merged.ids, dtype=t_ids.dtype)]) if nf else t_ids.copy()
+    xy = np.vstack([t_xy, np.asarray(merged.xy).reshape(-1, 2)]) if nf else t_xy.copy()
+    contributors = np.concatenate([np.zeros(len(t_ids), np.int64), np.asarray(merged.contributors, np.int64)])
+    source = np.where(contributors != 0, "filled", "observed")
+    sigma = np.concatenate([np.full(len(t_ids), np.nan), np.asarray(merged.sigma_px, float)])
+    return FillResult(ids, xy, source, contributors, sigma, nf, [p.trajectory for p in parts],
+                      [p.check_rms_px for p in parts], merged.n_disagree, [p.note for p in parts], method)
 
 
 def fill_frame(target: dict, neighbors: list, size, center=None, *, method: str = "paper",
@@ -180,104 +345,110 @@ def fill_frame(target: dict, neighbors: list, size, center=None, *, method: str 
 
     Raises SolveError when no neighbour can be used.
     """
-    if method not in ("paper", "rigorous"):
-        raise SolveError(f"unknown filling method {method!r} (use 'paper' or 'rigorous')")
-    t_ids, t_xy = _frame(target, "target")
-    if center is None:
-        center = default_center(size)
-    _size(size)
-    if len(neighbors) == 0:
-        raise SolveError("filling needs at least one neighbour frame")
-    if len(neighbors) > 30:
-        raise SolveError("at most 30 neighbour frames")
-    if method == "rigorous":
-        plates, axis = _rigorous_inputs(target, neighbors, size, axis_itrs)
-
-    trajectories, checks, notes = [], [], []
+    inputs = _fill_inputs(target, neighbors, size, center, method, axis_itrs)
+    parts: list[_Prediction] = []
     preds: dict = {}          # id -> list of (k, xy, sigma)
     for k, nb in enumerate(neighbors):
         n_ids, n_xy = _frame(nb, f"neighbour {k}")
-        ia, ib = _common(t_ids, n_ids)
-        missing = ~np.isin(n_ids, t_ids)
-        traj = None
-        notes_k = "ok"
+        ia, ib = common_star_indices(inputs.ids, n_ids)
+        match = _Match(inputs.xy, n_xy, ia, ib, ~np.isin(n_ids, inputs.ids))
         if method == "paper":
-            if len(ia) < min_common:
-                trajectories.append(None)
-                checks.append(float("nan"))
-                notes.append(f"only {len(ia)} stars in common (need {min_common})")
-                continue
-            traj = fit_trajectory(n_xy[ib], t_xy[ia], center, clip_sigma=clip_sigma)
-            p = traj.predict(n_xy[missing])
-            s = traj.predict_sigma(n_xy[missing])
-            check = traj.rms_px
+            part = _paper_prediction(match, inputs.center, min_common, clip_sigma)
         else:
-            plate = plates[k]
-            if plate is None or "rotation_deg" not in nb or "t_mid" not in nb:
-                trajectories.append(None)
-                checks.append(float("nan"))
-                notes.append("no plate solution, rotation_deg or t_mid")
-                continue
-            args = (nb["rotation_deg"], target["rotation_deg"], nb["t_mid"], target["t_mid"], axis)
-            p = rigorous_predict(plate, n_xy[missing], *args, refraction_arcsec=refraction_arcsec)
-            if len(ia):
-                pc = rigorous_predict(plate, n_xy[ib], *args, refraction_arcsec=refraction_arcsec)
-                r = t_xy[ia] - pc                              # observed − predicted
-                shift = np.zeros(2)
-                if rigorous_shift and len(ia) >= min_common:
-                    sh, r_sh = _clipped_shift(r)
-                    se = np.sqrt(np.mean(np.sum(r_sh ** 2, axis=1)) / max(len(r_sh) - 1, 1))
-                    if rigorous_shift != "auto" or np.hypot(*sh) > 3.0 * se:
-                        shift, r = sh, r_sh
-                        p = p + shift
-                check = float(np.sqrt(np.mean(np.sum(r ** 2, axis=1))))
-                s = np.full(len(p), check / math.sqrt(2.0))
-                notes_k = "ok" if not np.any(shift) else f"ok (shift {shift[0]:+.3f},{shift[1]:+.3f} px)"
-            else:
-                check = float("nan")
-                s = np.full(len(p), np.nan)
-        trajectories.append(traj)
-        checks.append(check)
-        notes.append(notes_k)
-        keep = on_sensor(p, size, margin_px) if len(p) else np.zeros(0, bool)   # eq. 9
-        for i, xy_i, s_i in zip(n_ids[missing][keep], p[keep], s[keep]):
-            preds.setdefault(i.item() if hasattr(i, "item") else i, []).append((k, xy_i, s_i))
-
-    if all(t is None for t in trajectories) and method == "paper":
-        raise SolveError("no neighbour has enough stars in common with the frame to fit the "
-                         f"trajectory ({'; '.join(notes)})")
-    if method == "rigorous" and not any(n.startswith("ok") for n in notes):
-        raise SolveError(f"no neighbour usable for rigorous filling ({'; '.join(notes)})")
-
-    f_ids, f_xy, f_src, f_sig = [], [], [], []
-    n_disagree = 0
-    for i in sorted(preds, key=lambda v: (str(type(v)), v)):
-        lst = preds[i]
-        pts = np.array([p for _, p, _ in lst])
-        if len(pts) > 1:
-            spread = np.max(np.linalg.norm(pts[:, None, :] - pts[None, :, :], axis=2))
-            if spread > max_disagreement_px:
-                n_disagree += 1
-                continue
-        sig = np.array([s for _, _, s in lst], float)
-        f_ids.append(i)
-        f_xy.append(pts.mean(axis=0))                       # the paper's mean
-        f_src.append(sum(1 << k for k, _, _ in lst))
-        f_sig.append(float(np.sqrt(np.sum(sig ** 2))) / len(sig))
-    nf = len(f_ids)
-    ids = np.concatenate([t_ids, np.asarray(f_ids, dtype=t_ids.dtype if nf else t_ids.dtype)]) \
-        if nf else t_ids.copy()
-    xy = np.vstack([t_xy, np.asarray(f_xy).reshape(-1, 2)]) if nf else t_xy.copy()
-    contributors = np.concatenate([np.zeros(len(t_ids), np.int64), np.asarray(f_src, np.int64)])
-    source = np.where(contributors != 0, "filled", "observed")
-    sigma = np.concatenate([np.full(len(t_ids), np.nan), np.asarray(f_sig, float)])
-    return FillResult(ids, xy, source, contributors, sigma, nf, trajectories, checks, n_disagree,
-                      notes, method)
+            part = _rigorous_prediction(match, target, nb, inputs.plates[k], inputs.axis, min_common=min_common,
+                                        refraction_arcsec=refraction_arcsec, rigorous_shift=rigorous_shift)
+        parts.append(part)
+        if part.xy_px is not None:
+            _add_on_sensor(preds, k, n_ids[match.missing], part, size, margin_px)
+    _check_neighbours_used(parts, method)
+    return _fill_result(inputs.ids, inputs.xy, _merge_predictions(preds, max_disagreement_px), parts, method)
 
 
 # ---------------------------------------------------------------------------------------------
 # when does a frame need filling?
 # ---------------------------------------------------------------------------------------------
+
+class _Expected(NamedTuple):
+    """The stars the neighbours predict on the target's sensor (through the paper's model)."""
+
+    xy: dict                  #: id → list of predicted positions (px), one per neighbour
+    n_fitted: int             #: neighbours whose trajectory could be fitted
+    best_common: int          #: the most stars the target shares with one neighbour
+
+
+def _expected_stars(t_ids, t_xy, neighbors: list, size, center, min_common: int) -> _Expected:
+    """Each neighbour's stars carried into the frame through the trajectory fitted on the
+    common stars (at least ``min_common``); those that land on the sensor."""
+    expected: dict = {}
+    n_fit = 0
+    best_common = 0
+    for k, nb in enumerate(neighbors):
+        n_ids, n_xy = _frame(nb, f"neighbour {k}")
+        ia, ib = common_star_indices(t_ids, n_ids)
+        best_common = max(best_common, len(ia))
+        if len(ia) < min_common:
+            continue
+        traj = fit_trajectory(n_xy[ib], t_xy[ia], center)
+        p = traj.predict(n_xy)
+        keep = on_sensor(p, size)
+        n_fit += 1
+        for i, q in zip(n_ids[keep], p[keep]):
+            expected.setdefault(_id_key(i), []).append(q)
+    return _Expected(expected, n_fit, best_common)
+
+
+def _clouded_over(t_ids, neighbors: list, nx: int, ny: int, best_common: int, min_common: int):
+    """The verdict when no trajectory could be fitted: clouded over if the neighbours show
+    enough stars, else undecided."""
+    n_nb = max((len(np.asarray(nb["ids"]).reshape(-1)) for nb in neighbors), default=0)
+    if n_nb >= min_common:
+        region = {"x_min_px": 0.0, "x_max_px": float(nx - 1), "y_min_px": 0.0,
+                  "y_max_px": float(ny - 1), "n_expected": int(n_nb),
+                  "n_identified": int(len(t_ids)), "area_fraction": 1.0}
+        return True, (f"only {best_common} stars in common with the neighbours "
+                      f"(which show up to {n_nb}): the frame is clouded over"), region
+    return False, "the neighbours have too few stars to judge", None
+
+
+def _star_grids(e_xy, seen, nx: int, ny: int, stars_per_cell: float):
+    """Expected and identified stars counted on a grid of about ``stars_per_cell`` expected
+    stars per cell, square-ish cells: ``(expected (gy, gx), identified (gy, gx))``."""
+    n_cells = max(4.0, len(e_xy) / stars_per_cell)
+    gx = int(np.clip(round(math.sqrt(n_cells * nx / ny)), 2, 32))
+    gy = int(np.clip(round(math.sqrt(n_cells * ny / nx)), 2, 32))
+    cx = np.clip((e_xy[:, 0] / nx * gx).astype(int), 0, gx - 1)
+    cy = np.clip((e_xy[:, 1] / ny * gy).astype(int), 0, gy - 1)
+    exp_grid = np.zeros((gy, gx))
+    seen_grid = np.zeros((gy, gx))
+    np.add.at(exp_grid, (cy, cx), 1.0)
+    np.add.at(seen_grid, (cy, cx), seen.astype(float))
+    return exp_grid, seen_grid
+
+
+def _empty_region(exp_grid, seen_grid, nx: int, ny: int, min_region_stars: int,
+                  max_region_fraction: float) -> dict | None:
+    """The largest connected region of cells (by expected stars) that expects at least
+    ``min_region_stars`` stars of which at most ``max_region_fraction`` were identified."""
+    from scipy import ndimage
+
+    gy, gx = exp_grid.shape
+    deficient = seen_grid <= max_region_fraction * exp_grid      # includes cells expecting none
+    labels, n_lab = ndimage.label(deficient)
+    if not n_lab:
+        return None
+    idx = np.arange(1, n_lab + 1)
+    e_sum = ndimage.sum(exp_grid, labels, idx)
+    s_sum = ndimage.sum(seen_grid, labels, idx)
+    ok = (e_sum >= min_region_stars) & (s_sum <= max_region_fraction * e_sum)
+    if not np.any(ok):
+        return None
+    best = idx[ok][np.argmax(e_sum[ok])]
+    rows, cols = np.nonzero(labels == best)
+    return {"x_min_px": float(cols.min() * nx / gx), "x_max_px": float((cols.max() + 1) * nx / gx - 1),
+            "y_min_px": float(rows.min() * ny / gy), "y_max_px": float((rows.max() + 1) * ny / gy - 1),
+            "n_expected": int(e_sum[best - 1]), "n_identified": int(s_sum[best - 1]),
+            "area_fraction": float(len(rows) / (gx * gy))}
+
 
 def needs_filling(target_ids, target_xy, neighbors: list, size, center=None, *,
                   min_fraction: float = 0.75, min_region_stars: int = 8,
@@ -303,67 +474,20 @@ def needs_filling(target_ids, target_xy, neighbors: list, size, center=None, *,
     ``n_expected``, ``n_identified`` and ``area_fraction`` (of the sensor).
     """
     t_ids, t_xy = _frame({"ids": target_ids, "xy": target_xy}, "target")
-    nx, ny = _size(size)
+    nx, ny = sensor_size_px(size)
     if center is None:
         center = default_center(size)
-    expected: dict = {}
-    n_fit = 0
-    best_common = 0
-    for k, nb in enumerate(neighbors):
-        n_ids, n_xy = _frame(nb, f"neighbour {k}")
-        ia, ib = _common(t_ids, n_ids)
-        best_common = max(best_common, len(ia))
-        if len(ia) < min_common:
-            continue
-        traj = fit_trajectory(n_xy[ib], t_xy[ia], center)
-        p = traj.predict(n_xy)
-        keep = on_sensor(p, size)
-        n_fit += 1
-        for i, q in zip(n_ids[keep], p[keep]):
-            expected.setdefault(i.item() if hasattr(i, "item") else i, []).append(q)
-    if n_fit == 0:
-        n_nb = max((len(np.asarray(nb["ids"]).reshape(-1)) for nb in neighbors), default=0)
-        if n_nb >= min_common:
-            region = {"x_min_px": 0.0, "x_max_px": float(nx - 1), "y_min_px": 0.0,
-                      "y_max_px": float(ny - 1), "n_expected": int(n_nb),
-                      "n_identified": int(len(t_ids)), "area_fraction": 1.0}
-            return True, (f"only {best_common} stars in common with the neighbours "
-                          f"(which show up to {n_nb}): the frame is clouded over"), region
-        return False, "the neighbours have too few stars to judge", None
-    e_ids = np.array(list(expected.keys()))
-    e_xy = np.array([np.mean(v, axis=0) for v in expected.values()])
+    expected = _expected_stars(t_ids, t_xy, neighbors, size, center, min_common)
+    if expected.n_fitted == 0:
+        return _clouded_over(t_ids, neighbors, nx, ny, expected.best_common, min_common)
+    e_ids = np.array(list(expected.xy.keys()))
+    e_xy = np.array([np.mean(v, axis=0) for v in expected.xy.values()])
     seen = np.isin(e_ids, t_ids)
     n_exp = len(e_ids)
     n_seen = int(seen.sum())
     frac = n_seen / n_exp if n_exp else 1.0
-
-    # the grid: about stars_per_cell expected stars per cell, square-ish cells
-    n_cells = max(4.0, n_exp / stars_per_cell)
-    gx = int(np.clip(round(math.sqrt(n_cells * nx / ny)), 2, 32))
-    gy = int(np.clip(round(math.sqrt(n_cells * ny / nx)), 2, 32))
-    cx = np.clip((e_xy[:, 0] / nx * gx).astype(int), 0, gx - 1)
-    cy = np.clip((e_xy[:, 1] / ny * gy).astype(int), 0, gy - 1)
-    exp_grid = np.zeros((gy, gx))
-    seen_grid = np.zeros((gy, gx))
-    np.add.at(exp_grid, (cy, cx), 1.0)
-    np.add.at(seen_grid, (cy, cx), seen.astype(float))
-    from scipy import ndimage
-
-    deficient = seen_grid <= max_region_fraction * exp_grid      # includes cells expecting none
-    labels, n_lab = ndimage.label(deficient)
-    region = None
-    if n_lab:
-        idx = np.arange(1, n_lab + 1)
-        e_sum = ndimage.sum(exp_grid, labels, idx)
-        s_sum = ndimage.sum(seen_grid, labels, idx)
-        ok = (e_sum >= min_region_stars) & (s_sum <= max_region_fraction * e_sum)
-        if np.any(ok):
-            best = idx[ok][np.argmax(e_sum[ok])]
-            rows, cols = np.nonzero(labels == best)
-            region = {"x_min_px": float(cols.min() * nx / gx), "x_max_px": float((cols.max() + 1) * nx / gx - 1),
-                      "y_min_px": float(rows.min() * ny / gy), "y_max_px": float((rows.max() + 1) * ny / gy - 1),
-                      "n_expected": int(e_sum[best - 1]), "n_identified": int(s_sum[best - 1]),
-                      "area_fraction": float(len(rows) / (gx * gy))}
+    exp_grid, seen_grid = _star_grids(e_xy, seen, nx, ny, stars_per_cell)
+    region = _empty_region(exp_grid, seen_grid, nx, ny, min_region_stars, max_region_fraction)
     cloud = "" if region is None else (
         f"a region of {100 * region['area_fraction']:.0f}% of the sensor shows "
         f"{region['n_identified']} of the {region['n_expected']} stars the neighbours predict "
@@ -481,7 +605,7 @@ def _lon_shift_deg(tcsv: StarCSV, ncsv: StarCSV):
     from the stars common to both; None without lon_deg columns or common stars."""
     if "lon_deg" not in tcsv.columns or "lon_deg" not in ncsv.columns:
         return None
-    ia, ib = _common(tcsv.ids, ncsv.ids)
+    ia, ib = common_star_indices(tcsv.ids, ncsv.ids)
     if len(ia) == 0:
         return None
     d = tcsv.column("lon_deg")[ia] - ncsv.column("lon_deg")[ib]
@@ -501,7 +625,7 @@ def write_filled_csv(path, target: StarCSV, neighbors: list, result: FillResult,
     jt = {c: target.columns.index(c) for c in cols}
     n_t = len(target.rows)
     # per neighbour: id -> row index, lon shift
-    nb_index = [{(v.item() if hasattr(v, "item") else v): i for i, v in enumerate(nb.ids)} for nb in neighbors]
+    nb_index = [{_id_key(v): i for i, v in enumerate(nb.ids)} for nb in neighbors]
     shifts = [_lon_shift_deg(target, nb) for nb in neighbors]
     nb_lon = [nb.column("lon_deg") if "lon_deg" in nb.columns else None for nb in neighbors]
     nb_lat = [nb.column("lat_deg") if "lat_deg" in nb.columns else None for nb in neighbors]
@@ -510,8 +634,7 @@ def write_filled_csv(path, target: StarCSV, neighbors: list, result: FillResult,
         row = [r[jt[c]] if jt[c] < len(r) else "" for c in cols]
         out_rows.append(row + ["0"])
     for j in range(n_t, len(result.ids)):
-        cid = result.ids[j]
-        cid = cid.item() if hasattr(cid, "item") else cid
+        cid = _id_key(result.ids[j])
         vals = {c: "" for c in cols}
         vals["catalog_id"] = str(cid)
         vals["x"] = f"{result.xy[j, 0]:.3f}"

@@ -24,7 +24,7 @@ from astropy.io import fits
 from astropy.time import Time
 
 from ._io import list_frame_files
-from .geometry import pixel_angle_rad
+from .geometry import pixel_angle_rad, wrap_deg
 from .errors import FrameError, SessionError
 
 #: tolerance of the opposite-pair test: |Δ ROTATANG − 180°| ≤ this
@@ -148,92 +148,135 @@ def _angle_kind(keyword: str) -> str | None:
     return None
 
 
-def _parse_sexagesimal(text: str, value, keyword: str, path, kind: str | None) -> float:
-    """The sexagesimal grammar above; ``text`` is stripped, U+2212 already replaced by '-'."""
-    def bad(why: str = ""):
-        return FrameError(f"{keyword} = {value!r} is not an angle{' (' + why + ')' if why else ''}: write {_ANGLE_FORMS}", path)
+class _AngleText:
+    """The text of a sexagesimal angle being read (for :func:`_parse_sexagesimal`): the string,
+    and what the error messages name."""
 
-    s, n = text, len(text)
+    def __init__(self, text: str, value, keyword: str, path):
+        self.s, self.n = text, len(text)
+        self.value, self.keyword, self.path = value, keyword, path
 
-    def skip_ws(i: int) -> int:
-        while i < n and s[i].isspace():
+    def skip_ws(self, i: int) -> int:
+        while i < self.n and self.s[i].isspace():
             i += 1
         return i
 
-    i = 0
-    hemis: list[str] = []
-    if i < n and s[i].upper() in _HEMISPHERES and not (i + 1 < n and s[i + 1].isalpha()):
-        hemis.append(s[i].upper())
-        i = skip_ws(i + 1)
-    sign = ""
-    if i < n and s[i] in "+-":
-        sign = s[i]
-        i = skip_ws(i + 1)
+    def hemisphere_at(self, i: int) -> bool:
+        return i < self.n and self.s[i].upper() in _HEMISPHERES
+
+    def error(self, text: str) -> FrameError:
+        """``KEYWORD = 'value' <text>``."""
+        return FrameError(f"{self.keyword} = {self.value!r} {text}", self.path)
+
+    def bad(self, why: str = "") -> FrameError:
+        return self.error(f"is not an angle{' (' + why + ')' if why else ''}: write {_ANGLE_FORMS}")
+
+
+def _seconds_letter_mark(t: _AngleText, mark: str, letter_marks: list, symbol_marks: list) -> str | None:
+    """The "s" rule: a letter S/s attached to the seconds is the seconds mark only after the
+    letter marks d/m of the same case; without marks it is the hemisphere (None); after symbol
+    marks, or after d/m of the other case, it is ambiguous (FrameError)."""
+    if symbol_marks and not letter_marks:
+        # 34°18'57.6s: a seconds mark in letters after symbol marks, or the hemisphere?
+        raise t.error(f"is ambiguous: is the final {mark!r} the seconds mark or "
+                      f"the hemisphere? Write the seconds mark ″ (or \") and the hemisphere apart "
+                      f"('34°18′57.6″ S')")
+    if not letter_marks:
+        return None            # no marks at all: an attached S is the hemisphere
+    if any(c.isupper() != mark.isupper() for c in letter_marks):
+        raise t.error(f"is ambiguous: is the final {mark!r} the seconds mark or the "
+                      f"hemisphere? Write the marks in one case and the hemisphere apart "
+                      f"('34d18m57.6s S')")
+    return mark
+
+
+def _field_mark(t: _AngleText, i: int, k: int, letter_marks: list, symbol_marks: list) -> str | None:
+    """The mark (degrees, minutes or seconds for field ``k``) at ``i``, or None."""
+    s = t.s
+    if k == 2 and s.startswith("''", i):
+        return "''"
+    if i < t.n and s[i] in (_DEG_MARKS, _MIN_MARKS, _SEC_MARKS)[k]:
+        if k == 2 and s[i] in "sS":
+            return _seconds_letter_mark(t, s[i], letter_marks, symbol_marks)
+        return s[i]
+    return None
+
+
+def _angle_fields(t: _AngleText, i: int) -> tuple[list[str], int]:
+    """Up to three number fields D [M [S]] from ``i``, each with its optional mark, separated by
+    marks, colons or spaces; returns the fields (text) and where reading stopped."""
+    s, n = t.s, t.n
     fields: list[str] = []
     letter_marks: list[str] = []   # the d/m letter marks used before the seconds
     symbol_marks: list[str] = []   # the ° ' ′ marks used before the seconds
     for k in range(3):
         m = _FIELD.match(s, i)
         if m is None:
-            raise bad()
+            raise t.bad()
         fields.append(m.group())
         i = m.end()
-        mark = None
-        if k == 2 and s.startswith("''", i):
-            mark = "''"
-        elif i < n and s[i] in (_DEG_MARKS, _MIN_MARKS, _SEC_MARKS)[k]:
-            mark = s[i]
-            if k == 2 and mark in "sS":
-                if symbol_marks and not letter_marks:
-                    # 34°18'57.6s: a seconds mark in letters after symbol marks, or the hemisphere?
-                    raise FrameError(f"{keyword} = {value!r} is ambiguous: is the final {mark!r} the seconds mark or "
-                                     f"the hemisphere? Write the seconds mark ″ (or \") and the hemisphere apart "
-                                     f"('34°18′57.6″ S')", path)
-                if not letter_marks:
-                    mark = None            # no marks at all: an attached S is the hemisphere
-                elif any(c.isupper() != mark.isupper() for c in letter_marks):
-                    raise FrameError(f"{keyword} = {value!r} is ambiguous: is the final {mark!r} the seconds mark or the "
-                                     f"hemisphere? Write the marks in one case and the hemisphere apart "
-                                     f"('34d18m57.6s S')", path)
+        mark = _field_mark(t, i, k, letter_marks, symbol_marks)
         if mark is not None:
             i += len(mark)
             if mark in "dDmM":
                 letter_marks.append(mark)
             elif k < 2:
                 symbol_marks.append(mark)
-        j = skip_ws(i)
+        j = t.skip_ws(i)
         colon = j < n and s[j] == ":"
         if colon:
             if mark is not None:
-                raise bad("a mark and a colon")
-            j = skip_ws(j + 1)
+                raise t.bad("a mark and a colon")
+            j = t.skip_ws(j + 1)
         if k < 2 and (colon or mark is not None or j > i) and _FIELD.match(s, j):
             i = j
             continue
         if colon:
-            raise bad("nothing after the colon")
-        i = j
-        break
-    if i < n and s[i].upper() in _HEMISPHERES:
-        hemis.append(s[i].upper())
-        i = skip_ws(i + 1)
-    if i != n:
-        raise bad()
-    if any("." in f for f in fields[:-1]):
-        raise bad("only the last field may have a decimal part")
+            raise t.bad("nothing after the colon")
+        return fields, j
+    return fields, i
+
+
+def _is_negative(t: _AngleText, sign: str, hemis: list[str], kind: str | None) -> bool:
+    """The sign of the angle from its sign and hemisphere letter, refusing two letters, a
+    letter of the other coordinate and a sign together with a letter (but '+' with N or E)."""
+    keyword, value = t.keyword, t.value
     if len(hemis) > 1:
-        raise FrameError(f"{keyword} = {value!r} has two hemisphere letters ({hemis[0]} and {hemis[1]})", path)
-    negative = sign == "-"
-    if hemis:
-        h = hemis[0]
-        h_kind, h_sign = _HEMISPHERES[h]
-        if kind is not None and h_kind != kind:
-            raise FrameError(f"{keyword} = {value!r}: {h} is a {_KIND_NAMES[h_kind]} hemisphere but {keyword} is a "
-                             f"{_KIND_NAMES[kind]} (use {'N or S' if kind == 'lat' else 'E or W'})", path)
-        if sign == "-" or (sign == "+" and h_sign < 0):
-            raise FrameError(f"{keyword} = {value!r} is ambiguous: both the sign {sign} and the hemisphere {h} "
-                             "(write one of them)", path)
-        negative = h_sign < 0
+        raise t.error(f"has two hemisphere letters ({hemis[0]} and {hemis[1]})")
+    if not hemis:
+        return sign == "-"
+    h = hemis[0]
+    h_kind, h_sign = _HEMISPHERES[h]
+    if kind is not None and h_kind != kind:
+        raise FrameError(f"{keyword} = {value!r}: {h} is a {_KIND_NAMES[h_kind]} hemisphere but {keyword} is a "
+                         f"{_KIND_NAMES[kind]} (use {'N or S' if kind == 'lat' else 'E or W'})", t.path)
+    if sign == "-" or (sign == "+" and h_sign < 0):
+        raise t.error(f"is ambiguous: both the sign {sign} and the hemisphere {h} (write one of them)")
+    return h_sign < 0
+
+
+def _parse_sexagesimal(text: str, value, keyword: str, path, kind: str | None) -> float:
+    """The sexagesimal grammar above; ``text`` is stripped, U+2212 already replaced by '-'."""
+    t = _AngleText(text, value, keyword, path)
+    s, n = t.s, t.n
+    i = 0
+    hemis: list[str] = []
+    if t.hemisphere_at(i) and not (i + 1 < n and s[i + 1].isalpha()):
+        hemis.append(s[i].upper())
+        i = t.skip_ws(i + 1)
+    sign = ""
+    if i < n and s[i] in "+-":
+        sign = s[i]
+        i = t.skip_ws(i + 1)
+    fields, i = _angle_fields(t, i)
+    if t.hemisphere_at(i):
+        hemis.append(s[i].upper())
+        i = t.skip_ws(i + 1)
+    if i != n:
+        raise t.bad()
+    if any("." in f for f in fields[:-1]):
+        raise t.bad("only the last field may have a decimal part")
+    negative = _is_negative(t, sign, hemis, kind)
     vals = [float(f) for f in fields]
     if any(v >= 60.0 for v in vals[1:]):
         raise FrameError(f"{keyword} = {value!r}: minutes and seconds must be < 60", path)
@@ -374,12 +417,14 @@ def normalize_lon_deg(lon_deg):
     returned unchanged (no rounding)."""
     if np.ndim(lon_deg) == 0 and -180.0 < float(lon_deg) <= 180.0:
         return float(lon_deg)
-    out = np.mod(np.asarray(lon_deg, dtype=float) + 180.0, 360.0) - 180.0
+    out = wrap_deg(np.asarray(lon_deg, dtype=float))
     out = np.where(out == -180.0, 180.0, out)
     return float(out) if np.ndim(out) == 0 else out
 
 
-def _image_hdu(hdul, path) -> int:
+def image_hdu_index(hdul, path) -> int:
+    """Index of the HDU that holds the image: the primary HDU, else the first image extension
+    with data; FrameError naming ``path`` when there is none."""
     # the primary HDU first, without touching the HDUs after it (a damaged tail must not stop a
     # frame whose image is in the primary HDU)
     if hdul[0].header.get("NAXIS", 0) > 0:
@@ -388,6 +433,18 @@ def _image_hdu(hdul, path) -> int:
         if isinstance(hdu, (fits.PrimaryHDU, fits.ImageHDU, fits.CompImageHDU)) and hdu.header.get("NAXIS", 0) > 0:
             return i
     raise FrameError("no image: neither the primary HDU nor an image extension holds data", path)
+
+
+def image_header(hdul, index: int) -> fits.Header:
+    """A copy of the header of HDU ``index``, with the keywords of the primary header it lacks
+    when the image sits in an extension (keywords may sit in the primary header)."""
+    header = hdul[index].header.copy()
+    if index > 0:
+        for card in hdul[0].header.cards:
+            if card.keyword and card.keyword not in header and card.keyword not in (
+                    "SIMPLE", "EXTEND", "NAXIS", "BITPIX", "COMMENT", "HISTORY", ""):
+                header[card.keyword] = card.value
+    return header
 
 
 #: the FITS pixel types (BITPIX): 8-bit unsigned, 16/32/64-bit signed integers, 32/64-bit floats
@@ -607,15 +664,9 @@ def read_frame_info(path) -> FrameInfo:
     opened = _Opened(path)
     with opened as hdul:
         try:
-            idx = _image_hdu(hdul, path)
-            hdu = hdul[idx]
-            header = hdu.header.copy()
-            if idx > 0:  # keywords may sit in the primary header
-                for card in hdul[0].header.cards:
-                    if card.keyword and card.keyword not in header and card.keyword not in ("SIMPLE", "EXTEND", "NAXIS", "BITPIX", "COMMENT", "HISTORY", ""):
-                        header[card.keyword] = card.value
-            info = frame_info_from_header(header, path, idx)
-            _check_pixels(hdu, path, opened.disk_size)
+            idx = image_hdu_index(hdul, path)
+            info = frame_info_from_header(image_header(hdul, idx), path, idx)
+            _check_pixels(hdul[idx], path, opened.disk_size)
         except FrameError:
             raise
         except Exception as exc:  # noqa: BLE001 - truncated / corrupt: astropy's reason, on one line
@@ -643,7 +694,7 @@ def read_frame_data(path, info: FrameInfo | None = None) -> np.ndarray:
 
 
 def _pixels(hdul, info: FrameInfo | None, path, size: int | None) -> np.ndarray:
-    idx = info.hdu_index if info is not None else _image_hdu(hdul, path)
+    idx = info.hdu_index if info is not None else image_hdu_index(hdul, path)
     hdu = hdul[idx]
     _check_pixels(hdu, path, size)
     raw = hdu.data
@@ -758,7 +809,7 @@ def _site_distance_m(a: FrameInfo, b: FrameInfo) -> float:
 
 def angle_diff_deg(a, b):
     """Signed difference a − b wrapped to (−180°, 180°]."""
-    d = np.mod(np.asarray(a, float) - np.asarray(b, float) + 180.0, 360.0) - 180.0
+    d = wrap_deg(np.asarray(a, float) - np.asarray(b, float))
     d = np.where(d == -180.0, 180.0, d)
     return float(d) if np.ndim(d) == 0 else d
 

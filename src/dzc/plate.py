@@ -124,6 +124,11 @@ def _gnomonic_inverse_jacobian(xi_eta, center_dir) -> np.ndarray:
 
 # --------------------------------------------------------------------------- plate models
 
+def _constant_slice(model: str) -> slice:
+    """Where the constant term b = (b_ξ, b_η) sits in the parameters of ``model``."""
+    return slice(2, 4) if model == "similarity" else slice(4, 6)
+
+
 def _linear_matrix(model: str, params: np.ndarray, flip: int) -> np.ndarray:
     if model == "similarity":
         p, q = params[0], params[1]
@@ -319,7 +324,7 @@ class PlateSolution(LinearOrientation):
         """Pixels (N, 2) of standard coordinates (N, 2, radians); Newton iteration for the radial model."""
         s = np.atleast_2d(np.asarray(xi_eta, dtype=float))
         A = self.linear_matrix
-        b = self.params[4:6] if self.model != "similarity" else self.params[2:4]
+        b = self.params[_constant_slice(self.model)]
         d = np.linalg.solve(A, (s - b).T).T
         if self.model == "affine+radial":
             for _ in range(max_iter):
@@ -369,7 +374,7 @@ class PlateSolution(LinearOrientation):
         from astropy.wcs import WCS, Sip
 
         A = self.linear_matrix
-        b = self.params[4:6] if self.model != "similarity" else self.params[2:4]
+        b = self.params[_constant_slice(self.model)]
         # fold the (vanishing after the tangent iteration) constant term into CRPIX: exact for
         # the linear models, to O(|b|·k1 r²) for the radial one
         shift = np.linalg.solve(A, b)
@@ -432,6 +437,138 @@ def _check_inputs(xy, dirs, weights):
     return xy, dirs / norms[:, None], weights
 
 
+def _check_fit_options(model: str, robust) -> None:
+    if model not in MODELS:
+        raise SolveError(f"unknown plate model {model!r} (choose from {', '.join(MODELS)})")
+    if robust not in (None, "none", "clip", "huber"):
+        raise SolveError(f"unknown robust method {robust!r} (choose clip, huber or none)")
+
+
+def _plate_center_px(center_px, shape, xy: np.ndarray) -> np.ndarray:
+    """The principal point: ``center_px``; else the sensor centre of ``shape = (ny, nx)``; else
+    the centre of the stars' bounding box."""
+    if center_px is None:
+        if shape is not None:
+            center_px = ((shape[1] - 1) / 2.0, (shape[0] - 1) / 2.0)
+        else:
+            center_px = 0.5 * (xy.min(axis=0) + xy.max(axis=0))
+    return np.asarray(center_px, dtype=float).reshape(2)
+
+
+@dataclass
+class _PlateFit:
+    """The state of :func:`fit_plate`'s iterations (robust reweighting, tangent point)."""
+
+    model: str
+    d: np.ndarray             #: (N, 2) pixel offsets from the principal point
+    w0: np.ndarray            #: (N,) weights in rad⁻² (residuals are computed in radians)
+    need: int                 #: fewest stars the model takes
+    npar: int                 #: its number of parameters
+    inl: np.ndarray           #: (N,) the stars in the fit
+    robust_w: np.ndarray      #: (N,) Huber weights (1 without)
+    params: np.ndarray | None = None
+    flip: int = 1
+    cov: np.ndarray | None = None    #: (JᵀWJ)⁻¹ of the last fit
+    iterations: int = 0
+
+
+def _normalised_residuals(fit: _PlateFit, zeta: np.ndarray):
+    """Residuals model − catalogue (N, 2; rad) and their normalised lengths √(|res|²·w0)."""
+    f, _ = _model_eval(fit.model, fit.params, fit.d, fit.flip)
+    res = f - zeta
+    e = np.sqrt(np.sum(res * res, axis=1) * fit.w0)  # normalised residual norm
+    return res, e
+
+
+def _unit_weight_sigma(fit: _PlateFit, e: np.ndarray):
+    """√(χ²/dof) of the stars in the fit (Huber weights applied), and dof."""
+    dof = 2 * np.count_nonzero(fit.inl) - fit.npar
+    chi2 = float(np.sum((e[fit.inl] ** 2) * fit.robust_w[fit.inl]))
+    return (math.sqrt(chi2 / dof) if dof > 0 else float("nan")), dof
+
+
+def _huber_sigma(e: np.ndarray, w0: np.ndarray) -> float:
+    """σ from the median of the 2-D normalised residual norm (median = 1.1774 σ)."""
+    return float(np.median(e[w0 > 0])) / math.sqrt(2 * math.log(2))
+
+
+def _within(res: np.ndarray, e: np.ndarray, limit: float, w0: np.ndarray) -> np.ndarray:
+    """The stars whose normalised residual is within ``limit``; residuals below 1e-10 rad
+    (2e-5") are numerical noise: never clipped."""
+    rn = np.sqrt(np.sum(res * res, axis=1))
+    return ((e <= limit) | (rn < 1e-10)) & (w0 > 0)
+
+
+def _huber_update(fit: _PlateFit, e: np.ndarray, huber_k: float) -> bool:
+    """One step of the Huber IRLS (σ from the median residual); False when the weights have
+    converged or σ vanished."""
+    sig_rob = _huber_sigma(e, fit.w0)
+    if sig_rob <= 0:
+        return False
+    new_rw = np.minimum(1.0, huber_k * sig_rob / np.maximum(e, 1e-300))
+    converged = np.max(np.abs(new_rw - fit.robust_w)) < 1e-6
+    fit.robust_w = new_rw
+    return not converged
+
+
+def _robust_fit(fit: _PlateFit, zeta: np.ndarray, robust, clip_sigma: float, huber_k: float, max_iter: int) -> None:
+    """Fit the model to the standard coordinates ``zeta`` about one tangent point, rejecting
+    (``"clip"``) or down-weighting (``"huber"``) outliers until nothing changes."""
+    for _ in range(max_iter):
+        fit.iterations += 1
+        inl = fit.inl
+        if np.count_nonzero(inl) < max(fit.need, 2) or 2 * np.count_nonzero(inl) <= fit.npar:
+            raise SolveError(f"plate fit: only {np.count_nonzero(inl)} stars left after rejection, too few for the {fit.model} model")
+        w = fit.w0 * fit.robust_w * inl
+        if fit.params is None:
+            fit.params, fit.flip = _initial_params(fit.model, fit.d[inl], zeta[inl], w[inl])
+        fit.params, fit.cov = _fit_once(fit.model, fit.d[inl], zeta[inl], w[inl], fit.params, fit.flip)
+        res, e = _normalised_residuals(fit, zeta)
+        sig, dof = _unit_weight_sigma(fit, e)
+        if robust is None or dof <= 0:
+            break
+        if robust == "clip":
+            new_inl = _within(res, e, clip_sigma * sig, fit.w0)
+            if np.array_equal(new_inl, inl):
+                break
+            fit.inl = new_inl
+        elif not _huber_update(fit, e, huber_k):
+            break
+
+
+def _recentre_tangent(fit: _PlateFit, c: np.ndarray):
+    """Move the tangent point to the direction of center_px (b → 0); returns the new tangent
+    point and how far it moved (rad).  Unless it stayed, the model is re-expressed about the
+    new point: the linear part kept, b zeroed (refitted next)."""
+    b = fit.params[_constant_slice(fit.model)]
+    new_c = gnomonic_inverse(b[None, :], c)[0]
+    moved = float(angle_between_rad(new_c, c))
+    c, _, _ = tangent_basis(new_c)
+    if not moved < 1e-14:
+        fit.params = fit.params.copy()
+        fit.params[_constant_slice(fit.model)] = 0.0
+    return c, moved
+
+
+def _plate_solution(fit: _PlateFit, dirs, c, center, robust, clip_sigma: float, weighted: bool) -> PlateSolution:
+    """Residuals, σ0 and the a-posteriori covariance with the converged tangent point; for
+    ``"huber"`` the inliers are the stars within ``clip_sigma`` σ."""
+    zeta, _ = gnomonic(dirs, c)
+    res, e = _normalised_residuals(fit, zeta)
+    s0, _ = _unit_weight_sigma(fit, e)
+    inl = fit.inl
+    if robust == "huber":
+        inl = _within(res, e, clip_sigma * _huber_sigma(e, fit.w0), fit.w0)
+    cov = fit.cov
+    cov_post = cov * (s0 * s0 if np.isfinite(s0) else 1.0)
+    return PlateSolution(
+        model=fit.model, params=fit.params, param_cov=cov_post, param_cov_apriori=cov, tangent=c,
+        center_px=center, flip=fit.flip, residuals_arcsec=res * ARCSEC_PER_RAD, inliers=inl,
+        sigma0=s0 if weighted else s0 * ARCSEC_PER_RAD, n_iterations=fit.iterations,
+        weighted=weighted, param_names=PARAM_NAMES[fit.model],
+    )
+
+
 def fit_plate(
     xy_px,
     dirs,
@@ -460,97 +597,27 @@ def fit_plate(
 
     Raises :class:`~dzc.errors.SolveError` for malformed input or too few stars.
     """
-    if model not in MODELS:
-        raise SolveError(f"unknown plate model {model!r} (choose from {', '.join(MODELS)})")
-    if robust not in (None, "none", "clip", "huber"):
-        raise SolveError(f"unknown robust method {robust!r} (choose clip, huber or none)")
+    _check_fit_options(model, robust)
     robust = None if robust == "none" else robust
     xy, dirs, weights = _check_inputs(xy_px, dirs, weights)
-    npar = len(PARAM_NAMES[model])
     need = {"similarity": 2, "affine": 3, "affine+radial": 4}[model]
     if len(xy) < need:
         raise SolveError(f"plate fit: {len(xy)} stars are too few for the {model} model (need ≥ {need})")
-    if center_px is None:
-        if shape is not None:
-            center_px = ((shape[1] - 1) / 2.0, (shape[0] - 1) / 2.0)
-        else:
-            center_px = 0.5 * (xy.min(axis=0) + xy.max(axis=0))
-    center = np.asarray(center_px, dtype=float).reshape(2)
+    center = _plate_center_px(center_px, shape, xy)
     if tangent is None:
         tangent = dirs.sum(axis=0)
     c, _, _ = tangent_basis(tangent)
     # weights in rad⁻² (residuals are computed in radians)
     w0 = np.ones(len(xy)) if weights is None else weights * ARCSEC_PER_RAD**2
-    d = xy - center[None, :]
-    inl = w0 > 0
-    params = None
-    flip = 1
-    it_total = 0
-    robust_w = np.ones(len(xy))
+    fit = _PlateFit(model, xy - center[None, :], w0, need, len(PARAM_NAMES[model]), inl=w0 > 0,
+                    robust_w=np.ones(len(xy)))
     for _tangent_iter in range(10):
         zeta, front = gnomonic(dirs, c)
         if not np.all(front):
             raise SolveError("plate fit: some directions are 90° or more from the tangent point")
-        for _ in range(max_iter):
-            it_total += 1
-            if np.count_nonzero(inl) < max(need, 2) or 2 * np.count_nonzero(inl) <= npar:
-                raise SolveError(f"plate fit: only {np.count_nonzero(inl)} stars left after rejection, too few for the {model} model")
-            w = w0 * robust_w * inl
-            if params is None:
-                params, flip = _initial_params(model, d[inl], zeta[inl], w[inl])
-            params, cov = _fit_once(model, d[inl], zeta[inl], w[inl], params, flip)
-            f, _ = _model_eval(model, params, d, flip)
-            res = f - zeta
-            e = np.sqrt(np.sum(res * res, axis=1) * w0)  # normalised residual norm
-            dof = 2 * np.count_nonzero(inl) - npar
-            chi2 = float(np.sum((e[inl] ** 2) * robust_w[inl]))
-            sig = math.sqrt(chi2 / dof) if dof > 0 else float("nan")
-            if robust is None or dof <= 0:
-                break
-            if robust == "clip":
-                # residuals below 1e-10 rad (2e-5") are numerical noise: never clipped
-                rn = np.sqrt(np.sum(res * res, axis=1))
-                new_inl = ((e <= clip_sigma * sig) | (rn < 1e-10)) & (w0 > 0)
-                if np.array_equal(new_inl, inl):
-                    break
-                inl = new_inl
-            else:  # Huber IRLS; σ from the median of the 2-D residual norm (median = 1.1774 σ)
-                sig_rob = float(np.median(e[w0 > 0])) / math.sqrt(2 * math.log(2))
-                if sig_rob <= 0:
-                    break
-                new_rw = np.minimum(1.0, huber_k * sig_rob / np.maximum(e, 1e-300))
-                if np.max(np.abs(new_rw - robust_w)) < 1e-6:
-                    robust_w = new_rw
-                    break
-                robust_w = new_rw
+        _robust_fit(fit, zeta, robust, clip_sigma, huber_k, max_iter)
         # tangent iteration: move the tangent point to the direction of center_px (b → 0)
-        b = params[4:6] if model != "similarity" else params[2:4]
-        new_c = gnomonic_inverse(b[None, :], c)[0]
-        moved = float(angle_between_rad(new_c, c))
-        c, _, _ = tangent_basis(new_c)
+        c, moved = _recentre_tangent(fit, c)
         if moved < 1e-14:
             break
-        # re-express the model about the new tangent point: keep linear part, zero b, refit
-        if model == "similarity":
-            params = params.copy(); params[2:4] = 0.0
-        else:
-            params = params.copy(); params[4:6] = 0.0
-    # final bookkeeping with the converged tangent
-    zeta, _ = gnomonic(dirs, c)
-    f, _ = _model_eval(model, params, d, flip)
-    res = f - zeta
-    e = np.sqrt(np.sum(res * res, axis=1) * w0)
-    dof = 2 * np.count_nonzero(inl) - npar
-    chi2 = float(np.sum((e[inl] ** 2) * robust_w[inl]))
-    s0 = math.sqrt(chi2 / dof) if dof > 0 else float("nan")
-    if robust == "huber":
-        sig_rob = float(np.median(e[w0 > 0])) / math.sqrt(2 * math.log(2))
-        rn = np.sqrt(np.sum(res * res, axis=1))
-        inl = ((e <= clip_sigma * sig_rob) | (rn < 1e-10)) & (w0 > 0)
-    cov_post = cov * (s0 * s0 if np.isfinite(s0) else 1.0)
-    return PlateSolution(
-        model=model, params=params, param_cov=cov_post, param_cov_apriori=cov, tangent=c,
-        center_px=center, flip=flip, residuals_arcsec=res * ARCSEC_PER_RAD, inliers=inl,
-        sigma0=s0 if weights is not None else s0 * ARCSEC_PER_RAD, n_iterations=it_total,
-        weighted=weights is not None, param_names=PARAM_NAMES[model],
-    )
+    return _plate_solution(fit, dirs, c, center, robust, clip_sigma, weights is not None)

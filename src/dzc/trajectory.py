@@ -58,6 +58,7 @@ __all__ = [
     "refraction_constant_arcsec",
     "rigorous_predict",
     "EARTH_ROTATION_RATE_RAD_PER_S",
+    "sensor_size_px",
 ]
 
 #: Earth rotation angle rate, rad per SI second of UT1 (IERS Conventions 2010, eq. 5.15:
@@ -253,12 +254,14 @@ def on_sensor(xy, size, margin_px: float = 0.0) -> np.ndarray:
     is what a centroid can return, so a prediction outside it cannot be a measured star image.
     """
     xy = _as_xy(xy, "xy")
-    nx, ny = _size(size)
+    nx, ny = sensor_size_px(size)
     m = float(margin_px)
     return ((xy[:, 0] >= m) & (xy[:, 0] <= nx - 1 - m) & (xy[:, 1] >= m) & (xy[:, 1] <= ny - 1 - m))
 
 
-def _size(size) -> tuple[int, int]:
+def sensor_size_px(size) -> tuple[int, int]:
+    """The sensor size ``(NX, NY)`` (columns, rows) as two positive ints; :class:`SolveError`
+    for anything else."""
     try:
         nx, ny = (int(v) for v in size)
     except (TypeError, ValueError):
@@ -271,12 +274,6 @@ def _size(size) -> tuple[int, int]:
 # ---------------------------------------------------------------------------------------------
 # 2. the physics behind eq. 7 (paper eqs. 1–6, re-derived)
 # ---------------------------------------------------------------------------------------------
-
-def _rot2(angle_rad: float) -> np.ndarray:
-    """Counter-clockwise rotation of the plane by ``angle_rad``."""
-    c, s = np.cos(angle_rad), np.sin(angle_rad)
-    return np.array([[c, -s], [s, c]])
-
 
 def physical_coefficients(rotation_deg: float, earth_rotation_deg: float, azimuth_deg: float,
                           latitude_deg: float, focal_px: float, parity: int = 1):
@@ -453,7 +450,7 @@ def axis_from_plates(plate_a: PlateLike, plate_b: PlateLike, size, up_hint=None,
     """
     from scipy.spatial.transform import Rotation
 
-    nx, ny = _size(size)
+    nx, ny = sensor_size_px(size)
     gx, gy = np.meshgrid(np.linspace(0, nx - 1, 9), np.linspace(0, ny - 1, 9))
     grid = np.column_stack([gx.ravel(), gy.ravel()])
     da = np.asarray(plate_a.pixel_to_dir(grid), float)

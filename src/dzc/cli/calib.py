@@ -6,6 +6,7 @@ import logging
 import time
 from pathlib import Path
 
+from .._io import print_json
 from ..errors import DzcError
 
 log = logging.getLogger("dzc")
@@ -87,6 +88,13 @@ def _check_out(args, inputs: dict) -> None:
                 raise DzcError("exists already (use --overwrite)", out / n)
 
 
+def _print_rows(rows) -> None:
+    """Print (name, text) rows as a two-column table."""
+    width = max(len(k) for k, _ in rows)
+    for k, v in rows:
+        print(f"{k:<{width}}  {v}")
+
+
 def _build(args) -> int:
     from ..calib import BuildOptions, build_calibration
 
@@ -113,7 +121,7 @@ def _build(args) -> int:
     dt = time.perf_counter() - t0
     s = json.loads((Path(args.out) / "calib.json").read_text(encoding="utf-8"))
     if args.json:
-        print(json.dumps(s, indent=2))
+        print_json(s)
         return 0
     ny, nx = s["shape"]
     rows = [("sensor", f"{nx} x {ny} px")]
@@ -135,9 +143,7 @@ def _build(args) -> int:
     rows.append(("clipping", f"{c['sigma']:g} MAD-sigma about the median, <= {c['maxiters']} iterations, then the {c['combine']}"))
     rows.append(("written", ", ".join(p.name for p in written) + f" in {args.out}"))
     rows.append(("time", f"{dt:.1f} s"))
-    width = max(len(k) for k, _ in rows)
-    for k, v in rows:
-        print(f"{k:<{width}}  {v}")
+    _print_rows(rows)
     return 0
 
 
@@ -155,7 +161,7 @@ def _info(args) -> int:
             raise DzcError(f"not a readable calib.json ({' '.join(str(exc).split())[:120]})", summary_path) from None
     d = {"calibration": cal.to_dict(), "summary": summary}
     if args.json:
-        print(json.dumps(d, indent=2))
+        print_json(d)
         return 0
     c = d["calibration"]
     rows = [("folder", str(folder)), ("sensor", f"{c['shape'][1]} x {c['shape'][0]} px")]
@@ -174,9 +180,7 @@ def _info(args) -> int:
         rows.append(("built", f"{summary.get('created_utc', '?')} by dzc {summary.get('dzc_version', '?')}"))
     for n in c.get("notes", []):
         rows.append(("note", n))
-    width = max(len(k) for k, _ in rows)
-    for k, v in rows:
-        print(f"{k:<{width}}  {v}")
+    _print_rows(rows)
     return 0
 
 

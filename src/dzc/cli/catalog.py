@@ -1,8 +1,9 @@
 """``dzc catalog``: inspect, build, import and query star catalogue stores."""
 from __future__ import annotations
 
-import json
 import sys
+
+from .._io import print_json
 
 
 def register(subparsers) -> None:
@@ -49,7 +50,7 @@ def run(args) -> int:
         cat = C.Catalog.open(args.catalog)
         d = cat.describe()
         if args.json:
-            print(json.dumps(d, indent=2))
+            print_json(d)
             return 0
         print(f"name:        {d['name']}")
         print(f"path:        {d['path']}")

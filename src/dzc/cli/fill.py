@@ -1,10 +1,10 @@
 """``dzc fill``: fill a frame's missing stars from its neighbours' star lists (paper 001)."""
 from __future__ import annotations
 
-import json
 import sys
 
-from .trajectory import _pair
+from .._io import print_json
+from .trajectory import parse_pair
 
 
 def register(subparsers) -> None:
@@ -22,9 +22,9 @@ def register(subparsers) -> None:
     p.add_argument("target", metavar="TARGET.csv", help="identified stars of the frame to fill")
     p.add_argument("--neighbor", "--neighbour", dest="neighbors", action="append", required=True,
                    metavar="A.csv", help="identified stars of a neighbouring frame (give once or twice)")
-    p.add_argument("--size", required=True, type=lambda s: _pair(s, "--size", int), metavar="NX,NY",
+    p.add_argument("--size", required=True, type=lambda s: parse_pair(s, "--size", int), metavar="NX,NY",
                    help="sensor size in pixels (columns, rows)")
-    p.add_argument("--center", type=lambda s: _pair(s, "--center"), metavar="CX,CY",
+    p.add_argument("--center", type=lambda s: parse_pair(s, "--center"), metavar="CX,CY",
                    help="origin of the trajectory's coordinates (default the sensor centre)")
     p.add_argument("--margin", type=float, default=0.0, metavar="PX",
                    help="keep only predictions at least PX pixels inside the sensor (default 0)")
@@ -69,8 +69,7 @@ def run(args) -> int:
                "left_out_disagreeing": res.n_disagree, "needs_filling": needed, "assessment": reason,
                "empty_region": region, "neighbors": per, "pixel_origin": 0}
     if args.json:
-        json.dump(summary, sys.stdout, indent=2)
-        sys.stdout.write("\n")
+        print_json(summary)
         return 0
     w = sys.stdout.write
     w(f"{args.target}: {len(target.ids)} stars, {res.n_filled} filled -> {args.out}\n")

@@ -1,9 +1,7 @@
 """``dzc fov``: field of view and the local identification range (paper 000, §1–2)."""
 from __future__ import annotations
 
-import json
-import sys
-
+from .._io import print_json
 from ..errors import DzcError
 
 
@@ -46,8 +44,7 @@ def run(args) -> int:
     except ValueError as exc:
         raise DzcError(str(exc)) from None
     if args.json:
-        json.dump(r.to_dict(), sys.stdout, indent=2)
-        print()
+        print_json(r.to_dict())
         return 0
     rows = [
         ("sensor", f"{r.pixels_x} x {r.pixels_y} px, {r.sensor_x_mm:.3f} x {r.sensor_y_mm:.3f} mm, f = {r.focal_length_mm:g} mm"),

@@ -1,15 +1,15 @@
 """``dzc trajectory``: fit the stellar image-point trajectory between two star lists (paper 001)."""
 from __future__ import annotations
 
-import json
 import sys
 
 import numpy as np
 
+from .._io import print_json
 from ..errors import DzcError, SolveError
 
 
-def _pair(text: str, what: str, cast=float):
+def parse_pair(text: str, what: str, cast=float):
     """Parse 'A,B' (argparse type): two numbers."""
     import argparse
 
@@ -33,9 +33,9 @@ def register(subparsers) -> None:
     p.add_argument("--from", dest="from_csv", required=True, metavar="A.csv", help="star list of the first frame")
     p.add_argument("--to", dest="to_csv", required=True, metavar="B.csv", help="star list of the second frame")
     g = p.add_mutually_exclusive_group(required=True)
-    g.add_argument("--center", type=lambda s: _pair(s, "--center"), metavar="CX,CY",
+    g.add_argument("--center", type=lambda s: parse_pair(s, "--center"), metavar="CX,CY",
                    help="origin of the centred coordinates, pixels (e.g. 2048,2048)")
-    g.add_argument("--size", type=lambda s: _pair(s, "--size", int), metavar="NX,NY",
+    g.add_argument("--size", type=lambda s: parse_pair(s, "--size", int), metavar="NX,NY",
                    help="sensor size: centre at ((NX-1)/2, (NY-1)/2)")
     p.add_argument("--no-clip", action="store_true",
                    help="plain least squares, no rejection of outlying stars (default: clip > 4 sigma)")
@@ -44,13 +44,13 @@ def register(subparsers) -> None:
 
 
 def run(args) -> int:
-    from ..fill import _common, default_center, read_star_csv
+    from ..fill import common_star_indices, default_center, read_star_csv
     from ..trajectory import fit_trajectory
 
     a = read_star_csv(args.from_csv)
     b = read_star_csv(args.to_csv)
     center = args.center if args.center is not None else default_center(args.size)
-    ia, ib = _common(a.ids, b.ids)
+    ia, ib = common_star_indices(a.ids, b.ids)
     if len(ia) < 2:
         raise SolveError(f"only {len(ia)} stars with the same catalog_id in {args.from_csv} and "
                          f"{args.to_csv}: need at least 2")
@@ -67,8 +67,7 @@ def run(args) -> int:
            "center_x_px": t.center[0], "center_y_px": t.center[1], "pixel_origin": 0,
            "from": str(args.from_csv), "to": str(args.to_csv)}
     if args.json:
-        json.dump(out, sys.stdout, indent=2)
-        sys.stdout.write("\n")
+        print_json(out)
         return 0
     w = sys.stdout.write
     w(f"trajectory {args.from_csv} -> {args.to_csv}  (centre {t.center[0]:g},{t.center[1]:g} px, origin 0)\n")
