@@ -39,7 +39,7 @@ def _sep_deg(ra1, dec1, ra2, dec2):
 @needs_realsky
 @pytest.mark.parametrize("name", sorted(HINTS))
 def test_real_frames_solve(name, catalog):
-    from dzc.cli.platesolve import platesolve
+    from dzc.platesolve import platesolve
 
     ra0, dec0 = HINTS[name]
     res, plate, _, _ = platesolve(REALSKY / name, ra0, dec0, fov_deg=FOV_DEG, catalog=catalog)
@@ -68,7 +68,7 @@ def test_real_frame_magnitudes_and_hint_independence(catalog):
     from scipy.stats import spearmanr
 
     from dzc.catalog import position_at_epoch
-    from dzc.cli.platesolve import platesolve
+    from dzc.platesolve import platesolve
     from dzc.extract import extract
     from dzc.frames import read_frame_data
     from dzc.identify import identify
@@ -165,7 +165,7 @@ def test_refuses_frame_without_stars(tmp_path, capsys):
 
 
 def test_bad_arguments_and_missing_file(tmp_path, capsys):
-    from dzc.cli.platesolve import platesolve
+    from dzc.platesolve import platesolve
 
     with pytest.raises(FrameError, match="file not found"):
         platesolve(tmp_path / "missing.fits", 10, 20, fov_deg=5)
@@ -187,7 +187,7 @@ def test_wrong_hint_is_refused_not_wrong(catalog):
     """A hint 41° away (beyond --max-offset-deg) must be refused, never give a wrong answer: the
     identification about the hint fails (its false-match probability is too high), the frame
     named; the right hint solves the same frame."""
-    from dzc.cli.platesolve import platesolve
+    from dzc.platesolve import platesolve
 
     frame = REALSKY / "esa_Alt40_Azi-45.fits"
     with pytest.raises(SolveError, match=r"star identification failed: false-match probability .* too high") as ei:
@@ -208,7 +208,7 @@ def test_frame_epoch_from_header():
     from astropy.io import fits
     from astropy.time import Time
 
-    from dzc.cli.platesolve import DEFAULT_EPOCH_JYEAR, frame_epoch_jyear
+    from dzc.platesolve import DEFAULT_EPOCH_JYEAR, frame_epoch_jyear
 
     h = fits.Header()
     h["DATE-OBS"] = "2024-03-01T20:00:00"
@@ -224,3 +224,12 @@ def test_frame_epoch_from_header():
     h["DATE-OBS"] = "yesterday"
     with pytest.raises(FrameError, match="DATE-OBS"):
         frame_epoch_jyear(h, "f.fits", [])
+
+
+def test_library_names_stay_importable_from_the_cli_module():
+    """``dzc.platesolve`` is the library; ``dzc.cli.platesolve`` imports it (users' scripts use both)."""
+    import dzc.cli.platesolve as cli
+    import dzc.platesolve as lib
+
+    assert cli.platesolve is lib.platesolve and cli.frame_epoch_jyear is lib.frame_epoch_jyear
+    assert cli.DEFAULT_EPOCH_JYEAR == lib.DEFAULT_EPOCH_JYEAR and cli.PLATE_MODELS == lib.PLATE_MODELS

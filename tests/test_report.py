@@ -198,6 +198,9 @@ def test_bad_result_files(tmp_path, content, message):
     with pytest.raises(ReportError) as ei:
         load_result(p)
     assert isinstance(ei.value, DzcError)
+    from dzc import errors
+
+    assert ReportError is errors.ReportError  # its home is dzc.errors; dzc.report imports it
     s = str(ei.value)
     assert message in s and str(p) in s and "\n" not in s
 

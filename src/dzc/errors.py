@@ -36,3 +36,7 @@ class EOPError(DzcError):
 
 class SolveError(DzcError):
     """A frame or a session cannot be solved."""
+
+
+class ReportError(DzcError):
+    """A result file cannot be read or does not have what a report needs."""

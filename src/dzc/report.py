@@ -45,7 +45,8 @@ from typing import Any, Iterable
 
 import numpy as np
 
-from .errors import DzcError
+from ._io import atomic_write_bytes
+from .errors import DzcError, ReportError
 from .geometry import east_arc_arcsec, wrap_deg
 
 __all__ = [
@@ -71,10 +72,6 @@ _KIND_STYLE = {
     "unidentified": ("not identified", "x", "#8c8c8c", "#8c8c8c", 12),
     "filled": ("filled (from neighbours)", "s", "none", "#d9480f", 26),
 }
-
-
-class ReportError(DzcError):
-    """A result file cannot be read or does not have what a report needs."""
 
 
 @dataclass
@@ -1417,10 +1414,14 @@ def render_html(result: dict, figures: list[ReportFigure], notes: list[tuple[str
     return "\n".join(parts)
 
 
-def _atomic_write(path: Path, data: bytes) -> None:
-    from ._io import atomic_write_bytes
-
-    atomic_write_bytes(path, data, mkdir=True)
+def _load_study(path: Path) -> Any:
+    """Read an approximate-position study's JSON (``dzc study approx-position … --json``)."""
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ReportError("no such study file", path=path) from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ReportError(f"cannot read the study (JSON expected): {exc}", path=path) from None
 
 
 def write_report(result: dict | str | os.PathLike, path: str | os.PathLike, *,
@@ -1451,22 +1452,16 @@ def write_report(result: dict | str | os.PathLike, path: str | os.PathLike, *,
     else:
         _check_result(result, None)
     if isinstance(study, (str, os.PathLike)):
-        sp = Path(study)
-        try:
-            study = json.loads(sp.read_text(encoding="utf-8"))
-        except FileNotFoundError:
-            raise ReportError("no such study file", path=sp) from None
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise ReportError(f"cannot read the study (JSON expected): {exc}", path=sp) from None
+        study = _load_study(Path(study))
     figures, notes = build_figures(result, study=study)
     text = render_html(result, figures, notes)
     out = Path(path)
     try:
-        _atomic_write(out, text.encode("utf-8"))
+        atomic_write_bytes(out, text.encode("utf-8"), mkdir=True)
         if png_dir is not None:
             pd = Path(png_dir)
             for f in figures:
-                _atomic_write(pd / f"{f.name}.png", f.png)
+                atomic_write_bytes(pd / f"{f.name}.png", f.png, mkdir=True)
     except OSError as exc:
         raise ReportError(f"cannot write the report: {exc.strerror or exc}",
                           path=getattr(exc, "filename", None) or out) from None

@@ -52,7 +52,6 @@ longitudes; ITRS unit vectors.  Library errors are :class:`dzc.errors.DzcError`.
 """
 from __future__ import annotations
 
-import json
 import logging
 import math
 import time
@@ -64,6 +63,7 @@ from typing import Any, Sequence
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from ._io import write_json_atomic
 from .errors import CatalogError, DzcError, EOPError, SessionError
 from . import simulate_render as sr
 
@@ -1473,7 +1473,7 @@ class SessionSimulator:
             if self.catalog_name == "synthetic":
                 written.append(self.write_catalog(outdir / SYNTHETIC_STORE))
                 truth["derived"]["catalog_store"] = SYNTHETIC_STORE
-            write_json_atomic(outdir / "truth.json", truth)
+            write_json_atomic(outdir / "truth.json", truth, indent=None)   # compact
         except BaseException:
             for p in written:
                 p.unlink(missing_ok=True)
@@ -1536,21 +1536,6 @@ def prepare_outdir(outdir: Path, *, overwrite: bool) -> None:
         outdir.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise SessionError(f"cannot create the folder ({exc.strerror})", outdir) from None
-
-
-def _json_default(o):
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    raise TypeError(type(o).__name__)
-
-
-def write_json_atomic(path: Path, obj) -> None:
-    from ._io import atomic_open
-
-    with atomic_open(path, "w", encoding="utf-8") as f:
-        json.dump(obj, f, default=_json_default, allow_nan=False)
 
 
 # --------------------------------------------------------------------------- public API

@@ -92,9 +92,8 @@ def run_demo(out, *, preset: str = "small", seed: int = 1, clouds: tuple[int, ..
     frames_dir = out / "frames"
     t0 = time.perf_counter()
     bar = progress_for("simulating") if progress_for else None
-    sim_progress = bar
     try:
-        truth = simulate_session(frames_dir, cfg, overwrite=True, progress=sim_progress)
+        truth = simulate_session(frames_dir, cfg, overwrite=True, progress=bar)
     finally:
         getattr(bar, "close", lambda: None)()
     t1 = time.perf_counter()
