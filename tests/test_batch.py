@@ -1083,3 +1083,78 @@ def test_lease_keeper_retries_after_a_failed_renewal(tmp_path, monkeypatch):
     with _LeaseKeeper(f, "me", lease_s=0.25):
         assert second.wait(30), calls
     assert len(calls) >= 2
+
+
+def _solve_option_values(tmp_path):
+    """A value (other than the default) for every option of ``dzc solve``'s solve settings
+    (dzc.cli.solve.add_solve_options), generated from the parser: ``{option: [argv, …]}``
+    (every choice of an option with choices)."""
+    import argparse
+
+    from dzc.calib import MASTER_FILES
+    from dzc.cli.solve import add_solve_options
+
+    p = argparse.ArgumentParser()
+    add_solve_options(p)
+    some_file = tmp_path / "input.fits"
+    some_file.write_bytes(b"x")
+    calib = tmp_path / "calib"
+    calib.mkdir()
+    for name in MASTER_FILES.values():
+        (calib / name).write_bytes(b"x")
+    values = {}
+    for a in p._actions:
+        if not a.option_strings or a.dest == "help":
+            continue
+        opt = a.option_strings[-1]
+        if a.nargs == 0:
+            values[opt] = [[opt]]
+        elif a.choices:
+            values[opt] = [[opt, c] for c in a.choices if c != a.default]
+        elif a.type is float:
+            values[opt] = [[opt, "7.5"]]
+        elif a.dest == "plate_model":
+            values[opt] = [[opt, "affine+radial"]]
+        elif a.dest == "calib":
+            values[opt] = [[opt, str(calib)]]
+        else:   # a file name
+            values[opt] = [[opt, str(some_file)]]
+    return values
+
+
+def test_every_solve_option_is_a_batch_option_and_changes_the_settings_hash(tmp_path):
+    from dzc.cli import build_parser
+    from dzc.cli.solve import settings_from_args
+
+    values = _solve_option_values(tmp_path)
+    assert {"--fill-method", "--eop", "--allow-eop-extrapolation", "--no-blind", "--approx-lat", "--max-gap"} <= set(values)
+    parser = build_parser()
+    base = ["batch", str(tmp_path), "--db", str(tmp_path / "s.db")]
+
+    def settings_of(argv):
+        args = parser.parse_args(base + argv)
+        return batch_settings(settings_from_args(args))
+
+    default = settings_of([])
+    assert default == batch_settings()   # the options' defaults are the solver's
+    for opt, argvs in values.items():
+        hashes = {settings_hash(settings_of(argv)) for argv in argvs}
+        # every value changes it (but the choice that is the default when the option is not given)
+        assert len(hashes - {settings_hash(default)}) >= max(1, len(argvs) - 1), \
+            f"dzc batch {opt} does not change the settings hash"
+        for argv in argvs:   # and dzc solve takes the option with the same meaning
+            assert settings_from_args(parser.parse_args(["solve", "sess"] + argv)) == \
+                settings_from_args(parser.parse_args(base + argv)), opt
+
+
+def test_batch_settings_are_the_solve_settings_with_file_identities(tmp_path):
+    from dzc.solve import SolveSettings
+
+    eop = tmp_path / "finals.txt"
+    eop.write_text("x")
+    s = batch_settings(SolveSettings(fill_method="paper"), eop_file=str(eop))
+    assert s["fill_method"] == "paper" and s["eop_file"] == str(eop.resolve())
+    assert s["files"]["eop_file"]["size"] == 1 and s["files"]["catalog"]["default"] is True
+    assert SolveSettings.from_dict(s) == SolveSettings(fill_method="paper", eop_file=str(eop.resolve()))
+    with pytest.raises(TypeError, match="fill_metod"):
+        batch_settings(fill_metod="paper")

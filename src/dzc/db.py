@@ -49,6 +49,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterable
 
+from ._io import atomic_write_text, strict_json
 from .errors import DzcError
 from .geometry import wrap_deg
 
@@ -293,7 +294,7 @@ def _catalog_name(result: dict | None, settings: dict) -> str | None:
     if result and isinstance(result.get("catalog"), dict):
         cat = result["catalog"]
         return cat.get("name") or cat.get("path")
-    c = settings.get("catalog")
+    c = (settings.get("files") or {}).get("catalog", settings.get("catalog"))   # dzc.batch.batch_settings
     if isinstance(c, dict):
         return c.get("path") or ("dzc-default" if c.get("default") else None)
     return None if c is None else str(c)
@@ -551,7 +552,7 @@ class StationDB:
                 rec.inputs_checksum, rec.checksum_method, rec.settings_hash,
                 json.dumps(settings, sort_keys=True),
                 rec.started_utc, rec.finished_utc, _num(rec.duration_s), rec.worker,
-                None if res is None else json.dumps(_finite(res), allow_nan=False, default=_json_default),
+                None if res is None else json.dumps(strict_json(res), allow_nan=False),
                 *_quality_params(res),
             ),
         )
@@ -690,40 +691,12 @@ def _csv_cell(v):
     return v
 
 
-def _finite(o):
-    """``o`` with every non-finite float (NaN, inf) replaced by None: strict JSON."""
-    if isinstance(o, float):
-        return o if math.isfinite(o) else None
-    if isinstance(o, dict):
-        return {k: _finite(v) for k, v in o.items()}
-    if isinstance(o, (list, tuple)):
-        return [_finite(v) for v in o]
-    if type(o).__module__ == "numpy":
-        return _finite(_json_default(o))
-    return o
-
-
-def _json_default(o):
-    """JSON for numpy scalars/arrays that may slip into a result dictionary."""
-    try:
-        import numpy as np
-    except ImportError:  # pragma: no cover
-        raise TypeError(f"not JSON serialisable: {type(o).__name__}")
-    if isinstance(o, np.generic):
-        v = o.item()
-        return None if isinstance(v, float) and not math.isfinite(v) else v
-    if isinstance(o, np.ndarray):
-        return [_json_default(v) if isinstance(v, np.generic) else v for v in o.tolist()]
-    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
-
-
 def write_text_atomic(path: str | os.PathLike, text: str) -> None:
-    """Write ``text`` to ``path`` via a temporary file in the same folder and ``os.replace``."""
+    """Write ``text`` to ``path`` atomically (:func:`dzc._io.atomic_write_text`, synced); the
+    folder must exist."""
     path = Path(path)
     if not path.parent.is_dir():
         raise DzcError("output folder does not exist", path=path)
-    from ._io import atomic_write_text
-
     atomic_write_text(path, text, fsync=True)
 
 

@@ -13,7 +13,7 @@ the new plumb line (each pass shrinks its error by ~60"/206265").
 from __future__ import annotations
 
 import csv
-import json
+import dataclasses
 import logging
 import math
 import os
@@ -79,6 +79,45 @@ class SolveSettings:
     def to_dict(self) -> dict:
         return {k: getattr(self, k) for k in self.__dataclass_fields__}
 
+    @classmethod
+    def from_dict(cls, d: dict) -> "SolveSettings":
+        """The settings of a :meth:`to_dict` (a result's ``settings``); other keys are ignored."""
+        return cls(**{k: d[k] for k in cls.__dataclass_fields__ if k in d})
+
+    def replace(self, **overrides) -> "SolveSettings":
+        """These settings with the named fields changed (file names made strings); a name that
+        is not a field raises :class:`TypeError` naming it and the valid ones."""
+        unknown = sorted(set(overrides) - set(self.__dataclass_fields__))
+        if unknown:
+            raise TypeError(f"unknown solve setting{'s' if len(unknown) > 1 else ''} {', '.join(map(repr, unknown))} "
+                            f"(valid: {', '.join(self.__dataclass_fields__)})")
+        for k in FILE_SETTINGS:
+            if overrides.get(k) is not None:
+                overrides[k] = str(overrides[k])
+        return dataclasses.replace(self, **overrides) if overrides else self
+
+
+#: the settings that name input files
+FILE_SETTINGS = ("catalog", "eop_file", "dark", "flat", "bias", "bad_pixels")
+
+
+@dataclass(frozen=True)
+class FrameOutcome:
+    """Whether a frame (or its plate solution) can be used, and why not."""
+
+    ok: bool = True
+    reason: str = ""
+
+    @classmethod
+    def dropped(cls, reason: str) -> "FrameOutcome":
+        return cls(False, reason)
+
+    def __str__(self) -> str:   # the result's frame "status" (docs/result.md)
+        return "ok" if self.ok else f"dropped: {self.reason}" if self.reason else "dropped"
+
+
+FRAME_OK = FrameOutcome()
+
 
 @dataclass
 class FrameWork:
@@ -86,7 +125,7 @@ class FrameWork:
 
     info: FrameInfo
     stars: np.ndarray                        # dzc.extract.STAR_DTYPE
-    status: str = "ok"
+    outcome: FrameOutcome = FRAME_OK
     ident: dict = field(default_factory=dict)
     img_idx: np.ndarray | None = None        # matched image stars
     cat: np.ndarray | None = None            # matched catalogue rows (CATALOG_DTYPE)
@@ -97,6 +136,11 @@ class FrameWork:
     timing_s: dict = field(default_factory=dict)
     extraction: dict = field(default_factory=dict)   # saturation level, masked trails/columns
     approx_site_deg: tuple | None = None     # (lat, lon) replacing a wrong header position (blind identification)
+
+    @property
+    def status(self) -> str:
+        """``"ok"`` or ``"dropped: why"``."""
+        return str(self.outcome)
 
 
 # --------------------------------------------------------------------------- stage 1
@@ -120,7 +164,7 @@ def _approx_position(info: FrameInfo, settings: SolveSettings) -> tuple[float, f
 _RESOURCES: dict = {}
 
 
-def _eop(settings: SolveSettings):
+def earth_orientation(settings: SolveSettings):
     """The Earth-orientation tables for these settings (loaded once per process)."""
     from .eop import EarthOrientation
 
@@ -148,7 +192,7 @@ def catalog_window_dirs(info: FrameInfo, settings: SolveSettings, catalog=None, 
     from .fov import field_of_view
 
     catalog = _catalog(settings) if catalog is None else catalog
-    eop = _eop(settings) if eop is None else eop
+    eop = earth_orientation(settings) if eop is None else eop
     lat, lon = _approx_position(info, settings) if approx is None else approx
     fov = field_of_view(pixels_x=info.naxis1, pixels_y=info.naxis2, pixel_size_x_um=info.pixel_size_x_um,
                         pixel_size_y_um=info.pixel_size_y_um, focal_length_mm=info.focal_length_mm, latitude_deg=lat)
@@ -214,7 +258,7 @@ def process_frame(info: FrameInfo, settings: SolveSettings, catalog=None, eop=No
                        "masked_lines": [{"x_px": ln[0], "y_px": ln[1], "dx": ln[2], "dy": ln[3], "half_width_px": ln[4]}
                                         for ln in xinfo.lines]}
     identify_frame(work, settings, catalog, eop)
-    if work.status == "ok":   # the first plate here, in parallel; the main process refines it
+    if work.outcome.ok:   # the first plate here, in parallel; the main process refines it
         t3 = time.perf_counter()
         work.plate0 = _fit(work, work.approx_zenith, settings.plate_model)
         work.timing_s["plate"] = time.perf_counter() - t3
@@ -230,17 +274,17 @@ def identify_frame(work: FrameWork, settings: SolveSettings, catalog=None, eop=N
 
     info, stars = work.info, work.stars
     t2 = time.perf_counter()
-    work.status, work.img_idx, work.cat, work.dirs = "ok", None, None, None
+    work.outcome, work.img_idx, work.cat, work.dirs = FRAME_OK, None, None, None
     good = (stars["flags"] & FLAG_SUSPECT) == 0
     if good.sum() < MIN_STARS:
-        work.status = f"dropped: only {int(good.sum())} stars detected (clouds? need {MIN_STARS})"
+        work.outcome = FrameOutcome.dropped(f"only {int(good.sum())} stars detected (clouds? need {MIN_STARS})")
         return work
     cat, dirs, fov = catalog_window_dirs(info, settings, catalog, eop)
     lat, lon = _approx_position(info, settings)
     zen = unit_from_lonlat_deg(lon, lat)
     work.approx_zenith = zen
     if len(cat) < MIN_STARS:
-        work.status = f"dropped: only {len(cat)} catalogue stars in the identification window"
+        work.outcome = FrameOutcome.dropped(f"only {len(cat)} catalogue stars in the identification window")
         return work
     t3 = time.perf_counter()
     gi = np.flatnonzero(good)
@@ -264,7 +308,7 @@ def identify_frame(work: FrameWork, settings: SolveSettings, catalog=None, eop=N
     if blind is not None:
         work.ident["blind"] = blind
     if not res.ok:
-        work.status = f"dropped: identification failed ({res.reason})"
+        work.outcome = FrameOutcome.dropped(f"identification failed ({res.reason})")
         return work
     work.img_idx = gi[np.asarray(res.img_idx)]
     ridx = np.asarray(res.ref_idx)
@@ -286,7 +330,7 @@ def _identify_blind(work: FrameWork, settings: SolveSettings, xy, flux, scale_ra
 
     info = work.info
     catalog = _catalog(settings) if catalog is None else catalog
-    eop = _eop(settings) if eop is None else eop
+    eop = earth_orientation(settings) if eop is None else eop
     try:
         br = blind_identify(xy, flux, scale_rad_per_px=scale_rad_per_px, center_px=np.array(info.center_px),
                             shape=info.shape, catalog=catalog, epoch_jyear=float(info.t_mid.tt.jyear))
@@ -328,7 +372,7 @@ def run_frame(info: FrameInfo, settings: SolveSettings, catalog=None, eop=None, 
     except (CatalogError, EOPError):
         raise
     except DzcError as exc:
-        return FrameWork(info=info, stars=_empty_stars(), status=f"dropped: {exc.message}")
+        return FrameWork(info=info, stars=_empty_stars(), outcome=FrameOutcome.dropped(exc.message))
 
 
 def _process_frame_job(args):
@@ -365,7 +409,7 @@ class FramePlate:
     weights: np.ndarray
     ids: np.ndarray
     filled: np.ndarray
-    status: str
+    outcome: FrameOutcome
 
 
 def _star_weights(work: FrameWork, scale_arcsec: float) -> np.ndarray:
@@ -398,18 +442,51 @@ def _fit(work: FrameWork, zenith: np.ndarray, plate_model: str, extra=None) -> F
         ids = np.r_[ids, extra["ids"]]
         filled = np.r_[filled, np.ones(len(extra["xy"]), bool)]
     if len(xy) < MIN_STARS:
-        return FramePlate(None, xy, dirs, w, ids, filled, f"dropped: only {len(xy)} identified stars")
+        return FramePlate(None, xy, dirs, w, ids, filled, FrameOutcome.dropped(f"only {len(xy)} identified stars"))
     try:
         plate = fit_plate(xy, dirs, weights=w, model=plate_model, center_px=np.array(info.center_px),
                           shape=info.shape, tangent=zenith)
     except DzcError as exc:
-        return FramePlate(None, xy, dirs, w, ids, filled, f"dropped: plate solution failed ({exc.message})")
-    return FramePlate(plate, xy, dirs, w, ids, filled, "ok")
+        return FramePlate(None, xy, dirs, w, ids, filled, FrameOutcome.dropped(f"plate solution failed ({exc.message})"))
+    return FramePlate(plate, xy, dirs, w, ids, filled, FRAME_OK)
 
 
-def _pair_solution(fi: FrameWork, fj: FrameWork, pi: FramePlate, pj: FramePlate, use_tilt: bool = True) -> dict:
-    """One opposite pair: its axis point, tilt correction and plumb line.  Keys starting with
-    ``_`` are for the session's uncertainty and tilt check (docs/method.md) and are not written."""
+@dataclass
+class PairSolution:
+    """One opposite pair: the values of its row in the result's ``pairs`` (docs/result.md), in
+    that order, and (not written) what the session's σ, tilt check and set-up split use."""
+
+    frames: list
+    astronomical_latitude_deg: float
+    astronomical_longitude_deg: float
+    axis_x_px: float
+    axis_y_px: float
+    axis_mismatch_arcsec: float
+    tilt_correction_lat_arcsec: float
+    tilt_correction_lon_arcsec: float
+    tilt_available: bool                     # tilt-corrected (both frames have readings, and they are used)
+    formal_sigma_latitude_arcsec: float
+    formal_sigma_longitude_arcsec: float
+    stars_used: list
+    rms_arcsec: list
+    epoch_utc: str
+    used: bool | None = None                 # in the session mean (None: not decided yet)
+    ij: tuple = field(default=(), repr=False)                          # the frames' indices in the part
+    axis_dir: np.ndarray | None = field(default=None, repr=False)      # the axis point's direction
+    axis_pixel: np.ndarray | None = field(default=None, repr=False)
+    jac: np.ndarray | None = field(default=None, repr=False)           # M = (J_i − J_j) / 2 at the axis pixel
+    tilt: np.ndarray | None = field(default=None, repr=False)          # the measured tilt vector (None: no readings)
+    tilt_half_sum: np.ndarray | None = field(default=None, repr=False)
+
+    def to_dict(self) -> dict:
+        return {k: getattr(self, k) for k in _PAIR_KEYS}
+
+
+_PAIR_KEYS = tuple(f.name for f in dataclasses.fields(PairSolution))[:15]
+
+
+def _pair_solution(fi: FrameWork, fj: FrameWork, pi: FramePlate, pj: FramePlate, ij=(), use_tilt: bool = True) -> PairSolution:
+    """One opposite pair: its axis point, tilt correction and plumb line."""
     ap = axis_point(pi.plate.pixel_to_dir, pj.plate.pixel_to_dir, fi.info.center_px)
     _, e, n = tangent_basis(ap.direction)
     B = np.stack([e, n])
@@ -417,10 +494,9 @@ def _pair_solution(fi: FrameWork, fj: FrameWork, pi: FramePlate, pj: FramePlate,
     cj = B @ pj.plate.pixel_to_dir_cov(ap.pixel[None])[0] @ B.T
     cov = axis_covariance(ap, ci, cj)
     tilt = np.zeros(3)
-    half_sum = np.zeros(3)
-    has_tilt = fi.info.has_tilt and fj.info.has_tilt
-    tilt_ok = has_tilt and use_tilt
-    if has_tilt:
+    meas = half_sum = None
+    tilt_ok = fi.info.has_tilt and fj.info.has_tilt and use_tilt
+    if fi.info.has_tilt and fj.info.has_tilt:
         ex, ey = sky_axes(pi.plate.pixel_to_dir, ap.pixel)
         ti = (fi.info.tilt_x_arcsec, fi.info.tilt_y_arcsec)
         tj = (fj.info.tilt_x_arcsec, fj.info.tilt_y_arcsec)
@@ -428,26 +504,18 @@ def _pair_solution(fi: FrameWork, fj: FrameWork, pi: FramePlate, pj: FramePlate,
         half_sum = pair_tilt_half_sum(ti, tj, ex, ey)
         if tilt_ok:
             tilt = meas
-    else:
-        meas = None
-    u = plumb_line(ap.direction, tilt)
-    lon, lat = lonlat_deg(u)
+    lon, lat = lonlat_deg(plumb_line(ap.direction, tilt))
     dt = -tilt * ARCSEC_PER_RAD
-    return {
-        "frames": [fi.info.name, fj.info.name],
-        "astronomical_latitude_deg": lat, "astronomical_longitude_deg": lon,
-        "axis_x_px": float(ap.pixel[0]), "axis_y_px": float(ap.pixel[1]),
-        "axis_mismatch_arcsec": ap.mismatch_arcsec,
-        "tilt_correction_lat_arcsec": float(dt @ n), "tilt_correction_lon_arcsec": float(dt @ e),
-        "tilt_available": bool(tilt_ok),
-        "formal_sigma_latitude_arcsec": float(math.sqrt(cov[1, 1]) * ARCSEC_PER_RAD),
-        "formal_sigma_longitude_arcsec": float(math.sqrt(cov[0, 0]) * ARCSEC_PER_RAD),
-        "stars_used": [pi.plate.n_inliers, pj.plate.n_inliers],
-        "rms_arcsec": [pi.plate.rms_arcsec, pj.plate.rms_arcsec],
-        "epoch_utc": (fi.info.t_mid + 0.5 * (fj.info.t_mid - fi.info.t_mid)).isot,
-        "_u": u, "_a": ap.direction, "_p": ap.pixel, "_M": 0.5 * (ap.jac_i - ap.jac_j),
-        "_t": meas, "_v": half_sum if has_tilt else None, "_t_used": tilt_ok,
-    }
+    return PairSolution(
+        frames=[fi.info.name, fj.info.name], astronomical_latitude_deg=lat, astronomical_longitude_deg=lon,
+        axis_x_px=float(ap.pixel[0]), axis_y_px=float(ap.pixel[1]), axis_mismatch_arcsec=ap.mismatch_arcsec,
+        tilt_correction_lat_arcsec=float(dt @ n), tilt_correction_lon_arcsec=float(dt @ e), tilt_available=bool(tilt_ok),
+        formal_sigma_latitude_arcsec=float(math.sqrt(cov[1, 1]) * ARCSEC_PER_RAD),
+        formal_sigma_longitude_arcsec=float(math.sqrt(cov[0, 0]) * ARCSEC_PER_RAD),
+        stars_used=[pi.plate.n_inliers, pj.plate.n_inliers], rms_arcsec=[pi.plate.rms_arcsec, pj.plate.rms_arcsec],
+        epoch_utc=(fi.info.t_mid + 0.5 * (fj.info.t_mid - fi.info.t_mid)).isot,
+        ij=tuple(ij), axis_dir=ap.direction, axis_pixel=ap.pixel, jac=0.5 * (ap.jac_i - ap.jac_j),
+        tilt=meas, tilt_half_sum=half_sum)
 
 
 # --------------------------------------------------------------------------- the result
@@ -458,6 +526,7 @@ class SessionResult:
     works: list = field(default_factory=list, repr=False)
     plates: list = field(default_factory=list, repr=False)
     defect_map: object = field(default=None, repr=False)     # the dzc.defects.DefectMap used (or None)
+    pairs: list = field(default_factory=list, repr=False)    # the PairSolution of every pair solved
 
     def to_dict(self) -> dict:
         return self.data
@@ -471,50 +540,11 @@ class SessionResult:
         return self.data["astronomical_longitude_deg"]
 
 
-def _json_default(o):
-    if isinstance(o, (np.integer,)):
-        return int(o)
-    if isinstance(o, (np.floating,)):
-        return None if not np.isfinite(o) else float(o)
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, (np.bool_,)):
-        return bool(o)
-    if isinstance(o, Path):
-        return str(o)
-    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
-
-
-def _clean(o):
-    """NaN/inf → None, numpy → Python, recursively (strict JSON)."""
-    if isinstance(o, dict):
-        return {k: _clean(v) for k, v in o.items()}
-    if isinstance(o, (list, tuple)):
-        return [_clean(v) for v in o]
-    if isinstance(o, np.ndarray):
-        return _clean(o.tolist())
-    if isinstance(o, (float, np.floating)):
-        return float(o) if math.isfinite(o) else None
-    if isinstance(o, np.integer):
-        return int(o)
-    if isinstance(o, np.bool_):
-        return bool(o)
-    return o
-
-
-def write_json_atomic(obj: dict, path) -> Path:
-    from ._io import atomic_open
-
-    path = Path(path)
-    with atomic_open(path, "w", mkdir=True, encoding="utf-8") as fh:
-        json.dump(_clean(obj), fh, indent=1, default=_json_default, allow_nan=False)
-        fh.write("\n")
-    return path
-
-
 def write_result_json(result: SessionResult | dict, path) -> Path:
-    """Write the result JSON (docs/result.md) atomically."""
-    return write_json_atomic(result.to_dict() if isinstance(result, SessionResult) else result, path)
+    """Write the result JSON (docs/result.md) atomically (strict JSON: NaN → null)."""
+    from ._io import write_json_atomic
+
+    return write_json_atomic(path, result.to_dict() if isinstance(result, SessionResult) else result)
 
 
 def write_identified_csv(result: SessionResult, outdir) -> list[Path]:
@@ -581,7 +611,7 @@ def _stage1(session: Session, settings: SolveSettings, *, executor: Executor | N
                     progress(done, n, session.frames[k].name)
         else:
             cat = _catalog(settings)
-            eop = _eop(settings)
+            eop = earth_orientation(settings)
             for k in todo:
                 out[k] = run_frame(session.frames[k], settings, cat, eop, defects)
                 done += 1
@@ -676,7 +706,7 @@ def _cache_key(info: FrameInfo, settings: SolveSettings):
             settings.dark, settings.flat, settings.bias, settings.bad_pixels, settings.defects, settings.blind)
 
 
-def _fill_extras(works: list[FrameWork], plates: list[FramePlate], session: Session, warnings: list[str],
+def _fill_extras(works: list[FrameWork], plates: list[FramePlate | None], session: Session, warnings: list[str],
                  method: str = "rigorous", eop=None) -> dict[int, dict]:
     """Paper 001: for frames that need it, predict their missing stars from the two neighbours
     (the frames before and after in time), through the paper's 4-parameter trajectory or the
@@ -685,7 +715,7 @@ def _fill_extras(works: list[FrameWork], plates: list[FramePlate], session: Sess
     from .apparent import ApparentPlaces, Site
 
     extras: dict[int, dict] = {}
-    ok = [k for k, p in enumerate(plates) if p.plate is not None]
+    ok = [k for k, p in enumerate(plates) if p is not None and p.plate is not None]
 
     def frame_dict(j):
         obs = ~plates[j].filled
@@ -734,15 +764,6 @@ def _fill_extras(works: list[FrameWork], plates: list[FramePlate], session: Sess
     return extras
 
 
-def _settings(settings: SolveSettings | None, **kw) -> SolveSettings:
-    if settings is not None:
-        return settings
-    for k in ("catalog", "eop_file", "dark", "flat", "bias", "bad_pixels"):
-        if kw.get(k) is not None:
-            kw[k] = str(kw[k])
-    return SolveSettings(**kw)
-
-
 def _check_settings(settings: SolveSettings) -> None:
     from .plate import MODELS
 
@@ -762,12 +783,15 @@ def _check_settings(settings: SolveSettings) -> None:
 
 
 _SOLVE_DOC = """
+    ``settings``: a :class:`SolveSettings` (default: its defaults); further keyword arguments
+    are :class:`SolveSettings` fields that replace those of ``settings`` (``plate_model=``,
+    ``eop_file=``, ``assume_level_arcsec=``, …; another name raises :class:`TypeError`).
     ``cache`` (a dict kept by the caller, e.g. ``dzc watch``) keeps the per-frame work between
     calls; ``executor`` runs the per-frame work (default: a process pool over ``workers`` cores).
-    ``defects``: the defect map (``auto``: from the session's frames, else the instrument's
-    cached one; ``session``, ``cache``, ``off``); ``dark``, ``flat``, ``bias``, ``bad_pixels``:
-    the user's calibration files (docs/calib.md); ``defect_map``: a :class:`dzc.defects.DefectMap`
-    to use as it is (``dzc watch`` keeps the one of its first solution), instead of ``defects``.
+    ``defect_map``: a :class:`dzc.defects.DefectMap` to use as it is (``dzc watch`` keeps the one
+    of its first solution), instead of the settings' ``defects`` mode (``auto``: from the
+    session's frames, else the instrument's cached one; ``session``, ``cache``, ``off``).
+    ``dark``, ``flat``, ``bias``, ``bad_pixels``: the user's calibration files (docs/calib.md).
     ``assume_level_arcsec``: solve frames without (trustworthy) TILTX/TILTY, the axis' unknown
     tilt counted in σ with this standard uncertainty per axis (otherwise such frames are refused);
     ``max_gap_s``: frames further apart belong to different set-ups (sessions);
@@ -775,15 +799,9 @@ _SOLVE_DOC = """
 """
 
 
-def solve_sessions(source, *, catalog: str | None = None, plate_model: str = "affine", fill: bool = True,
-                   fill_method: str = "rigorous",
-                   progress: Callable | None = None, cache: dict | None = None, executor: Executor | None = None,
-                   workers: int | None = None, eop_file: str | None = None, allow_eop_extrapolation: bool = False,
-                   approx_lat_deg: float | None = None, approx_lon_deg: float | None = None,
-                   blind: bool = True, defects: str = "auto", dark=None, flat=None, bias=None, bad_pixels=None,
-                   assume_level_arcsec: float | None = None, max_gap_s: float = 1800.0,
-                   max_deflection_arcsec: float = MAX_HEADER_OFFSET_ARCSEC,
-                   defect_map=None, settings: SolveSettings | None = None) -> list[SessionResult]:
+def solve_sessions(source, settings: SolveSettings | None = None, *, progress: Callable | None = None,
+                   cache: dict | None = None, executor: Executor | None = None, workers: int | None = None,
+                   defect_map=None, **overrides) -> list[SessionResult]:
     """Solve the frames of a folder (or a list of files) that may be of several set-ups.
 
     The frames are split where they are more than ``max_gap_s`` apart, where the header site moves
@@ -793,53 +811,104 @@ def solve_sessions(source, *, catalog: str | None = None, plate_model: str = "af
     part can be solved.
     """
     t_start = time.perf_counter()
-    settings = _settings(settings, catalog=catalog, plate_model=plate_model, fill=fill, fill_method=fill_method,
-                         eop_file=eop_file, allow_eop_extrapolation=allow_eop_extrapolation,
-                         approx_lat_deg=approx_lat_deg, approx_lon_deg=approx_lon_deg, blind=blind, defects=defects,
-                         dark=dark, flat=flat, bias=bias, bad_pixels=bad_pixels,
-                         assume_level_arcsec=assume_level_arcsec, max_gap_s=max_gap_s,
-                         max_deflection_arcsec=max_deflection_arcsec)
+    settings = (settings if settings is not None else SolveSettings()).replace(**overrides)
     _check_settings(settings)
-    from .frames import sessions_of
-
     full = read_session(source, require_pairs=True, split=True)
+    cat, eop = _session_resources(full, settings)
+    works_all, dmap = _stage1(full, settings, executor=executor, workers=workers, cache=cache, progress=progress,
+                              defect_map=defect_map)
+    clock = (t_start, time.perf_counter())
+    done, strays = _solve_parts(source, full, works_all, settings, dmap, cat, eop, clock)
+    return _part_results(source, full, done, strays)
+
+
+def solve_session(source, settings: SolveSettings | None = None, **kwargs) -> SessionResult:
+    """Solve a session (a folder of frames, or a list of files) for the plumb line; the keyword
+    arguments are those of :func:`solve_sessions`.
+
+    Returns a :class:`SessionResult` whose ``to_dict()`` is the JSON of docs/result.md.  Raises a
+    :class:`~dzc.errors.DzcError` (one line: file and cause) when no position can be determined,
+    and when the frames are of more than one set-up (:func:`solve_sessions` solves each).
+    """
+    results = solve_sessions(source, settings, **kwargs)
+    part = results[0].data["part"]
+    if part["of"] > 1:
+        why = next((r.data["part"]["begins"] for r in results if r.data["part"]["begins"]), None)
+        raise SolveError(f"the frames form {part['of']} sessions ({why}): one answer would mix set-ups; solve them "
+                         "separately ('dzc solve' does, and solve_sessions() in Python) or raise --max-gap",
+                         Path(source) if isinstance(source, (str, os.PathLike)) else None)
+    return results[0]
+
+
+solve_sessions.__doc__ += _SOLVE_DOC
+solve_session.__doc__ += _SOLVE_DOC
+
+
+def _session_resources(full: Session, settings: SolveSettings):
+    """The catalogue and the Earth-orientation tables, after refusing (one clear line each) a
+    calibration of another size than the frames and epochs beyond the EOP table."""
     calib = _calibration(settings)
     if calib is not None and calib.shape is not None and tuple(calib.shape) != full.frames[0].shape:
         name = next(iter(calib.paths.values()), None)
         raise SolveError(f"calibration is {calib.shape[1]} x {calib.shape[0]} px but the frames are "
                          f"{full.frames[0].naxis1} x {full.frames[0].naxis2} px", name)
     cat = _catalog(settings)
-    eop = _eop(settings)
-    # refuse early (one clear line) when the epochs are beyond the EOP table
+    eop = earth_orientation(settings)
     eop.at(full.frames[0].t_mid)
     eop.at(full.frames[-1].t_mid)
-    works_all, dmap = _stage1(full, settings, executor=executor, workers=workers, cache=cache, progress=progress,
-                              defect_map=defect_map)
-    t_stage1 = time.perf_counter()
+    return cat, eop
+
+
+@dataclass
+class _Part:
+    """One set-up's frames on their way through stage 2 (:func:`_solve_part`)."""
+
+    source: object
+    session: Session
+    works: list
+    settings: SolveSettings
+    defects: object
+    cat: object
+    eop: object
+    warnings: list = field(default_factory=list)
+
+
+def _solve_parts(source, full: Session, works_all, settings, dmap, cat, eop, clock):
+    """Solve every set-up of the frames, split further where the axis pixel or the tilt zero
+    jumps.  Returns ``(done, strays)``: ``done`` the ``(session, why it begins, SessionResult or
+    SolveError)`` in time order, ``strays`` the warnings about frames without a pair."""
+    from .frames import sessions_of
+
     index = {id(f): k for k, f in enumerate(full.frames)}
-    todo = [(sess, why) for sess, why in sessions_of(full, max_gap_s=settings.max_gap_s)]
+    todo = list(sessions_of(full, max_gap_s=settings.max_gap_s))
     done: list[tuple[Session, str | None, SessionResult | DzcError]] = []
     strays: list[str] = []
     while todo:
         sess, why = todo.pop(0)
-        works = [works_all[index[id(f)]] for f in sess.frames]
         if not sess.pairs:   # stray frames (a test exposure after a gap): not a session of their own
             strays.append(f"{len(sess.frames)} frame(s) from {sess.frames[0].name} not used: no opposite pair among "
                           f"them{' (after ' + why + ')' if why else ''}")
             continue
+        part = _Part(source, sess, [works_all[index[id(f)]] for f in sess.frames], settings, dmap, cat, eop,
+                     list(sess.warnings))
         try:
-            res, jump = _solve_part(source, sess, works, settings, dmap, cat, eop, t_start, t_stage1)
+            res, jump = _solve_part(part, clock)
         except SolveError as exc:
             done.append((sess, why, exc))
             continue
         if jump is not None:
-            k, reason = jump
-            a = [f for f in sess.frames if f.t_mid < k.t_mid]
-            b = [f for f in sess.frames if f.t_mid >= k.t_mid]
+            first, reason = jump
+            a = [f for f in sess.frames if f.t_mid < first.t_mid]
+            b = [f for f in sess.frames if f.t_mid >= first.t_mid]
             todo[:0] = [(_sub_session(sess, a), why), (_sub_session(sess, b), reason)]
             continue
         done.append((sess, why, res))
     done.sort(key=lambda d: d[0].frames[0].t_mid.jd)
+    return done, strays
+
+
+def _part_results(source, full: Session, done, strays) -> list[SessionResult]:
+    """The solved parts, each told which part it is and what became of the others."""
     results = [d[2] for d in done if isinstance(d[2], SessionResult)]
     if not done:
         raise SolveError("no opposite pair: no two frames of one set-up whose ROTATANG differ by 180 deg (+-2)",
@@ -873,72 +942,83 @@ def _sub_session(sess: Session, frames: list) -> Session:
     return Session(frames=frames, pairs=pairs, warnings=list(sess.warnings))
 
 
-def solve_session(source, **kwargs) -> SessionResult:
-    """Solve a session (a folder of frames, or a list of files) for the plumb line; the keyword
-    arguments are those of :func:`solve_sessions`.
+# --------------------------------------------------------------------------- stage 2 of one part
 
-    Returns a :class:`SessionResult` whose ``to_dict()`` is the JSON of docs/result.md.  Raises a
-    :class:`~dzc.errors.DzcError` (one line: file and cause) when no position can be determined,
-    and when the frames are of more than one set-up (:func:`solve_sessions` solves each).
-    """
-    results = solve_sessions(source, **kwargs)
-    part = results[0].data["part"]
-    if part["of"] > 1:
-        why = next((r.data["part"]["begins"] for r in results if r.data["part"]["begins"]), None)
-        raise SolveError(f"the frames form {part['of']} sessions ({why}): one answer would mix set-ups; solve them "
-                         "separately ('dzc solve' does, and solve_sessions() in Python) or raise --max-gap",
-                         Path(source) if isinstance(source, (str, os.PathLike)) else None)
-    return results[0]
+def _solve_part(part: _Part, clock: tuple[float, float]):
+    """Stage 2 and the result of one set-up's frames.  Returns ``(SessionResult, None)`` or
+    ``(None, (first frame of a new part, why))`` when the axis pixel or the tilt zero jumps."""
+    part.session = _pairs_with_tilt(part)
+    works, settings = part.works, part.settings
+    t_sol = time.perf_counter()
+    plates, pairs, mean = _plates_and_pairs(works, part.session, settings, part.warnings, part.eop)
+    if not pairs:
+        raise _no_pair_error(works, plates, part.session)
+    jump = _axis_jump(pairs, works)
+    if jump is not None:
+        return None, jump
+    check = _tilt_check(pairs, works)
+    if not check.ok:
+        if settings.assume_level_arcsec is None:
+            raise SolveError(f"{check.reason}: not used; give --assume-level ARCSEC to solve without the readings "
+                             "(the axis' tilt counted in σ)", part.session.frames[0].path.parent)
+        part.warnings.append(f"tilt readings not used: {check.reason}")
+        plates, pairs, mean = _plates_and_pairs(works, part.session, settings, [], part.eop, use_tilt=False)
+    assert mean is not None
+    for p, u in zip(pairs, mean.used):
+        p.used = bool(u)
+    timing = (*clock, t_sol, time.perf_counter())
+    return _session_result(part, plates, pairs, mean, check, timing), None
 
 
-solve_sessions.__doc__ += _SOLVE_DOC
-solve_session.__doc__ += _SOLVE_DOC
-
-
-def _empty_plate() -> FramePlate:
-    return FramePlate(None, np.zeros((0, 2)), np.zeros((0, 3)), np.zeros(0), np.zeros(0, np.int64), np.zeros(0, bool), "x")
+def _pairs_with_tilt(part: _Part) -> Session:
+    """The part's session, without the pairs of frames lacking TILTX/TILTY unless a level is
+    assumed (``--assume-level``); refused when no pair is left."""
+    session, works, assume = part.session, part.works, part.settings.assume_level_arcsec
+    has = [w.info.has_tilt for w in works]
+    paired = sorted({k for ij in session.pairs for k in ij})
+    no_tilt = [works[k].info.name for k in paired if not has[k]]
+    if not no_tilt or assume is not None:
+        return session
+    if len(no_tilt) == len(paired):
+        raise SolveError("no TILTX/TILTY in the frames: the plumb line is then uncertain by the instrument's "
+                         "unknown tilt; give --assume-level ARCSEC (the axis' level, σ per axis) to solve with it "
+                         "counted in σ", session.frames[0].path.parent)
+    part.warnings.append(f"no TILTX/TILTY in {len(no_tilt)} frame(s) ({', '.join(no_tilt[:3])}{'…' if len(no_tilt) > 3 else ''}): "
+                         "their pairs are not used (--assume-level ARCSEC uses them, the tilt counted in σ)")
+    session = Session(frames=session.frames, pairs=[(i, j) for i, j in session.pairs if has[i] and has[j]],
+                      warnings=session.warnings)
+    if not session.pairs:
+        raise SolveError("no opposite pair with TILTX/TILTY in both frames; give --assume-level ARCSEC to solve "
+                         "without them", session.frames[0].path.parent)
+    return session
 
 
 def _plates_and_pairs(works: list[FrameWork], session: Session, settings: SolveSettings, warnings: list[str], eop,
                       use_tilt: bool = True):
     """Stage 2: plate solutions (refraction iterated about the plumb line), filling, the pairs and
     their robust mean.  ``use_tilt``: whether the pairs are tilt-corrected (where both frames have readings).
-    Returns ``(plates, pair_rows, pairs_ij, mean)``; ``pair_rows`` empty when no pair could be solved."""
-    zs = [w.approx_zenith for w in works if w.status == "ok" and w.approx_zenith is not None]
-    if zs:
-        zenith = unit_mean(zs)
-    else:
-        lat0, lon0 = _approx_position(session.frames[0], settings)
-        zenith = unit_from_lonlat_deg(lon0, lat0)
+    Returns ``(plates, pairs, mean)``; ``pairs`` empty (and ``mean`` None) when no pair could be solved."""
+    zenith = _start_zenith(works, session, settings)
     plates: list[FramePlate | None] = [None] * len(works)
-    pair_rows: list[dict] = []
-    pairs_ij: list[tuple[int, int]] = []
+    pairs: list[PairSolution] = []
     extras: dict[int, dict] = {}
     mean = None
     fill_notes: list[str] = []
     for it in range(max(1, settings.refraction_iterations) + 1):
         if it == 0:   # refraction about each frame's approximate zenith: the workers' first plates
             plates = [(w.plate0 if w.plate0 is not None else _fit(w, w.approx_zenith, settings.plate_model))
-                      if w.status == "ok" else None for w in works]
+                      if w.outcome.ok else None for w in works]
         else:
-            plates = [(_fit(w, zenith, settings.plate_model, extras.get(k)) if w.status == "ok" else None) for k, w in enumerate(works)]
+            plates = [(_fit(w, zenith, settings.plate_model, extras.get(k)) if w.outcome.ok else None)
+                      for k, w in enumerate(works)]
         if it == 0 and settings.fill:
-            fplates = [p if p is not None else _empty_plate() for p in plates]
-            extras = _fill_extras(works, fplates, session, fill_notes, settings.fill_method, eop)
+            extras = _fill_extras(works, plates, session, fill_notes, settings.fill_method, eop)
             for k in extras:   # refit the filled frames only
                 plates[k] = _fit(works[k], works[k].approx_zenith, settings.plate_model, extras[k])
-        pair_rows, pairs_ij = [], []
-        for i, j in session.pairs:
-            pi, pj = plates[i], plates[j]
-            if pi is None or pj is None or pi.plate is None or pj.plate is None:
-                continue
-            pair_rows.append(_pair_solution(works[i], works[j], pi, pj, use_tilt))
-            pairs_ij.append((i, j))
-        if not pair_rows:
+        pairs = _solve_pairs(works, plates, session, use_tilt)
+        if not pairs:
             break
-        floor = float(np.median([math.hypot(r["formal_sigma_latitude_arcsec"], r["formal_sigma_longitude_arcsec"]) for r in pair_rows]))
-        mean = session_mean([r["astronomical_latitude_deg"] for r in pair_rows], [r["astronomical_longitude_deg"] for r in pair_rows],
-                            floor_arcsec=max(floor, 0.5 * settings.prior_pair_sigma_arcsec / math.sqrt(2)))
+        mean = _pairs_mean(pairs, settings)
         new_zenith = unit_from_lonlat_deg(mean.lon_deg, mean.lat_deg)
         moved = np.linalg.norm(np.cross(new_zenith, zenith)) * ARCSEC_PER_RAD
         zenith = new_zenith
@@ -947,7 +1027,34 @@ def _plates_and_pairs(works: list[FrameWork], session: Session, settings: SolveS
         if moved * REFRACTION_CONSTANT_MAX_RAD < 1e-4:
             break
     warnings += fill_notes
-    return plates, pair_rows, pairs_ij, mean
+    return plates, pairs, mean
+
+
+def _start_zenith(works: list[FrameWork], session: Session, settings: SolveSettings) -> np.ndarray:
+    """The first vertical of the refraction: the mean of the frames' approximate zeniths."""
+    zs = [w.approx_zenith for w in works if w.outcome.ok and w.approx_zenith is not None]
+    if zs:
+        return unit_mean(zs)
+    lat0, lon0 = _approx_position(session.frames[0], settings)
+    return unit_from_lonlat_deg(lon0, lat0)
+
+
+def _solve_pairs(works, plates, session: Session, use_tilt: bool) -> list[PairSolution]:
+    """The opposite pairs whose two frames have a plate solution."""
+    out = []
+    for i, j in session.pairs:
+        pi, pj = plates[i], plates[j]
+        if pi is None or pj is None or pi.plate is None or pj.plate is None:
+            continue
+        out.append(_pair_solution(works[i], works[j], pi, pj, (i, j), use_tilt))
+    return out
+
+
+def _pairs_mean(pairs: list[PairSolution], settings: SolveSettings):
+    """The pairs' robust mean (dzc.zenith.session_mean), its σ floor from their formal σ."""
+    floor = float(np.median([math.hypot(p.formal_sigma_latitude_arcsec, p.formal_sigma_longitude_arcsec) for p in pairs]))
+    return session_mean([p.astronomical_latitude_deg for p in pairs], [p.astronomical_longitude_deg for p in pairs],
+                        floor_arcsec=max(floor, 0.5 * settings.prior_pair_sigma_arcsec / math.sqrt(2)))
 
 
 def unit_mean(vs) -> np.ndarray:
@@ -955,10 +1062,15 @@ def unit_mean(vs) -> np.ndarray:
     return v / np.linalg.norm(v)
 
 
+def _frame_outcome(w: FrameWork, fp: FramePlate | None) -> FrameOutcome:
+    """A frame's fate: dropped in stage 1, or its plate solution's."""
+    if not w.outcome.ok:
+        return w.outcome
+    return fp.outcome if fp is not None else FrameOutcome.dropped("")
+
+
 def _no_pair_error(works, plates, session) -> SolveError:
-    bad = [(w.info.name, w.status if w.status != "ok" else (plates[k].status if plates[k] else "dropped"))
-           for k, w in enumerate(works)]
-    bad = [(nm, st[9:] if st.startswith("dropped: ") else st) for nm, st in bad if st != "ok"]
+    bad = [(w.info.name, o.reason) for w, fp in zip(works, plates) if not (o := _frame_outcome(w, fp)).ok]
     where = session.frames[0].path.parent
     skipped = getattr(session, "skipped", [])
     also = (f"; {len(skipped)} more skipped while reading, e.g. {Path(skipped[0][0]).name}: {skipped[0][1]}"
@@ -969,30 +1081,31 @@ def _no_pair_error(works, plates, session) -> SolveError:
     return SolveError(f"no opposite pair could be solved{also}", where)
 
 
-def _pair_arrays(rows: list[dict]):
-    """The used pairs' values for the uncertainty and the tilt check: axis directions and tilts as
+def _pair_arrays(pairs: list[PairSolution]):
+    """The pairs' values for the uncertainty and the tilt check: axis directions and tilts as
     tangent coordinates (east, north; rad) about their mean, M, axis pixels, tilt half-sums."""
-    a = unit_mean([r["_a"] for r in rows])
-    A = gnomonic(np.array([r["_a"] for r in rows]), a)[0]
+    a = unit_mean([p.axis_dir for p in pairs])
+    A = gnomonic(np.array([p.axis_dir for p in pairs]), a)[0]
     _, e, n = tangent_basis(a)
-    T = np.array([[r["_t"] @ e, r["_t"] @ n] if r["_t"] is not None else [0.0, 0.0] for r in rows])
-    V = np.array([[r["_v"] @ e, r["_v"] @ n] if r["_v"] is not None else [0.0, 0.0] for r in rows])
-    M = [r["_M"] for r in rows]
-    P = np.array([r["_p"] for r in rows])
+    T = np.array([[p.tilt @ e, p.tilt @ n] if p.tilt is not None else [0.0, 0.0] for p in pairs])
+    V = np.array([[p.tilt_half_sum @ e, p.tilt_half_sum @ n] if p.tilt_half_sum is not None else [0.0, 0.0]
+                  for p in pairs])
+    M = [p.jac for p in pairs]
+    P = np.array([p.axis_pixel for p in pairs])
     return A, T, M, P, V
 
 
-def _uncertainty(rows: list[dict], mean, settings: SolveSettings, systematic_arcsec: float):
-    """The honest σ (dzc.zenith.honest_sigma) of the mean of the used pairs ``rows``."""
-    lat = np.array([r["astronomical_latitude_deg"] for r in rows])
-    lon = np.array([r["astronomical_longitude_deg"] for r in rows])
+def _uncertainty(pairs: list[PairSolution], mean, settings: SolveSettings, systematic_arcsec: float):
+    """The honest σ (dzc.zenith.honest_sigma) of the mean of the used pairs ``pairs``."""
+    lat = np.array([p.astronomical_latitude_deg for p in pairs])
+    lon = np.array([p.astronomical_longitude_deg for p in pairs])
     c = math.cos(math.radians(mean.lat_deg))
     between = np.c_[(lat - mean.lat_deg) * 3600.0, wrap_deg(lon - mean.lon_deg) * 3600.0 * c]
-    formal = np.array([[r["formal_sigma_latitude_arcsec"], r["formal_sigma_longitude_arcsec"]] for r in rows])
+    formal = np.array([[p.formal_sigma_latitude_arcsec, p.formal_sigma_longitude_arcsec] for p in pairs])
     within = None
-    if len(rows) > 1:
-        _, _, M, P, V = _pair_arrays(rows)
-        used_t = np.array([r["_t_used"] for r in rows])
+    if len(pairs) > 1:
+        _, _, M, P, V = _pair_arrays(pairs)
+        used_t = np.array([p.tilt_available for p in pairs])
         V = V * used_t[:, None]
         w_en = within_pair_residuals(M, P, list(V)) * ARCSEC_PER_RAD
         within = w_en[:, ::-1]       # (north, east)
@@ -1000,16 +1113,16 @@ def _uncertainty(rows: list[dict], mean, settings: SolveSettings, systematic_arc
                         systematic_arcsec=(systematic_arcsec, systematic_arcsec))
 
 
-def _tilt_check(rows: list[dict], works, pairs_ij):
+def _tilt_check(pairs: list[PairSolution], works):
     from .zenith import TiltCheck
 
-    rows_t = [r for r in rows if r["_t"] is not None]
-    frames = sorted({k for ij, r in zip(pairs_ij, rows) if r["_t"] is not None for k in ij})
+    with_t = [p for p in pairs if p.tilt is not None]
+    frames = sorted({k for p in with_t for k in p.ij})
     tilts = [(works[k].info.tilt_x_arcsec, works[k].info.tilt_y_arcsec) for k in frames]
-    if not rows_t:
+    if not with_t:
         return TiltCheck(None, None, True, "no readings")
-    A, T, M, P, V = _pair_arrays(rows_t)
-    g, sg, dof = tilt_gain(A, T, M, P, V) if len(rows_t) >= 2 else (None, None, 0)
+    A, T, M, P, V = _pair_arrays(with_t)
+    g, sg, dof = tilt_gain(A, T, M, P, V) if len(with_t) >= 2 else (None, None, 0)
     return check_tilt_readings(tilts, g, sg, dof)
 
 
@@ -1030,106 +1143,68 @@ def _change_point(P: np.ndarray, min_step: float):
     return best[0], best[1]
 
 
-def _axis_jump(rows: list[dict], pairs_ij, works):
+def _axis_jump(pairs: list[PairSolution], works):
     """Where the set-up changes within the pairs (time order): the rotation axis' pixel jumps (the
     camera moved in its mount) or the tiltmeter's zero offset jumps (half the sum of a pair's
     readings; the meter was re-mounted or re-zeroed).  ``(first frame of the new part, why)`` or None."""
-    if len(rows) < 4:
+    if len(pairs) < 4:
         return None
-    order = np.argsort([works[i].info.t_mid.jd for i, _ in pairs_ij])
-    P = np.array([r["_p"] for r in rows])[order]
+    order = np.argsort([works[p.ij[0]].info.t_mid.jd for p in pairs])
+    P = np.array([p.axis_pixel for p in pairs])[order]
     cp = _change_point(P, AXIS_JUMP_PX)
     if cp is not None:
-        first = works[pairs_ij[order[cp[1]]][0]].info      # the new part begins with the first pair after the jump
+        first = works[pairs[order[cp[1]]].ij[0]].info      # the new part begins with the first pair after the jump
         return first, f"the rotation axis' pixel jumps by {cp[0]:.1f} px at {first.name} (the camera moved in its mount)"
-    infos = [(works[i].info, works[j].info) for i, j in pairs_ij]
+    infos = [(works[p.ij[0]].info, works[p.ij[1]].info) for p in pairs]
     if all(a.has_tilt and b.has_tilt for a, b in infos):
         Z = np.array([[(a.tilt_x_arcsec + b.tilt_x_arcsec) / 2, (a.tilt_y_arcsec + b.tilt_y_arcsec) / 2]
                       for a, b in infos])[order]
         cp = _change_point(Z, TILT_ZERO_JUMP_ARCSEC)
         if cp is not None:
-            first = works[pairs_ij[order[cp[1]]][0]].info
+            first = works[pairs[order[cp[1]]].ij[0]].info
             return first, f"the tiltmeter's zero offset jumps by {cp[0]:.1f}\" at {first.name} (re-mounted or re-zeroed)"
     return None
 
 
-def _cycles(rows: list[dict], used: np.ndarray, settings: SolveSettings, systematic: float) -> list[dict]:
+def _cycles(pairs: list[PairSolution], settings: SolveSettings, systematic: float) -> list[dict]:
     """The per-cycle time series of a long occupation: consecutive groups of CYCLE_PAIRS pairs."""
     from astropy.time import Time
 
     out = []
-    for c0 in range(0, len(rows), CYCLE_PAIRS):
-        grp = [r for r, u in zip(rows[c0:c0 + CYCLE_PAIRS], used[c0:c0 + CYCLE_PAIRS]) if u]
+    for c0 in range(0, len(pairs), CYCLE_PAIRS):
+        grp = [p for p in pairs[c0:c0 + CYCLE_PAIRS] if p.used]
         if not grp:
             continue
-        m = session_mean([r["astronomical_latitude_deg"] for r in grp], [r["astronomical_longitude_deg"] for r in grp],
+        m = session_mean([p.astronomical_latitude_deg for p in grp], [p.astronomical_longitude_deg for p in grp],
                          outlier_alpha=0.0)
         unc = _uncertainty(grp, m, settings, systematic)
-        ep = Time([r["epoch_utc"] for r in grp], scale="utc")
+        ep = Time([p.epoch_utc for p in grp], scale="utc")
         out.append({"index": len(out) + 1, "epoch_utc": Time(np.mean(ep.jd), format="jd", scale="utc").isot,
-                    "pairs_used": len(grp), "first_frame": grp[0]["frames"][0], "last_frame": grp[-1]["frames"][1],
+                    "pairs_used": len(grp), "first_frame": grp[0].frames[0], "last_frame": grp[-1].frames[1],
                     "astronomical_latitude_deg": m.lat_deg, "astronomical_longitude_deg": m.lon_deg,
                     "sigma_latitude_arcsec": unc.sigma_lat_arcsec, "sigma_longitude_arcsec": unc.sigma_lon_arcsec})
     return out
 
 
-def _solve_part(source, session: Session, works: list[FrameWork], settings: SolveSettings, defects, cat, eop,
-                t_start: float, t_stage1: float):
-    """Stage 2 and the result of one set-up's frames.  Returns ``(SessionResult, None)`` or
-    ``(None, (first frame of a new part, why))`` when the axis pixel jumps."""
-    warnings = list(session.warnings)
+# --------------------------------------------------------------------------- the result of one part
+
+def _session_sigma(pairs: list[PairSolution], mean, settings: SolveSettings, warnings: list[str]):
+    """The honest σ of the session mean and the systematic part of it (an assumed level counts
+    when a pair that is used lacks the tilt correction; an uncorrected pair rejected as an
+    outlier does not make the others' σ larger): ``(Uncertainty, systematic arcsec)``."""
     assume = settings.assume_level_arcsec
-    has = [w.info.has_tilt for w in works]
-    paired = sorted({k for ij in session.pairs for k in ij})
-    no_tilt = [works[k].info.name for k in paired if not has[k]]
-    tilt_note = None
-    if no_tilt and assume is None:
-        if len(no_tilt) == len(paired):
-            raise SolveError("no TILTX/TILTY in the frames: the plumb line is then uncertain by the instrument's "
-                             "unknown tilt; give --assume-level ARCSEC (the axis' level, σ per axis) to solve with it "
-                             "counted in σ", session.frames[0].path.parent)
-        warnings.append(f"no TILTX/TILTY in {len(no_tilt)} frame(s) ({', '.join(no_tilt[:3])}{'…' if len(no_tilt) > 3 else ''}): "
-                        "their pairs are not used (--assume-level ARCSEC uses them, the tilt counted in σ)")
-    drop_untilted = bool(no_tilt) and assume is None
-    pairs_all = session.pairs
-    if drop_untilted:
-        session = Session(frames=session.frames, pairs=[(i, j) for i, j in pairs_all if has[i] and has[j]],
-                          warnings=session.warnings)
-        if not session.pairs:
-            raise SolveError("no opposite pair with TILTX/TILTY in both frames; give --assume-level ARCSEC to solve "
-                             "without them", session.frames[0].path.parent)
-    t_sol = time.perf_counter()
-    plates, pair_rows, pairs_ij, mean = _plates_and_pairs(works, session, settings, warnings, eop)
-    if not pair_rows:
-        raise _no_pair_error(works, plates, session)
-    jump = _axis_jump(pair_rows, pairs_ij, works)
-    if jump is not None:
-        return None, jump
-    check = _tilt_check(pair_rows, works, pairs_ij)
-    if not check.ok:
-        if assume is None:
-            raise SolveError(f"{check.reason}: not used; give --assume-level ARCSEC to solve without the readings "
-                             "(the axis' tilt counted in σ)", session.frames[0].path.parent)
-        tilt_note = f"tilt readings not used: {check.reason}"
-        warnings.append(tilt_note)
-        plates, pair_rows, pairs_ij, mean = _plates_and_pairs(works, session, settings, [], eop, use_tilt=False)
-    assert mean is not None
-    uncorrected = [r for r in pair_rows if not r["tilt_available"]]
-    t_stage2 = time.perf_counter()
-    used = mean.used
-    rows_used = [r for r, u in zip(pair_rows, used) if u]
-    # the assumed level counts in σ when a pair that is used lacks the tilt correction (an
-    # uncorrected pair rejected as an outlier does not make the others' σ larger)
-    uncorrected_used = [r for r in rows_used if not r["tilt_available"]]
+    uncorrected = [p for p in pairs if not p.tilt_available]
+    used = [p for p in pairs if p.used]
+    uncorrected_used = [p for p in used if not p.tilt_available]
     systematic = float(assume) if (uncorrected_used and assume is not None) else 0.0
     if uncorrected and assume is not None:
         if uncorrected_used:
-            warnings.append(f"{len(uncorrected_used)} of {len(rows_used)} pairs used are not tilt-corrected: σ "
+            warnings.append(f"{len(uncorrected_used)} of {len(used)} pairs used are not tilt-corrected: σ "
                             f"includes the assumed level of {assume:g}\" per axis")
         else:
-            warnings.append(f"{len(uncorrected)} of {len(pair_rows)} pairs are not tilt-corrected and were rejected "
+            warnings.append(f"{len(uncorrected)} of {len(pairs)} pairs are not tilt-corrected and were rejected "
                             "as outliers: σ does not include the assumed level")
-    unc = _uncertainty(rows_used, mean, settings, systematic)
+    unc = _uncertainty(used, mean, settings, systematic)
     n_used = mean.n_used
     if n_used < 3:
         warnings.append(f"only {n_used} opposite pair{'s' if n_used > 1 else ''}: σ rests mostly on the a-priori "
@@ -1137,81 +1212,95 @@ def _solve_part(source, session: Session, works: list[FrameWork], settings: Solv
     if not unc.pooled and unc.anisotropy_p is not None:
         warnings.append(f"the pairs scatter differently in latitude and longitude (F-test p = {unc.anisotropy_p:.3f}): "
                         "σ per axis (timing errors show in longitude only)")
-    joint = _joint(plates, works, pair_rows, mean, warnings, use_tilt=check.ok)
+    return unc, systematic
+
+
+def _session_result(part: _Part, plates, pairs: list[PairSolution], mean, check, timing) -> SessionResult:
+    """Σ, the joint adjustment, ξ/η, the cycles and the warnings of a solved part → its result."""
+    works, settings, warnings = part.works, part.settings, part.warnings
+    unc, systematic = _session_sigma(pairs, mean, settings, warnings)
+    joint = _joint(plates, works, pairs, mean, warnings, use_tilt=check.ok)
     ok_frames = [k for k, p in enumerate(plates) if p is not None and p.plate is not None]
-    site = _mean_site([works[k].info for k in ok_frames] or [session.frames[0]])
+    site = _mean_site([works[k].info for k in ok_frames] or [part.session.frames[0]])
     xi, eta = deflection_arcsec(mean.lat_deg, mean.lon_deg, site[0], site[1])
     xi, eta = _plausible(xi, eta, mean, works, settings, warnings)
-    n_blind = sum(1 for w in works if w.status == "ok" and (w.ident.get("blind") or {}).get("ok"))
+    n_blind = sum(1 for w in works if w.outcome.ok and (w.ident.get("blind") or {}).get("ok"))
     if n_blind:
         warnings.append(f"{n_blind} of {len(works)} frames identified without a prior (blind identification): "
                         "the local identification about the header position failed")
-    cycles = _cycles(pair_rows, used, settings, systematic) if len(pair_rows) > CYCLE_PAIRS else []
-    for r, u in zip(pair_rows, used):
-        r["used"] = bool(u)
-        for k in [k for k in r if k.startswith("_")]:
-            r.pop(k)
-    bad_pairs = [f"{r['frames'][0]}+{r['frames'][1]}" for r in pair_rows if not r["used"]]
+    cycles = _cycles(pairs, settings, systematic) if len(pairs) > CYCLE_PAIRS else []
+    bad_pairs = [f"{p.frames[0]}+{p.frames[1]}" for p in pairs if not p.used]
     if bad_pairs:
         warnings.append(f"pairs rejected as outliers: {', '.join(bad_pairs)}")
-    meteo_sources = sorted({_atmosphere(f)[1] for f in session.frames})
-    eop_info = eop.at(session.frames[0].t_mid)
+    eop_info = part.eop.at(part.session.frames[0].t_mid)
     if getattr(eop_info, "predicted", False):
         warnings.append("UT1 and polar motion are IERS predictions for these epochs: reprocess when final values exist")
     frames_out = [_frame_dict(w, plates[k]) for k, w in enumerate(works)]
-    dropped = [f"{w.info.name} ({w.status[9:] if w.status.startswith('dropped: ') else w.status})" for w in works if w.status != "ok"]
+    dropped = [f"{w.info.name} ({w.outcome.reason})" for w in works if not w.outcome.ok]
     if dropped:
         warnings.append(f"frames dropped: {'; '.join(dropped)}")
+    data = {**_result_head(part, [works[k].info.t_mid for k in ok_frames]),
+            **_position(mean, unc, site, xi, eta),
+            "pairs_used": mean.n_used, "frames_used": len(ok_frames),
+            "frames_dropped": len(works) - len(ok_frames) + len(part.session.skipped),
+            "frames_skipped": [{"file": Path(f).name, "reason": why} for f, why in part.session.skipped],
+            "tilt": _tilt_summary(pairs, settings, check), "joint": joint,
+            "pairs": [p.to_dict() for p in pairs], "cycles": cycles, "frames": frames_out,
+            **_provenance(part, eop_info), "timing_s": _timing(works, timing)}
+    return SessionResult(data=data, works=works, plates=plates, defect_map=part.defects, pairs=pairs)
+
+
+def _result_head(part: _Part, used_times) -> dict:
     from astropy.time import Time
 
-    used_times = [works[k].info.t_mid for k in ok_frames]
+    source = part.source
     epoch = Time(np.mean([t.jd for t in used_times]), format="jd", scale="utc").isot if used_times else None
-    calib = _calibration(settings)
-    data = {
-        "software_version": __version__,
-        "created_utc": Time.now().utc.isot[:19] + "Z",
-        "session": str(Path(source) if isinstance(source, (str, os.PathLike)) else session.frames[0].path.parent),
-        "pixel_origin": 0,
-        "epoch_utc": epoch,
-        "astronomical_latitude_deg": mean.lat_deg,
-        "astronomical_longitude_deg": mean.lon_deg,
-        "sigma_latitude_arcsec": unc.sigma_lat_arcsec,
-        "sigma_longitude_arcsec": unc.sigma_lon_arcsec,
-        "sigma_arcsec": unc.sigma_arcsec,
-        "uncertainty": unc.to_dict(),
-        "scatter_sigma_latitude_arcsec": mean.sigma_lat_arcsec,
-        "scatter_sigma_longitude_arcsec": mean.sigma_lon_arcsec,
-        "pair_std_latitude_arcsec": mean.std_lat_arcsec,
-        "pair_std_longitude_arcsec": mean.std_lon_arcsec,
-        "formal_sigma_latitude_arcsec": unc.formal_lat_arcsec,
-        "formal_sigma_longitude_arcsec": unc.formal_lon_arcsec,
-        "geodetic_latitude_deg": site[0],
-        "geodetic_longitude_deg": site[1],
-        "geodetic_height_m": site[2],
-        "xi_arcsec": xi,
-        "eta_arcsec": eta,
-        "pairs_used": n_used,
-        "frames_used": len(ok_frames),
-        "frames_dropped": len(works) - len(ok_frames) + len(session.skipped),
-        "frames_skipped": [{"file": Path(f).name, "reason": why} for f, why in session.skipped],
-        "tilt": {"source": "header" if not uncorrected else ("header and assumed level" if len(uncorrected) < len(pair_rows) else "assumed level"),
-                 "assume_level_arcsec": assume, "pairs_corrected": len(pair_rows) - len(uncorrected),
-                 "check": check.to_dict()},
-        "joint": joint,
-        "pairs": pair_rows,
-        "cycles": cycles,
-        "frames": frames_out,
-        "defects": defects.summary() if defects is not None else {"source": "off"},
+    return {"software_version": __version__, "created_utc": Time.now().utc.isot[:19] + "Z",
+            "session": str(Path(source) if isinstance(source, (str, os.PathLike)) else part.session.frames[0].path.parent),
+            "pixel_origin": 0, "epoch_utc": epoch}
+
+
+def _position(mean, unc, site, xi, eta) -> dict:
+    """The result's Φ, Λ, their σ's and the deflection of the vertical (docs/result.md)."""
+    return {
+        "astronomical_latitude_deg": mean.lat_deg, "astronomical_longitude_deg": mean.lon_deg,
+        "sigma_latitude_arcsec": unc.sigma_lat_arcsec, "sigma_longitude_arcsec": unc.sigma_lon_arcsec,
+        "sigma_arcsec": unc.sigma_arcsec, "uncertainty": unc.to_dict(),
+        "scatter_sigma_latitude_arcsec": mean.sigma_lat_arcsec, "scatter_sigma_longitude_arcsec": mean.sigma_lon_arcsec,
+        "pair_std_latitude_arcsec": mean.std_lat_arcsec, "pair_std_longitude_arcsec": mean.std_lon_arcsec,
+        "formal_sigma_latitude_arcsec": unc.formal_lat_arcsec, "formal_sigma_longitude_arcsec": unc.formal_lon_arcsec,
+        "geodetic_latitude_deg": site[0], "geodetic_longitude_deg": site[1], "geodetic_height_m": site[2],
+        "xi_arcsec": xi, "eta_arcsec": eta,
+    }
+
+
+def _tilt_summary(pairs: list[PairSolution], settings: SolveSettings, check) -> dict:
+    n_unc = sum(1 for p in pairs if not p.tilt_available)
+    source = "header" if not n_unc else ("header and assumed level" if n_unc < len(pairs) else "assumed level")
+    return {"source": source, "assume_level_arcsec": settings.assume_level_arcsec,
+            "pairs_corrected": len(pairs) - n_unc, "check": check.to_dict()}
+
+
+def _provenance(part: _Part, eop_info) -> dict:
+    """Defects, calibration, warnings, catalogue, EOP, meteo and settings of the result."""
+    calib = _calibration(part.settings)
+    meteo_sources = sorted({_atmosphere(f)[1] for f in part.session.frames})
+    return {
+        "defects": part.defects.summary() if part.defects is not None else {"source": "off"},
         "calibration": calib.to_dict() if calib is not None else None,
-        "warnings": warnings,
-        "catalog": {k: v for k, v in cat.describe().items() if isinstance(v, (str, int, float, bool)) or v is None},
+        "warnings": part.warnings,
+        "catalog": {k: v for k, v in part.cat.describe().items() if isinstance(v, (str, int, float, bool)) or v is None},
         "eop": {"source": getattr(eop_info, "source", "astropy-iers-data"), "predicted": bool(getattr(eop_info, "predicted", False))},
         "meteo": {"source": "; ".join(meteo_sources)},
-        "settings": settings.to_dict(),
-        "timing_s": {"total": time.perf_counter() - t_start, "frames": t_stage1 - t_start, "solution": t_stage2 - t_sol,
-                     "per_frame": {k: float(np.sum([w.timing_s.get(k, 0.0) for w in works])) for k in ("read", "extract", "catalog", "identify", "plate")}},
+        "settings": part.settings.to_dict(),
     }
-    return SessionResult(data=data, works=works, plates=plates, defect_map=defects), None
+
+
+def _timing(works, timing) -> dict:
+    t_start, t_stage1, t_sol, t_stage2 = timing
+    return {"total": time.perf_counter() - t_start, "frames": t_stage1 - t_start, "solution": t_stage2 - t_sol,
+            "per_frame": {k: float(np.sum([w.timing_s.get(k, 0.0) for w in works]))
+                          for k in ("read", "extract", "catalog", "identify", "plate")}}
 
 
 def _mean_site(infos) -> tuple[float, float, float]:
@@ -1221,7 +1310,7 @@ def _mean_site(infos) -> tuple[float, float, float]:
     return lat, lon, float(np.mean([f.site_height_m for f in infos]))
 
 
-def _joint(plates, works, pair_rows, mean, warnings, use_tilt: bool = True) -> dict | None:
+def _joint(plates, works, pairs: list[PairSolution], mean, warnings, use_tilt: bool = True) -> dict | None:
     """The joint adjustment of all frames (a check on the pairs' mean); the tilt readings only
     when they are used (``use_tilt``)."""
     ok_frames = [k for k, p in enumerate(plates) if p is not None and p.plate is not None]
@@ -1231,8 +1320,8 @@ def _joint(plates, works, pair_rows, mean, warnings, use_tilt: bool = True) -> d
     tilts = [((works[k].info.tilt_x_arcsec, works[k].info.tilt_y_arcsec) if works[k].info.has_tilt and use_tilt else None)
              for k in ok_frames]
     try:
-        j = joint_adjustment(maps, (pair_rows[0]["axis_x_px"], pair_rows[0]["axis_y_px"]), tilts_arcsec=tilts if all(tilts) else None)
-    except Exception as exc:  # the pair solution stands on its own
+        j = joint_adjustment(maps, (pairs[0].axis_x_px, pairs[0].axis_y_px), tilts_arcsec=tilts if all(tilts) else None)
+    except (ValueError, ArithmeticError, np.linalg.LinAlgError, DzcError) as exc:  # the pair solution stands on its own
         warnings.append(f"joint adjustment failed: {exc}")
         return None
     d_lat = (j.lat_deg - mean.lat_deg) * 3600.0
@@ -1270,7 +1359,7 @@ def _frame_dict(w: FrameWork, fp: FramePlate | None) -> dict:
     from .extract import FLAG_SUSPECT
 
     info = w.info
-    status = w.status if w.status != "ok" else (fp.status if fp is not None else "dropped")
+    status = str(_frame_outcome(w, fp))
     n_filled = int(fp.filled.sum()) if fp is not None else 0
     d = {
         "file": info.name, "t_mid_utc": info.t_mid.isot, "rotation_deg": info.rotation_deg,

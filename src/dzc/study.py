@@ -25,7 +25,7 @@ def approx_position_study(source, *, max_offset_deg: float = 5.0, step_deg: floa
     from .catalog import Catalog
     from .extract import extract
     from .fov import field_of_view
-    from .solve import FrameWork, SolveSettings, _eop, identify_frame
+    from .solve import FrameWork, SolveSettings, earth_orientation, identify_frame
 
     if not (max_offset_deg > 0 and step_deg > 0 and max_offset_deg / step_deg <= 400):
         raise SolveError(f"study needs 0 < step ({step_deg:g}) and at most 400 steps up to the max offset ({max_offset_deg:g})")
@@ -37,7 +37,7 @@ def approx_position_study(source, *, max_offset_deg: float = 5.0, step_deg: floa
     stars = extract(read_frame_data(info.path, info))
     cat = Catalog.open(catalog)
     settings = SolveSettings(catalog=catalog, blind=False)   # the local identification alone (paper 000)
-    eop = _eop(settings)
+    eop = earth_orientation(settings)
     fov = field_of_view(pixels_x=info.naxis1, pixels_y=info.naxis2, pixel_size_x_um=info.pixel_size_x_um,
                         pixel_size_y_um=info.pixel_size_y_um, focal_length_mm=info.focal_length_mm, latitude_deg=lat0)
     n = int(round(max_offset_deg / step_deg))

@@ -22,7 +22,6 @@ result file is only ever replaced as a whole, so an interrupt never leaves half 
 """
 from __future__ import annotations
 
-import json
 import logging
 import math
 import os
@@ -193,34 +192,6 @@ class FrameWatcher:
         return ready
 
 
-def _strict_json(o: Any) -> Any:
-    """NaN/inf → None and numpy scalars/arrays → Python, recursively (strict JSON, as dzc solve)."""
-    import numpy as np
-
-    if isinstance(o, dict):
-        return {str(k): _strict_json(v) for k, v in o.items()}
-    if isinstance(o, (list, tuple)):
-        return [_strict_json(v) for v in o]
-    if isinstance(o, np.ndarray):
-        return _strict_json(o.tolist())
-    if isinstance(o, (bool, np.bool_)):
-        return bool(o)
-    if isinstance(o, (int, np.integer)):
-        return int(o)
-    if isinstance(o, (float, np.floating)):
-        return float(o) if math.isfinite(o) else None
-    return o
-
-
-def _atomic_write_json(obj: dict, path: Path) -> None:
-    from ._io import atomic_open
-
-    obj = _strict_json(obj)
-    with atomic_open(path, "w", mkdir=True, encoding="utf-8") as fh:
-        json.dump(obj, fh, indent=1, ensure_ascii=False, allow_nan=False, default=str)
-        fh.write("\n")
-
-
 def _result_dict(result: Any) -> dict:
     if isinstance(result, dict):
         return result
@@ -248,19 +219,23 @@ def _sigma(res: dict) -> float:
     return max(vals) if vals else math.inf
 
 
-def watch(directory: str | os.PathLike, *, out: str | os.PathLike | None = None,
+def watch(directory: str | os.PathLike, settings=None, *, out: str | os.PathLike | None = None,
           target_sigma_arcsec: float = 0.1, idle_s: float | None = None, poll_s: float = 1.0,
-          catalog: Any = None, plate_model: str = "affine", fill: bool = True,
           stop: Any = None, on_update: Callable[[WatchUpdate], None] | None = None,
           on_frame: Callable[[Path, int, int], None] | None = None,
           solve: Callable[..., Any] | None = None, max_frames: int | None = None,
-          solve_kwargs: dict | None = None, learn_defects: bool | None = None) -> WatchSummary:
+          solve_kwargs: dict | None = None, learn_defects: bool | None = None, **overrides) -> WatchSummary:
     """Watch ``directory`` for frames and keep the station's solution up to date.
 
     Parameters
     ----------
     directory:
         The folder the capture program writes frames into (it must exist).
+    settings:
+        The :class:`dzc.solve.SolveSettings` of the solutions (default: its defaults with the
+        instrument's cached defect map, ``defects="cache"``: the per-frame work is then never
+        redone as frames arrive; docs/extract.md).  Further keyword arguments are settings
+        fields replacing those (``catalog=…``, ``plate_model=…``, ``fill=…``).
     out:
         The result file, rewritten atomically after each new opposite pair (default
         ``directory/result.json``).
@@ -275,8 +250,6 @@ def watch(directory: str | os.PathLike, *, out: str | os.PathLike | None = None,
     poll_s:
         Seconds between two looks at the folder.  A frame is taken at the second poll
         that finds it unchanged.
-    catalog, plate_model, fill:
-        Passed to :func:`dzc.solve.solve_session`.
     stop:
         A :class:`threading.Event`; setting it stops the watch at the next poll.
     on_update:
@@ -285,13 +258,12 @@ def watch(directory: str | os.PathLike, *, out: str | os.PathLike | None = None,
         Called as ``on_frame(path, n_frames, n_pairs)`` for each frame taken.
     solve:
         The solver (default: :func:`dzc.solve.solve_sessions`, its last set-up); called as
-        ``solve(paths, catalog=..., plate_model=..., fill=..., cache=cache)``.
+        ``solve(paths, settings=settings, cache=cache, **solve_kwargs)`` (and ``defect_map=``
+        once the first solution gave one).
     max_frames:
         Stop after this many frames were taken (for tests and replays).
     solve_kwargs:
-        Further keyword arguments for the solver (``eop_file=…``, ``workers=…``, ``dark=…``).
-        The live solutions use the instrument's cached defect map (``defects="cache"``: the
-        per-frame work is then never redone as frames arrive; docs/extract.md).
+        Further keyword arguments for the solver (``workers=…``).
     learn_defects:
         At the end, build this session's defect map and keep it as the instrument's for the
         next night (default: True with the default solver, at least 5 frames).
@@ -299,7 +271,7 @@ def watch(directory: str | os.PathLike, *, out: str | os.PathLike | None = None,
     Returns a :class:`WatchSummary`.  Solutions that fail (a :class:`DzcError`) are logged
     and the watch goes on; an existing result file is then left as it was.
     """
-    from .frames import find_opposite_pairs, read_frame_info
+    from .solve import SolveSettings
 
     directory = Path(directory)
     if not directory.is_dir():
@@ -307,102 +279,136 @@ def watch(directory: str | os.PathLike, *, out: str | os.PathLike | None = None,
                            path=directory)
     if poll_s <= 0:
         raise ValueError("poll_s must be > 0")
-    out_path = Path(out) if out is not None else directory / "result.json"
-    if learn_defects is None:
-        learn_defects = solve is None
-    if solve is None:
-        solve = _latest_session
-
+    settings = (settings if settings is not None else SolveSettings(defects="cache")).replace(**overrides)
+    live = _LiveSession(solve=solve or _latest_session, settings=settings, solve_kwargs=dict(solve_kwargs or {}),
+                        target=target_sigma_arcsec, on_update=on_update, on_frame=on_frame,
+                        summary=WatchSummary(reason="stopped", out=Path(out) if out is not None else directory / "result.json"))
     watcher = FrameWatcher(directory)
-    summary = WatchSummary(reason="stopped", out=out_path)
-    infos = []
-    cache: dict = {}
-    live_map = None
-    known_pairs: set[tuple[str, str]] = set()
-    t0 = time.monotonic()
-    last_new = t0
-    converged = False
     try:
-        while True:
-            if stop is not None and stop.is_set():
-                summary.reason = "stopped"
-                break
-            new = watcher.poll()
-            for path in new:
-                try:
-                    infos.append(read_frame_info(path))
-                except DzcError as exc:  # vanished or changed between poll and here
-                    summary.ignored[path.name] = exc.message
-                    log.warning("ignored %s", exc)
-                    continue
-                summary.frames.append(path)
-                last_new = time.monotonic()
-            if new:
-                infos.sort(key=lambda f: (f.t_mid.jd1, f.t_mid.jd2, f.name))
-                tref = infos[0].t_mid
-                pairs = find_opposite_pairs([f.rotation_deg for f in infos],
-                                            [(f.t_mid - tref).sec for f in infos])
-                names = {(infos[i].name, infos[j].name) for i, j in pairs}
-                fresh = sorted(names - known_pairs)
-                for path in new:
-                    if path in summary.frames and on_frame is not None:
-                        on_frame(path, len(infos), len(pairs))
-                    log.debug("frame %s taken (%d frames, %d pairs)", path.name, len(infos), len(pairs))
-                known_pairs = names
-                summary.n_pairs = len(pairs)
-                if fresh:
-                    t1 = time.monotonic()
-                    try:
-                        kw = {"defects": "cache", **(solve_kwargs or {})}
-                        if live_map is not None:
-                            kw["defect_map"] = live_map   # one map all night: the per-frame work stays cached
-                        out_ = solve([f.path for f in infos], catalog=catalog, plate_model=plate_model, fill=fill,
-                                     cache=cache, **kw)
-                        if live_map is None:
-                            live_map = getattr(out_, "defect_map", None)
-                        res = _result_dict(out_)
-                    except DzcError as exc:
-                        log.warning("solution not updated after %s: %s", " + ".join(fresh[-1]), exc)
-                        res = None
-                    if res is not None:
-                        _atomic_write_json(res, out_path)
-                        summary.result = res
-                        summary.n_solutions += 1
-                        sig = _sigma(res)
-                        used = res.get("pairs_used", len(pairs))
-                        now_conv = sig <= target_sigma_arcsec and used >= MIN_CONVERGED_PAIRS
-                        first = now_conv and not converged
-                        if first:
-                            summary.converged_after_pairs = len(pairs)
-                        converged = converged or now_conv
-                        if on_update is not None:
-                            on_update(WatchUpdate(
-                                n_frames=len(infos), n_pairs=len(pairs), new_pair=fresh[-1], result=res,
-                                sigma_arcsec=sig, converged=now_conv, first_converged=first,
-                                elapsed_s=time.monotonic() - t0, solve_s=time.monotonic() - t1))
-                    last_new = time.monotonic()  # solving time is not idle time
-                if max_frames is not None and len(summary.frames) >= max_frames:
-                    summary.reason = "max-frames"
-                    break
-            if idle_s is not None and time.monotonic() - last_new >= idle_s:
-                summary.reason = "idle"
-                break
-            if stop is not None:
-                if stop.wait(poll_s):
-                    summary.reason = "stopped"
-                    break
-            else:
-                time.sleep(poll_s)
+        live.summary.reason = _poll_loop(watcher, live, stop=stop, idle_s=idle_s, poll_s=poll_s, max_frames=max_frames)
     except KeyboardInterrupt:
-        summary.reason = "interrupted"
-    if learn_defects and len(infos) >= 5:
-        # the live solutions used the instrument's defect map; keep this night's for the next
-        try:
-            from .solve import learn_defects as learn
-
-            learn(infos)
-        except (DzcError, OSError) as exc:
-            log.info("defect map not updated: %s", exc)
+        live.summary.reason = "interrupted"
+    if (solve is None if learn_defects is None else learn_defects) and len(live.infos) >= 5:
+        _keep_defect_map(live.infos)
+    summary = live.summary
     summary.ignored.update({k: v for k, v in watcher.ignored.items() if k not in summary.ignored})
-    summary.elapsed_s = time.monotonic() - t0
+    summary.elapsed_s = time.monotonic() - live.t0
     return summary
+
+
+def _poll_loop(watcher: FrameWatcher, live: "_LiveSession", *, stop, idle_s, poll_s, max_frames) -> str:
+    """Look at the folder until a reason to stop; returns it ("stopped", "idle", "max-frames")."""
+    while True:
+        if stop is not None and stop.is_set():
+            return "stopped"
+        new = live.take(watcher.poll())
+        if new:
+            live.new_frames(new)
+            if max_frames is not None and len(live.summary.frames) >= max_frames:
+                return "max-frames"
+        if idle_s is not None and time.monotonic() - live.last_new >= idle_s:
+            return "idle"
+        if stop is not None:
+            if stop.wait(poll_s):
+                return "stopped"
+        else:
+            time.sleep(poll_s)
+
+
+def _keep_defect_map(infos) -> None:
+    """The live solutions used the instrument's defect map; keep this night's for the next."""
+    try:
+        from .solve import learn_defects as learn
+
+        learn(infos)
+    except (DzcError, OSError) as exc:
+        log.info("defect map not updated: %s", exc)
+
+
+@dataclass
+class _LiveSession:
+    """The running session of :func:`watch`: the frames so far, their pairs, the last solution."""
+
+    solve: Callable[..., Any]
+    settings: Any
+    solve_kwargs: dict
+    target: float
+    on_update: Callable | None
+    on_frame: Callable | None
+    summary: WatchSummary
+    infos: list = field(default_factory=list)
+    cache: dict = field(default_factory=dict)
+    live_map: Any = None
+    known_pairs: set = field(default_factory=set)
+    converged: bool = False
+    t0: float = field(default_factory=time.monotonic)
+    last_new: float = 0.0
+
+    def __post_init__(self):
+        self.last_new = self.t0
+
+    def take(self, paths: list[Path]) -> list[Path]:
+        """Read the new frames' headers; returns the paths polled (those that vanished are ignored)."""
+        from .frames import read_frame_info
+
+        for path in paths:
+            try:
+                self.infos.append(read_frame_info(path))
+            except DzcError as exc:  # vanished or changed between poll and here
+                self.summary.ignored[path.name] = exc.message
+                log.warning("ignored %s", exc)
+                continue
+            self.summary.frames.append(path)
+            self.last_new = time.monotonic()
+        return paths
+
+    def new_frames(self, new: list[Path]) -> None:
+        """The pairs with the new frames; a new solution when one of them is new."""
+        from .frames import find_opposite_pairs
+
+        infos = self.infos
+        infos.sort(key=lambda f: (f.t_mid.jd1, f.t_mid.jd2, f.name))
+        tref = infos[0].t_mid
+        pairs = find_opposite_pairs([f.rotation_deg for f in infos], [(f.t_mid - tref).sec for f in infos])
+        names = {(infos[i].name, infos[j].name) for i, j in pairs}
+        fresh = sorted(names - self.known_pairs)
+        for path in new:
+            if path in self.summary.frames and self.on_frame is not None:
+                self.on_frame(path, len(infos), len(pairs))
+            log.debug("frame %s taken (%d frames, %d pairs)", path.name, len(infos), len(pairs))
+        self.known_pairs = names
+        self.summary.n_pairs = len(pairs)
+        if fresh:
+            self.solve_now(fresh[-1], len(pairs))
+            self.last_new = time.monotonic()  # solving time is not idle time
+
+    def solve_now(self, new_pair: tuple[str, str], n_pairs: int) -> None:
+        """Solve the frames so far, rewrite the result file and tell ``on_update``."""
+        from ._io import write_json_atomic
+
+        t1 = time.monotonic()
+        kw = dict(self.solve_kwargs)
+        if self.live_map is not None:
+            kw["defect_map"] = self.live_map   # one map all night: the per-frame work stays cached
+        try:
+            out_ = self.solve([f.path for f in self.infos], settings=self.settings, cache=self.cache, **kw)
+            if self.live_map is None:
+                self.live_map = getattr(out_, "defect_map", None)
+            res = _result_dict(out_)
+        except DzcError as exc:
+            log.warning("solution not updated after %s: %s", " + ".join(new_pair), exc)
+            return
+        write_json_atomic(self.summary.out, res)
+        s = self.summary
+        s.result, s.n_solutions = res, s.n_solutions + 1
+        sig = _sigma(res)
+        now_conv = sig <= self.target and res.get("pairs_used", n_pairs) >= MIN_CONVERGED_PAIRS
+        first = now_conv and not self.converged
+        if first:
+            s.converged_after_pairs = n_pairs
+        self.converged = self.converged or now_conv
+        if self.on_update is not None:
+            self.on_update(WatchUpdate(
+                n_frames=len(self.infos), n_pairs=n_pairs, new_pair=new_pair, result=res, sigma_arcsec=sig,
+                converged=now_conv, first_converged=first, elapsed_s=time.monotonic() - self.t0,
+                solve_s=time.monotonic() - t1))

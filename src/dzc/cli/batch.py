@@ -32,10 +32,6 @@ def register(sub) -> None:
                    help="local worker processes (default: the number of cores; 1 thread each)")
     g.add_argument("--scheduler", metavar="ADDR",
                    help="use an existing Dask cluster, e.g. tcp://host:8786 (workers must see the same paths)")
-    p.add_argument("--catalog", metavar="PATH", help="star catalogue (default: dzc's built-in store)")
-    p.add_argument("--plate-model", default="affine", metavar="M",
-                   help="plate model: similarity, affine (default) or affine+radial")
-    p.add_argument("--no-fill", action="store_true", help="do not fill missing stars of cloudy frames")
     p.add_argument("--force", action="store_true", help="redo sessions already solved")
     p.add_argument("--retries", type=int, default=2, metavar="N",
                    help="re-runs of a session whose task crashed unexpectedly (default 2)")
@@ -43,17 +39,16 @@ def register(sub) -> None:
                    help="inputs' checksum: file names+sizes+mtimes (stat, default) or contents")
     p.add_argument("--frame-parallel", choices=("auto", "yes", "no"), default="auto",
                    help="process the frames of a session in parallel (auto: when fewer sessions than workers)")
-    from .solve import add_calibration_options, add_session_options
+    from .solve import add_solve_options
 
-    add_calibration_options(p)
-    add_session_options(p)
+    add_solve_options(p)  # the solve settings, as dzc solve and dzc watch take them
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
     from ..batch import BatchInterrupted, run_batch
     from ..progress import ProgressBar, terminal_progress
-    from .solve import calibration_kwargs, session_kwargs
+    from .solve import settings_from_args
 
     if args.workers is not None and args.workers < 1:
         raise DzcError(f"--workers must be at least 1, not {args.workers}")
@@ -61,16 +56,17 @@ def run(args) -> int:
         raise DzcError(f"--retries must be 0 or more, not {args.retries}")
     from .._io import check_output
 
-    check_output(args.db, option="--db", inputs=[args.root])   # before the cluster starts
+    from .solve import option_inputs
+
+    check_output(args.db, option="--db", inputs=[args.root] + option_inputs(args))   # before the cluster starts
+    settings = settings_from_args(args)
     bar = terminal_progress("batch", quiet=args.quiet)
     progress = bar if isinstance(bar, ProgressBar) else None  # else: one log line per session
     fp = {"auto": "auto", "yes": True, "no": False}[args.frame_parallel]
     try:
-        s = run_batch(args.root, args.db, workers=args.workers, scheduler=args.scheduler,
-                      catalog=args.catalog, plate_model=args.plate_model, fill=not args.no_fill,
+        s = run_batch(args.root, args.db, settings, workers=args.workers, scheduler=args.scheduler,
                       force=args.force, retries=args.retries, checksum=args.checksum,
-                      frame_parallel=fp, progress=progress, calibration=calibration_kwargs(args) or None,
-                      options=session_kwargs(args) or None)
+                      frame_parallel=fp, progress=progress)
     except BatchInterrupted as exc:  # the cluster is stopped, this run's claims released
         _ignore_further_interrupts()
         print(f"dzc: interrupted: {exc}", file=sys.stderr)

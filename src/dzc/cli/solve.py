@@ -7,10 +7,15 @@ from pathlib import Path
 log = logging.getLogger("dzc")
 
 
+#: plate models of ``--plate-model`` (dzc.plate.MODELS; checked by :func:`settings_from_args`)
+PLATE_MODELS = ("similarity", "affine", "affine+radial")
+
+
 def add_solve_options(p) -> None:
-    """Options shared by solve, watch and batch."""
+    """The solve settings (:class:`dzc.solve.SolveSettings`) as options, the same for solve, watch
+    and batch; :func:`settings_from_args` reads them back."""
     p.add_argument("--catalog", help="catalogue store (default: the embedded Gaia DR3 + Hipparcos-2 store)")
-    p.add_argument("--plate-model", default="affine", choices=["similarity", "affine", "affine+radial"],
+    p.add_argument("--plate-model", default="affine", metavar="{" + ",".join(PLATE_MODELS) + "}",
                    help="plate model (default: affine)")
     p.add_argument("--no-fill", action="store_true", help="do not fill cloud-covered frames from their neighbours (paper 001)")
     p.add_argument("--fill-method", default="rigorous", choices=["paper", "rigorous"],
@@ -23,8 +28,28 @@ def add_solve_options(p) -> None:
     p.add_argument("--no-blind", action="store_true",
                    help="do not identify a frame blindly (whole-sky index) when the local identification about the "
                    "header position fails")
+    p.add_argument("--approx-lat", type=float, help="approximate latitude (deg) instead of SITELAT")
+    p.add_argument("--approx-lon", type=float, help="approximate longitude (deg, east) instead of SITELONG")
     add_calibration_options(p)
     add_session_options(p)
+
+
+def settings_from_args(args, *, defects: str = "auto"):
+    """The :class:`dzc.solve.SolveSettings` of the options of :func:`add_solve_options`
+    (``defects``: the mode when ``--defect-map`` is not given).  Raises
+    :class:`~dzc.errors.DzcError` for an unknown plate model or a calibration file that is not there."""
+    from ..errors import DzcError
+    from ..solve import SolveSettings
+
+    if args.plate_model not in PLATE_MODELS:
+        raise DzcError(f"--plate-model: unknown plate model {args.plate_model!r} (choose from {', '.join(PLATE_MODELS)})")
+    return SolveSettings().replace(
+        catalog=args.catalog, plate_model=args.plate_model, fill=not args.no_fill, fill_method=args.fill_method,
+        eop_file=args.eop, allow_eop_extrapolation=bool(args.allow_eop_extrapolation),
+        approx_lat_deg=args.approx_lat, approx_lon_deg=args.approx_lon, blind=not args.no_blind,
+        defects=args.defect_map or defects, **_calibration_files(args),
+        assume_level_arcsec=None if args.assume_level is None else float(args.assume_level),
+        max_gap_s=float(args.max_gap) * 60.0, max_deflection_arcsec=float(args.max_deflection))
 
 
 def add_session_options(p) -> None:
@@ -39,18 +64,6 @@ def add_session_options(p) -> None:
     g.add_argument("--max-deflection", type=float, metavar="ARCSEC", default=120.0,
                    help="|xi| or |eta| beyond this means a wrong header position: xi, eta are not reported "
                    "(default: 120)")
-
-
-def session_kwargs(args) -> dict:
-    """The solver's keyword arguments for the tilt, session and plausibility options."""
-    kw = {}
-    if getattr(args, "assume_level", None) is not None:
-        kw["assume_level_arcsec"] = float(args.assume_level)
-    if getattr(args, "max_gap", None) is not None and float(args.max_gap) != 30.0:   # defaults are left out
-        kw["max_gap_s"] = float(args.max_gap) * 60.0                                    # (batch settings hash)
-    if getattr(args, "max_deflection", None) is not None and float(args.max_deflection) != 120.0:
-        kw["max_deflection_arcsec"] = float(args.max_deflection)
-    return kw
 
 
 def add_calibration_options(p) -> None:
@@ -68,8 +81,9 @@ def add_calibration_options(p) -> None:
                    "watch), off")
 
 
-def calibration_kwargs(args) -> dict:
-    """The solver's keyword arguments for the calibration and defect-map options."""
+def _calibration_files(args) -> dict:
+    """The calibration files of ``--calib DIR`` and ``--dark``/``--flat``/``--bias``/``--bad-pixels``
+    (the single files win), as the settings' ``dark``, ``flat``, ``bias``, ``bad_pixels``."""
     from ..errors import DzcError
 
     kw = {}
@@ -90,10 +104,6 @@ def calibration_kwargs(args) -> dict:
             if not Path(v).is_file():
                 raise DzcError(f"--{k.replace('_', '-')}: no such file", v)
             kw[k] = str(v)
-    if getattr(args, "defect_map", None):
-        kw["defects"] = args.defect_map
-    if getattr(args, "no_blind", False):
-        kw["blind"] = False
     return kw
 
 
@@ -107,8 +117,6 @@ def register(sub) -> None:
     p.add_argument("--identified-csv", metavar="DIR", help="write each frame's identified stars as CSV into DIR")
     p.add_argument("--report", metavar="HTML", help="also write the HTML report")
     p.add_argument("--workers", type=int, help="processes for the per-frame work (default: 2 or the cores)")
-    p.add_argument("--approx-lat", type=float, help="approximate latitude (deg) instead of SITELAT")
-    p.add_argument("--approx-lon", type=float, help="approximate longitude (deg, east) instead of SITELONG")
     p.add_argument("--one-session", action="store_true",
                    help="refuse frames of more than one set-up (see --max-gap) instead of solving each")
     p.set_defaults(func=run)
@@ -161,14 +169,11 @@ def run(args) -> int:
     from ..solve import solve_session, solve_sessions, write_identified_csv, write_result_json
 
     check_solve_outputs(args)
+    settings = settings_from_args(args)
     src = args.frames[0] if len(args.frames) == 1 else args.frames
     fn = solve_session if getattr(args, "one_session", False) else solve_sessions
     with terminal_progress("frames", quiet=getattr(args, "quiet", False)) as bar:
-        results = fn(src, catalog=args.catalog, plate_model=args.plate_model, fill=not args.no_fill, fill_method=args.fill_method,
-                     progress=bar, workers=args.workers, eop_file=args.eop,
-                     allow_eop_extrapolation=args.allow_eop_extrapolation,
-                     approx_lat_deg=args.approx_lat, approx_lon_deg=args.approx_lon,
-                     **calibration_kwargs(args), **session_kwargs(args))
+        results = fn(src, settings, progress=bar, workers=args.workers)
     if not isinstance(results, list):
         results = [results]
     n = len(results)

@@ -22,7 +22,7 @@ def register(sub) -> None:
 
 def run(args) -> int:
     from ..progress import terminal_progress
-    from ..solve import write_json_atomic
+    from .._io import write_json_atomic
     from ..study import approx_position_study, plot_study
 
     from .._io import check_output
@@ -35,7 +35,7 @@ def run(args) -> int:
                                    catalog=args.catalog, reference=tuple(args.reference) if args.reference else None,
                                    progress=bar)
     if args.json:
-        write_json_atomic(st, args.json)
+        write_json_atomic(args.json, st)
     if args.plot:
         plot_study(st, args.plot)
     print(f"frame {st['frame']}; reference ({st['reference_lat_deg']:.4f}, {st['reference_lon_deg']:.4f}) deg")

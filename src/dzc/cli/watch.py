@@ -29,7 +29,7 @@ def register(subparsers) -> None:
                    help="seconds between looks at the folder (default 1)")
     from .solve import add_solve_options
 
-    add_solve_options(p)  # --catalog, --plate-model, --no-fill, --eop, --allow-eop-extrapolation
+    add_solve_options(p)  # the solve settings, as dzc solve and dzc batch take them
     p.add_argument("--report", metavar="HTML", help="also rewrite this HTML report after each solution")
     p.set_defaults(func=run)
 
@@ -49,10 +49,8 @@ def _fmt_update(u) -> str:
             f"[{u.n_frames} frames, {u.solve_s:.1f} s]")
 
 
-def run(args) -> int:
+def _check_args(args) -> None:
     from ..errors import DzcError
-    from . import EXIT_INTERRUPTED
-    from ..watch import watch
 
     if args.target_sigma <= 0:
         raise DzcError(f"--target-sigma must be > 0 arcsec, got {args.target_sigma}")
@@ -60,25 +58,32 @@ def run(args) -> int:
         raise DzcError(f"--idle must be > 0 seconds, got {args.idle}")
     if args.poll <= 0:
         raise DzcError(f"--poll must be > 0 seconds, got {args.poll}")
-    catalog = args.catalog
-    if catalog:
-        from ..catalog import Catalog
 
-        Catalog.open(catalog)  # a bad catalogue is an error now, not at the first pair
-    from .solve import calibration_kwargs
 
-    from .solve import session_kwargs
+def _out_path(args) -> Path:
+    """The result file, after refusing outputs that are inputs (or the report the result)."""
+    from .._io import check_output
+    from ..errors import DzcError
+    from .solve import option_inputs
 
-    solve_kwargs = {**calibration_kwargs(args), **session_kwargs(args)}
-    if getattr(args, "eop", None):
-        solve_kwargs["eop_file"] = args.eop
-    if getattr(args, "allow_eop_extrapolation", False):
-        solve_kwargs["allow_eop_extrapolation"] = True
-    if getattr(args, "fill_method", None):
-        solve_kwargs["fill_method"] = args.fill_method
+    if not Path(args.directory).is_dir():
+        raise DzcError("not a folder", args.directory)
+    out = Path(args.out) if args.out else Path(args.directory) / "result.json"
+    inputs = [args.directory] + option_inputs(args)
+    check_output(out, option="--out", inputs=inputs)
+    check_output(args.report, option="--report", inputs=inputs)
+    if args.report and Path(args.report).absolute() == out.absolute():
+        raise DzcError("--report and --out are the same file", args.report)
+    return out
 
-    def on_frame(path, n_frames, n_pairs):
-        log.info("%s  frame %s (%d frames, %d pairs)", time.strftime("%H:%M:%S"), path.name, n_frames, n_pairs)
+
+def _on_frame(path, n_frames, n_pairs):
+    log.info("%s  frame %s (%d frames, %d pairs)", time.strftime("%H:%M:%S"), path.name, n_frames, n_pairs)
+
+
+def _updater(args):
+    """``on_update`` of the watch: print the running solution, say when converged, rewrite the report."""
+    from ..errors import DzcError
 
     def on_update(u):
         print(_fmt_update(u), flush=True)
@@ -93,27 +98,36 @@ def run(args) -> int:
             except DzcError as exc:
                 log.warning("report not updated: %s", exc)
 
-    if not Path(args.directory).is_dir():
-        raise DzcError("not a folder", args.directory)
-    out = Path(args.out) if args.out else Path(args.directory) / "result.json"
-    from .._io import check_output
+    return on_update
 
-    from .solve import option_inputs
 
-    inputs = [args.directory] + option_inputs(args)
-    check_output(out, option="--out", inputs=inputs)
-    check_output(args.report, option="--report", inputs=inputs)
-    if args.report and Path(args.report).absolute() == out.absolute():
-        raise DzcError("--report and --out are the same file", args.report)
+def run(args) -> int:
+    from . import EXIT_INTERRUPTED
+    from ..watch import watch
+    from .solve import settings_from_args
+
+    _check_args(args)
+    settings = settings_from_args(args, defects="cache")   # a bad calibration file is an error now
+    if settings.catalog:
+        from ..catalog import Catalog
+
+        Catalog.open(settings.catalog)  # a bad catalogue is an error now, not at the first pair
+    out = _out_path(args)
     log.info("watching %s (poll %gs%s); result -> %s; Ctrl-C to stop", args.directory, args.poll,
              f", stop after {args.idle:g}s idle" if args.idle else "", out)
     try:
-        summary = watch(args.directory, out=out, target_sigma_arcsec=args.target_sigma, idle_s=args.idle,
-                        poll_s=args.poll, catalog=catalog, plate_model=args.plate_model, fill=not args.no_fill,
-                        on_update=on_update, on_frame=on_frame, solve_kwargs=solve_kwargs)
+        summary = watch(args.directory, settings, out=out, target_sigma_arcsec=args.target_sigma, idle_s=args.idle,
+                        poll_s=args.poll, on_update=_updater(args), on_frame=_on_frame)
     except KeyboardInterrupt:   # before the watch loop had started
         print("dzc: interrupted: before the first frame was taken; nothing written", file=sys.stderr, flush=True)
         return EXIT_INTERRUPTED
+    return _finish(args, summary)
+
+
+def _finish(args, summary) -> int:
+    """The end of a watch: what was not used, the last solution, the exit code."""
+    from . import EXIT_INTERRUPTED
+
     why = (f"no new frame for {args.idle:g} s" if summary.reason == "idle" else
            {"interrupted": "interrupted", "stopped": "stopped", "max-frames": "frame limit reached"}[summary.reason])
     for name, reason in sorted(summary.ignored.items()):
