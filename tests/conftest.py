@@ -51,3 +51,54 @@ def _private_instrument_defect_maps(tmp_path_factory, monkeypatch):
     instrument's map (docs/extract.md), and simulated sessions of one preset are one instrument,
     so tests running side by side would otherwise hand each other their maps."""
     monkeypatch.setenv("DZC_DEFECTS_DIR", str(tmp_path_factory.mktemp("defect-maps")))
+
+
+# --------------------------------------------------------------------------------------------
+# rendered sessions shared by the test files (each xdist worker renders a fixture once, on first
+# use).  They are read-only: a test that edits frames copies them to its tmp_path first.
+# --------------------------------------------------------------------------------------------
+#: a noise-free small-preset session: what is left is the software's own error
+CLEAN = dict(noise_free=True, image_motion_arcsec=0.0, axis_wobble_arcsec=0.0, tilt_noise_arcsec=0.0,
+             distortion_corner_px=0.0, faint_mag_max=10.0)
+#: frames of the clouded-over stars in :func:`cloudy_sessions` (0-based indices)
+CLOUDY = (2, 5)
+
+
+@pytest.fixture(scope="session")
+def clean_session(tmp_path_factory):
+    """(folder, truth) of a noise-free small-preset cycle of 16 frames (seed 11, ξ 3″, η −4″)."""
+    from dzc.simulate import SimConfig, simulate_session
+
+    d = tmp_path_factory.mktemp("clean")
+    return d, simulate_session(d, SimConfig.preset("small", seed=11, **CLEAN))
+
+
+@pytest.fixture(scope="session")
+def typical_session(tmp_path_factory):
+    """(folder, truth) of a realistic small-preset cycle with the typical detector defects
+    (seed 21, ξ 3″, η −4″)."""
+    from dzc.simulate import SimConfig, simulate_session
+
+    d = tmp_path_factory.mktemp("typical")
+    return d, simulate_session(d, SimConfig.preset("small", seed=21, defects="typical", xi_arcsec=3.0, eta_arcsec=-4.0))
+
+
+@pytest.fixture(scope="session")
+def one_pair_files(typical_session):
+    """The two frames of one opposite pair of :func:`typical_session` (0° + 180° of the way back)."""
+    d, _ = typical_session
+    return [str(d / "frame_011.fits"), str(d / "frame_015.fits")]
+
+
+@pytest.fixture(scope="session")
+def cloudy_sessions(tmp_path_factory):
+    """(clear folder, cloudy folder): one cycle of 8 frames (seed 123, stars to G = 12) rendered
+    twice, the second with the frames :data:`CLOUDY` clouded over."""
+    from dzc.simulate import SimConfig, simulate_session
+
+    cfg = SimConfig.preset("small", seed=123, scheme="cycle8", faint_mag_max=12.0)
+    clear = tmp_path_factory.mktemp("clear")
+    cloudy = tmp_path_factory.mktemp("cloudy")
+    simulate_session(clear, cfg)
+    simulate_session(cloudy, cfg.replace(clouds=CLOUDY))
+    return clear, cloudy

@@ -45,3 +45,11 @@ def tan_wcs(center, cd_rad, crpix0):
     w.wcs.cd = np.degrees(cd_rad)
     w.wcs.set()
     return w
+
+
+def err_arcsec(result: dict, truth: dict) -> tuple[float, float]:
+    """(ΔΦ, ΔΛ·cos Φ) in arcsec of a result against the simulator's truth.json (longitude
+    difference wrapped to ±180°)."""
+    dlat = (result["astronomical_latitude_deg"] - truth["astronomical_latitude_deg"]) * 3600
+    dlon = ((result["astronomical_longitude_deg"] - truth["astronomical_longitude_deg"] + 180) % 360 - 180) * 3600
+    return dlat, dlon * math.cos(math.radians(truth["astronomical_latitude_deg"]))

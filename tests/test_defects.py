@@ -13,6 +13,7 @@ from scipy.special import erf
 
 from dzc.defects import DefectMap, build_defect_map, frame_outliers, instrument_key, load_cached
 from dzc.extract import FLAG_SATURATED, extract
+from sphere import err_arcsec
 
 SIG = 2.4 / 2.3548
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "independent-sessions"
@@ -194,12 +195,6 @@ def test_defect_map_cache_roundtrip(tmp_path, monkeypatch):
     assert DefectMap.empty((3, 4)).summary()["n_pixels"] == 0
 
 
-def _err_arcsec(res, truth):
-    lat = truth["astronomical_latitude_deg"]
-    return ((res["astronomical_latitude_deg"] - lat) * 3600.0,
-            (res["astronomical_longitude_deg"] - truth["astronomical_longitude_deg"]) * 3600.0 * math.cos(math.radians(lat)))
-
-
 @pytest.mark.slow
 @pytest.mark.skipif(not SHARED.is_dir(), reason="shared/independent-sessions is not beside the clone")
 def test_independent_session_with_defects_matches_its_clean_twin():
@@ -213,7 +208,7 @@ def test_independent_session_with_defects_matches_its_clean_twin():
         r = solve_session(SHARED / name, defects="session").to_dict()   # (no instrument cache written)
         out[name] = r
         assert len(r["pairs"]) == 8 and r["pairs_used"] >= 7, r["warnings"]
-        e_lat, e_lon = _err_arcsec(r, truth)
+        e_lat, e_lon = err_arcsec(r, truth)
         assert abs(e_lat) < 3 * r["sigma_latitude_arcsec"] and abs(e_lon) < 3 * r["sigma_longitude_arcsec"]
     c, d = out["metsahovi-clean"], out["metsahovi-defects"]
     assert abs(c["astronomical_latitude_deg"] - d["astronomical_latitude_deg"]) * 3600 < 0.01
@@ -268,7 +263,7 @@ def test_harsh_session_every_frame_identified_no_artefact_matched(harsh_twins):
                 assert not fp.plate.inliers[j] or d < 3.0 * sig, (tf["file"], int(cid), d, s)
     assert n > 1000 and off <= 0.005 * n
     twin = solve_session(d0, defects="session", plate_model="affine+radial").to_dict()
-    e1, e0 = _err_arcsec(r, truth), _err_arcsec(twin, truth)
+    e1, e0 = err_arcsec(r, truth), err_arcsec(twin, truth)
     assert abs(e1[0] - e0[0]) < 0.015 and abs(e1[1] - e0[1]) < 0.015
     assert abs(e1[0]) < 3 * r["sigma_latitude_arcsec"] and abs(e1[1]) < 3 * r["sigma_longitude_arcsec"]
 

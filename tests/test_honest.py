@@ -13,17 +13,12 @@ from astropy.io import fits
 from dzc.cli import main
 from dzc.errors import SolveError
 from dzc.simulate import SimConfig, simulate_session
+from sphere import err_arcsec
 from dzc.solve import solve_session, solve_sessions
 from dzc.zenith import (
     MODEL_FLOOR_ARCSEC, PRIOR_DOF, PRIOR_PAIR_SIGMA_ARCSEC, check_tilt_readings, honest_factor, honest_sigma, tilt_gain,
     within_pair_residuals,
 )
-
-
-def err_arcsec(result: dict, truth: dict) -> tuple[float, float]:
-    dlat = (result["astronomical_latitude_deg"] - truth["astronomical_latitude_deg"]) * 3600
-    dlon = ((result["astronomical_longitude_deg"] - truth["astronomical_longitude_deg"] + 180) % 360 - 180) * 3600
-    return dlat, dlon * math.cos(math.radians(truth["astronomical_latitude_deg"]))
 
 
 def within_3_sigma(r: dict, truth: dict) -> bool:
@@ -127,11 +122,9 @@ def test_tilt_check_sees_a_reversed_sign_and_a_stuck_meter():
 # --------------------------------------------------------------------------- rendered sessions
 
 @pytest.fixture(scope="module")
-def session(tmp_path_factory):
-    """A realistic small-preset session with the typical detector defects."""
-    d = tmp_path_factory.mktemp("honest")
-    truth = simulate_session(d, SimConfig.preset("small", seed=21, defects="typical", xi_arcsec=3.0, eta_arcsec=-4.0))
-    return d, truth
+def session(typical_session):
+    """A realistic small-preset session with the typical detector defects (tests/conftest.py)."""
+    return typical_session
 
 
 def _copy(src, dst, edit=None, names=None):
@@ -147,10 +140,9 @@ def _copy(src, dst, edit=None, names=None):
     return dst
 
 
-def test_one_pair_is_honest(session, tmp_path):
-    d, truth = session
-    files = [str(d / "frame_011.fits"), str(d / "frame_015.fits")]
-    r = solve_session(files, workers=1).to_dict()
+def test_one_pair_is_honest(session, one_pair_files):
+    _, truth = session
+    r = solve_session(one_pair_files, workers=1).to_dict()
     assert r["pairs_used"] == 1 and within_3_sigma(r, truth)
     # the a-priori per-pair σ with its 2.5 dof: no formal 0.015" any more
     assert r["sigma_latitude_arcsec"] > 0.5 and r["uncertainty"]["pairs"] == 1
@@ -295,11 +287,8 @@ def test_timing_jitter_gives_a_larger_longitude_sigma(tmp_path):
         assert within_3_sigma(c, truth)
 
 
-def test_noise_free_sigma_has_a_floor(tmp_path):
-    d = tmp_path / "clean"
-    truth = simulate_session(d, SimConfig.preset("small", seed=11, noise_free=True, image_motion_arcsec=0.0,
-                                                 axis_wobble_arcsec=0.0, tilt_noise_arcsec=0.0, distortion_corner_px=0.0,
-                                                 faint_mag_max=10.0))
+def test_noise_free_sigma_has_a_floor(clean_session):
+    d, truth = clean_session
     r = solve_session(d, workers=1).to_dict()
     assert r["sigma_latitude_arcsec"] >= MODEL_FLOOR_ARCSEC and within_3_sigma(r, truth)
     json.dumps(r)

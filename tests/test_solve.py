@@ -1,7 +1,6 @@
 """dzc solve end to end on simulated sessions (the simulator's forward model is written apart
 from the solver's inverse: astropy's apparent places vs dzc's ERFA chain)."""
 import json
-import math
 import re
 
 import numpy as np
@@ -12,21 +11,8 @@ from dzc.errors import SessionError, SolveError
 from dzc.simulate import SimConfig, simulate_session
 from dzc.solve import solve_session
 
-CLEAN = dict(noise_free=True, image_motion_arcsec=0.0, axis_wobble_arcsec=0.0, tilt_noise_arcsec=0.0,
-             distortion_corner_px=0.0, faint_mag_max=10.0)
-
-
-def err_arcsec(result: dict, truth: dict) -> tuple[float, float]:
-    dlat = (result["astronomical_latitude_deg"] - truth["astronomical_latitude_deg"]) * 3600
-    dlon = ((result["astronomical_longitude_deg"] - truth["astronomical_longitude_deg"] + 180) % 360 - 180) * 3600
-    return dlat, dlon * math.cos(math.radians(truth["astronomical_latitude_deg"]))
-
-
-@pytest.fixture(scope="module")
-def clean_session(tmp_path_factory):
-    d = tmp_path_factory.mktemp("clean")
-    truth = simulate_session(d, SimConfig.preset("small", seed=11, **CLEAN))
-    return d, truth
+from conftest import CLEAN  # the shared sessions (clean_session, …) are fixtures there
+from sphere import err_arcsec
 
 
 @pytest.fixture(scope="module")
@@ -128,3 +114,17 @@ def test_wrong_approximate_position_refused_without_blind(clean_session):
     assert re.fullmatch(re.escape(f"{d}: no opposite pair could be solved: 16 of 16 frames dropped, e.g. ")
                         + r"frame_0\d\d\.fits: identification failed \(false-match probability 10\^-?\d+\.\d too high "
                         r"\(need ≤ 10\^-9\) with \d+ matches\)", msg), msg
+
+
+def test_settings_overrides_are_settings_fields(tmp_path):
+    """Keyword arguments of solve_session(s) are SolveSettings fields (dataclasses.replace); another
+    name is refused before any work, naming it and the valid ones."""
+    from dzc.solve import SolveSettings, solve_sessions
+
+    with pytest.raises(TypeError, match=r"'plate_modle'.*valid: catalog, plate_model"):
+        solve_session(tmp_path, plate_modle="affine")
+    with pytest.raises(TypeError, match="'nope'"):
+        solve_sessions(tmp_path, SolveSettings(), nope=1)
+    s = SolveSettings(plate_model="affine+radial").replace(eop_file=tmp_path / "finals.txt", fill=False)
+    assert s.eop_file == str(tmp_path / "finals.txt") and s.plate_model == "affine+radial" and not s.fill
+    assert SolveSettings.from_dict({**s.to_dict(), "other": 1}) == s

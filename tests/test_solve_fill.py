@@ -7,20 +7,14 @@ import math
 import pytest
 
 from dzc.cli import main
-from dzc.simulate import SimConfig, simulate_session
+from conftest import CLOUDY  # the frames clouded over in the cloudy_sessions fixture
 from dzc.solve import solve_session
-
-CLOUDY = (2, 5)
 
 
 @pytest.fixture(scope="module")
-def sessions(tmp_path_factory):
-    cfg = SimConfig.preset("small", seed=123, scheme="cycle8", faint_mag_max=12.0)
-    clear = tmp_path_factory.mktemp("clear")
-    cloudy = tmp_path_factory.mktemp("cloudy")
-    simulate_session(clear, cfg)
-    simulate_session(cloudy, cfg.replace(clouds=CLOUDY))
-    return clear, cloudy
+def sessions(cloudy_sessions):
+    """(clear, cloudy) folders: tests/conftest.py."""
+    return cloudy_sessions
 
 
 @pytest.fixture(scope="module")

@@ -21,8 +21,8 @@ from typing import Any, Iterable
 
 from .errors import DzcError, FrameError, SessionError
 
-#: file name endings recognised as frames when a folder is given (any case; also
-#: :data:`dzc.frames.FRAME_SUFFIXES`), and refused as names of dzc's other outputs
+#: file name endings recognised as frames when a folder is given (any case),
+#: and refused as names of dzc's other outputs
 FRAME_SUFFIXES = (".fits", ".fit", ".fts", ".fits.fz", ".fz")
 
 
