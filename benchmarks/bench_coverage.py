@@ -7,7 +7,8 @@ a cache), then solves disjoint subsets of its pairs: 16 single pairs, 8 × 2, 5 
 frame, axis wobble 0.3", tiltmeter noise 0.05"), 80 ms timing jitter per frame, anisotropic
 image motion (0.5" east, 0.12" north), few stars (catalogue stars to G = 7.5 only).
 
-Printed per scenario and pair count: samples, the fraction of errors beyond 2σ and 3σ per
+Printed per scenario and number of pairs used (1, 2, 3, 4-7, 8-15, 16+: a subset can lose a pair
+to a frame that fails or to the outlier test): samples, the fraction of errors beyond 2σ and 3σ per
 axis, the RMS of error/σ, and mean σ / RMS error.  Targets (issue 13): beyond 3σ ≤ 1 % for
 every pair count; mean σ ≤ 1.5 × the RMS error for ≥ 4 pairs.
 
@@ -71,6 +72,18 @@ def run_session(scenario: str, seed: int, workdir: str) -> list[dict]:
     simulate_session(out, cfg, overwrite=True)
     truth = json.loads((out / "truth.json").read_text())
     lat_t, lon_t = truth["astronomical_latitude_deg"], truth["astronomical_longitude_deg"]
+    import dzc.solve as _solve
+
+    captured: list = []
+    _honest = _solve.honest_sigma
+
+    def capture(between, within, formal, **kw):    # the σ model's inputs, for --json (offline studies)
+        captured.append({"between": np.asarray(between).tolist(),
+                         "within": None if within is None else np.asarray(within).tolist(),
+                         "formal": np.asarray(formal).tolist(), "systematic": list(kw.get("systematic_arcsec", (0, 0)))})
+        return _honest(between, within, formal, **kw)
+
+    _solve.honest_sigma = capture
     cache: dict = {}
     full = solve_session(out, cache=cache, workers=1)
     dmap = full.defect_map
@@ -81,6 +94,7 @@ def run_session(scenario: str, seed: int, workdir: str) -> list[dict]:
         for g in range(len(pairs) // n):
             grp = pairs[g * n:(g + 1) * n]
             files = sorted({str(sess.frames[k].path) for ij in grp for k in ij})
+            captured.clear()
             try:
                 r = solve_session(files, cache=cache, workers=1, defect_map=dmap).to_dict()
             except DzcError as exc:
@@ -91,7 +105,8 @@ def run_session(scenario: str, seed: int, workdir: str) -> list[dict]:
             recs.append({"scenario": scenario, "seed": seed, "n": n, "pairs_used": r["pairs_used"],
                          "err_lat": e_lat, "err_lon": e_lon,
                          "sig_lat": r["sigma_latitude_arcsec"], "sig_lon": r["sigma_longitude_arcsec"],
-                         "pooled": r["uncertainty"]["pooled"], "tilt_ok": r["tilt"]["check"]["ok"]})
+                         "pooled": r["uncertainty"]["pooled"], "tilt_ok": r["tilt"]["check"]["ok"],
+                         "sigma_inputs": captured[0] if captured else None})   # [0]: the session's σ, before the per-cycle ones
     import shutil
 
     shutil.rmtree(out, ignore_errors=True)
@@ -106,11 +121,15 @@ def table(recs: list[dict]) -> tuple[str, bool, list]:
     lines.append(hdr)
     lines.append("-" * len(hdr))
     for sc in SCENARIOS:
-        for n in PAIR_COUNTS:
-            rs = [r for r in recs if r["scenario"] == sc and r["n"] == n and "err_lat" in r]
+        for n, hi in zip(PAIR_COUNTS, PAIR_COUNTS[1:] + (None,)):
+            # by the pairs the solution used (a subset of 4 that lost a pair to a failed frame or an
+            # outlier counts as 3), in bins 1, 2, 3, 4-7, 8-15, 16+
+            rs = [r for r in recs if r["scenario"] == sc and "err_lat" in r
+                  and n <= r["pairs_used"] and (hi is None or r["pairs_used"] < hi)]
             nref = sum(1 for r in recs if r["scenario"] == sc and r["n"] == n and "refused" in r)
             if not rs:
                 continue
+            label = str(n) if hi == n + 1 else (f"{n}-{hi - 1}" if hi else f"{n}+")
             el, eo = np.array([r["err_lat"] for r in rs]), np.array([r["err_lon"] for r in rs])
             sl, so = np.array([r["sig_lat"] for r in rs]), np.array([r["sig_lon"] for r in rs])
             zl, zo = el / sl, eo / so
@@ -120,10 +139,10 @@ def table(recs: list[dict]) -> tuple[str, bool, list]:
             ql, qo = np.mean(sl) / math.sqrt(np.mean(el ** 2)), np.mean(so) / math.sqrt(np.mean(eo ** 2))
             ok = b3l <= 1.0 and b3o <= 1.0 and (n < 4 or (ql <= 1.5 and qo <= 1.5))
             ok_all &= ok
-            figs.append(("beyond 3σ (worse axis)", max(b3l, b3o) / 100, f"{sc}, {n} pairs (n = {len(rs)})"))
+            figs.append(("beyond 3σ (worse axis)", max(b3l, b3o) / 100, f"{sc}, {label} pairs (n = {len(rs)})"))
             if n >= 4:
-                figs.append(("mean σ / RMS error (worse axis), ≥ 4 pairs", max(ql, qo), f"{sc}, {n} pairs"))
-            lines.append(f"{sc:12s} {n:5d} {len(rs):4d} {b2l:7.1f}% {b2o:7.1f}% {b3l:7.1f}% {b3o:7.1f}% "
+                figs.append(("mean σ / RMS error (worse axis), ≥ 4 pairs", max(ql, qo), f"{sc}, {label} pairs"))
+            lines.append(f"{sc:12s} {label:>5s} {len(rs):4d} {b2l:7.1f}% {b2o:7.1f}% {b3l:7.1f}% {b3o:7.1f}% "
                          f"{rl:11.2f} {ro:11.2f} {ql:9.2f} {qo:9.2f} {nref:7d}  {'met' if ok else 'MISSED'}")
     return "\n".join(lines), ok_all, figs
 

@@ -11,6 +11,7 @@ import pytest
 from dzc.geometry import ARCSEC_PER_RAD, lonlat_deg
 from dzc.zenith import (
     axis_covariance, axis_point, deflection_arcsec, honest_factor, joint_adjustment, pair_tilt_vector, plumb_line,
+    student_factor,
     session_mean, sky_axes,
 )
 
@@ -210,7 +211,7 @@ def test_session_mean_robust_and_honest():
     assert not m.used[3] and m.n_used == 7
     assert abs(m.lat_deg - 34.316) * 3600 < 0.3 and abs(m.lon_deg - 109.121) * 3600 < 0.5
     assert m.sigma_lat_arcsec > m.std_lat_arcsec / math.sqrt(7)   # inflated for 6 dof
-    assert honest_factor(1000) == pytest.approx(1.0, abs=0.01)
+    assert honest_factor(1000) == pytest.approx(1.0, abs=0.01) and student_factor(1000) == pytest.approx(1.0, abs=0.01)
 
 
 @pytest.mark.parametrize("npairs,alpha", [(2, 0.0), (3, 0.0), (8, 0.0), (4, 0.01), (8, 0.01)])

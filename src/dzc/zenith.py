@@ -144,12 +144,30 @@ class SessionMean:
     n_used: int
 
 
-def honest_factor(dof: int) -> float:
-    """Factor on s/√n so that |error| > 3σ happens 0.27 % of the time with ``dof`` degrees of freedom
-    (Student's t instead of the normal distribution: few pairs make the scatter itself uncertain)."""
+def student_factor(dof: float) -> float:
+    """Factor on s/√n so that |error| > 3σ happens 0.27 % of the time with ``dof`` degrees of
+    freedom: t_0.99865(ν)/3, the classical Student-t interval of a scatter (the session mean's
+    ``scatter_sigma`` and the joint adjustment's σ; the session's σ is :func:`honest_factor`'s)."""
     if dof <= 0:
         return float("inf")
     return float(stats.t.ppf(1 - 0.0027 / 2, dof) / 3.0)
+
+
+#: the two-sided level at which the Student-t and the normal quantiles are matched in
+#: :func:`honest_factor`
+HONEST_LEVEL = 0.995
+
+
+def honest_factor(dof: float) -> float:
+    """Factor k(ν) on s/√n for a scatter s with ``dof`` degrees of freedom: Student's t quantile
+    over the normal one, k = t_q(ν) / z_q at q = (1 + HONEST_LEVEL)/2 (few pairs make the scatter
+    itself uncertain).  k → 1 for many dof, where σ is the standard error and |error| > 3σ happens
+    0.27 % of the time; with few dof, |error| > 3σ happens at most 0.48 % of the time (ν → 0;
+    0.36 % at ν = 6), so ±3σ covers 99.5 % or more for any number of pairs."""
+    if dof <= 0:
+        return float("inf")
+    q = 0.5 + HONEST_LEVEL / 2.0
+    return float(stats.t.ppf(q, dof) / stats.norm.ppf(q))
 
 
 def session_mean(lat_deg: Sequence[float], lon_deg: Sequence[float], *, outlier_alpha: float = 0.01,
@@ -169,7 +187,7 @@ def session_mean(lat_deg: Sequence[float], lon_deg: Sequence[float], *, outlier_
     away a 2σ pair when the others happen to agree closely (4–8 pairs).
 
     The mean of the kept pairs has σ = s/√k · t(2(k−1))/3, where s² is the pooled variance and
-    the Student-t factor makes |error| > 3σ happen 0.27 % of the time (:func:`honest_factor`)."""
+    the Student-t factor makes |error| > 3σ happen 0.27 % of the time (:func:`student_factor`)."""
     lat = np.asarray(lat_deg, float)
     lon = np.asarray(lon_deg, float)
     n = lat.size
@@ -203,7 +221,7 @@ def session_mean(lat_deg: Sequence[float], lon_deg: Sequence[float], *, outlier_
         sx = float(np.sqrt(np.sum((x[used] - mx) ** 2) / (k - 1)))
         sy = float(np.sqrt(np.sum((y[used] - my) ** 2) / (k - 1)))
         pooled = math.sqrt((sx ** 2 + sy ** 2) / 2.0)
-        sig = pooled / math.sqrt(k) * honest_factor(2 * (k - 1))
+        sig = pooled / math.sqrt(k) * student_factor(2 * (k - 1))
         sig_x = sig_y = sig
     else:
         sx = sy = sig_x = sig_y = float("nan")
@@ -267,7 +285,7 @@ def joint_adjustment(maps: Sequence[PixelMap], start_px: Sequence[float], *,
     u = plumb_line(a, t_vec)
     lon, lat = lonlat_deg(u)
     # the frames' directions at p scatter around A: σ of the mean per component
-    sig = np.sqrt(np.sum(r ** 2, axis=0) / max(k - 1, 1)) / math.sqrt(k) * honest_factor(max(k - 2, 1))
+    sig = np.sqrt(np.sum(r ** 2, axis=0) / max(k - 1, 1)) / math.sqrt(k) * student_factor(max(k - 2, 1))
     return JointSolution(pixel=p, axis_direction=a, tilt_vector=t_vec, plumb=u, lat_deg=lat, lon_deg=lon,
                          sigma_lat_arcsec=float(sig[1]), sigma_lon_arcsec=float(sig[0]), rms_arcsec=rms)
 
@@ -291,6 +309,12 @@ ANISOTROPY_ALPHA = 0.30
 POOL_MIN_DOF = 10
 #: the prior also yields to data smaller than it once they have this many dof (4 pairs)
 YIELD_MIN_DOF = 6
+#: reweighting passes of the common axis pixel in :func:`within_pair_residuals`
+WITHIN_WEIGHT_ITERATIONS = 4
+#: the share of the pairs' formal (plate) σ that is common to all pairs of a session and so not
+#: averaged down: the pairs see the same stars at nearly the same sensor positions, so a misfit of
+#: the plate model (unmodelled distortion with few stars) repeats from pair to pair
+PLATE_COMMON_FACTOR = 1.0
 
 
 @dataclass
@@ -313,6 +337,8 @@ class Uncertainty:
     formal_lon_arcsec: float
     systematic_lat_arcsec: float = 0.0   # terms not reduced by averaging (an assumed level)
     systematic_lon_arcsec: float = 0.0
+    plate_common_lat_arcsec: float = 0.0   # the plate solutions' error common to the pairs (PLATE_COMMON_FACTOR)
+    plate_common_lon_arcsec: float = 0.0
     prior_pair_sigma_arcsec: float = PRIOR_PAIR_SIGMA_ARCSEC
     prior_dof: float = PRIOR_DOF
     floor_arcsec: float = MODEL_FLOOR_ARCSEC
@@ -320,7 +346,8 @@ class Uncertainty:
     def to_dict(self) -> dict:
         return {
             "model": "per-pair variance: prior (scaled inverse chi-square) updated with the pairs' scatter and the "
-                     "scatter of their axis pixels; sigma = s/sqrt(n) * t(0.99865, dof)/3, plus floor and systematic terms",
+                     "scatter of their axis pixels; sigma = s/sqrt(n) * t(0.9975, dof)/z(0.9975), plus the plate "
+                     "solutions' common error, the floor and systematic terms",
             "pairs": self.n_pairs,
             "pooled": self.pooled, "anisotropy_p": self.anisotropy_p,
             "pair_sigma_latitude_arcsec": self.pair_sigma_lat_arcsec,
@@ -331,6 +358,8 @@ class Uncertainty:
             "formal_sigma_longitude_arcsec": self.formal_lon_arcsec,
             "systematic_latitude_arcsec": self.systematic_lat_arcsec,
             "systematic_longitude_arcsec": self.systematic_lon_arcsec,
+            "plate_common_latitude_arcsec": self.plate_common_lat_arcsec,
+            "plate_common_longitude_arcsec": self.plate_common_lon_arcsec,
             "prior_pair_sigma_arcsec": self.prior_pair_sigma_arcsec, "prior_dof": self.prior_dof,
             "floor_arcsec": self.floor_arcsec,
         }
@@ -349,21 +378,52 @@ def within_pair_residuals(M: Sequence[np.ndarray], p_px: Sequence[np.ndarray],
     ``tilt_half_sum_rad[k]`` is the sky vector of (TILT_i + TILT_j)/2 in frame i's axes (see
     :func:`pair_tilt_vector`; half the sum instead of half the difference).
 
-    Returns the residuals r_k = M_k (p_k − p̄) + v_k (k, 2) after the least-squares p̄ (2 unknowns)."""
+    Returns the residuals r_k = M_k (p_k − p̄) + v_k (k, 2) after the least-squares p̄ (2 unknowns),
+    weighted per sky axis by the residuals' own variance (iterated).  The weights matter when
+    the axes' noise differs (timing errors: longitude only): the pairs' sensors are turned by
+    45° steps, so an unweighted p̄ carries the noisy axis' errors into the quiet axis'
+    residuals of the other pairs (at 4 pairs, 0.7″ east / 0.18″ north noise read as 0.64″ / 0.33″;
+    weighted, 0.74″ / 0.21″)."""
     M = [np.asarray(m, float) for m in M]
     q = [m @ np.asarray(p, float) for m, p in zip(M, p_px)]
     if tilt_half_sum_rad is not None:
         q = [qi + np.asarray(v, float) for qi, v in zip(q, tilt_half_sum_rad)]
-    N = sum(m.T @ m for m in M)
-    b = sum(m.T @ qi for m, qi in zip(M, q))
-    pbar = np.linalg.lstsq(N, b, rcond=None)[0]
-    return np.array([qi - m @ pbar for m, qi in zip(M, q)])
+    w = np.ones(2)
+    for _ in range(WITHIN_WEIGHT_ITERATIONS):
+        N = sum(m.T @ (w[:, None] * m) for m in M)
+        b = sum(m.T @ (w * qi) for m, qi in zip(M, q))
+        pbar = np.linalg.lstsq(N, b, rcond=None)[0]
+        r = np.array([qi - m @ pbar for m, qi in zip(M, q)])
+        var = np.mean(r ** 2, axis=0)
+        if len(M) < 3 or not np.all(var > 0):
+            break
+        w = var.max() / var          # 1/variance per axis, scaled (only the ratio matters)
+    return r
+
+
+def _posterior_variance(s0_sq: float, ss: float, dof: float, prior_dof: float) -> tuple[float, float]:
+    """Per-pair variance (arcsec²) and its dof from the prior s0² (``prior_dof`` pairs' worth) and
+    the data's sum of squares ``ss`` with ``dof``: s² = (ν0·s0² + SS)/(ν0 + ν).
+
+    A prior that yields to data that contradict it: its weight shrinks by s0²/ŝ² when the data's
+    variance ŝ² exceeds it (only ever a larger σ), and, once the data have YIELD_MIN_DOF dof of
+    their own (then the classical Student-t interval holds without it), by (ŝ²/s0²)² when it is
+    smaller: a quiet axis is not held up by the prior (its share ν0·s0² of the sum of squares
+    shrinks with ŝ², not only its dof)."""
+    r = 1.0
+    if dof > 0 and ss > 0:
+        v = ss / dof
+        r = min(1.0, s0_sq / v) if dof < YIELD_MIN_DOF else min(s0_sq / v, (v / s0_sq) ** 2)
+    nu0 = prior_dof * r
+    nu = nu0 + dof
+    return (nu0 * s0_sq + ss) / nu, nu
 
 
 def honest_sigma(between_arcsec: np.ndarray, within_arcsec: np.ndarray | None, formal_arcsec: np.ndarray, *,
                  prior_pair_sigma_arcsec: float = PRIOR_PAIR_SIGMA_ARCSEC, prior_dof: float = PRIOR_DOF,
                  floor_arcsec: float = MODEL_FLOOR_ARCSEC, systematic_arcsec: tuple[float, float] = (0.0, 0.0),
-                 anisotropy_alpha: float = ANISOTROPY_ALPHA) -> Uncertainty:
+                 anisotropy_alpha: float = ANISOTROPY_ALPHA,
+                 plate_common_factor: float = PLATE_COMMON_FACTOR) -> Uncertainty:
     """σ of the mean of n pairs, per axis, for any n ≥ 1 (docs/method.md, "Uncertainty").
 
     ``between_arcsec`` (n, 2): the pairs' values (latitude, longitude as arc) minus their mean;
@@ -373,12 +433,16 @@ def honest_sigma(between_arcsec: np.ndarray, within_arcsec: np.ndarray | None, f
 
     Per axis the per-pair variance has the prior s0² = prior² + mean(formal²) worth ``prior_dof``
     pairs (a scaled inverse chi-square); the data add their sums of squares and dof:
-    s² = (ν0·s0² + SS)/(ν0 + ν).  The mean's σ is s/√n · t(0.99865, ν0 + ν)/3, so that
-    |error| > 3σ happens 0.27 % of the time under the model, continuous from one pair (prior
-    only: ×3.4 for ν0 = 3) to many (×1).  The axes are pooled (one s for both, twice the dof) when
-    each has ≥ POOL_MIN_DOF dof and an F-test does not find their variances different; otherwise
-    each has its own.  Added in quadrature and not averaged down: the model floor and the
-    ``systematic_arcsec`` terms (e.g. an assumed level without tiltmeter readings)."""
+    s² = (ν0·s0² + SS)/(ν0 + ν).  The prior yields to data that contradict it (its weight shrinks
+    by s0²/ŝ² when the data's variance ŝ² is larger) and, once the data have YIELD_MIN_DOF dof, to
+    quieter data (by (ŝ²/s0²)²).  The mean's σ is s/√n · :func:`honest_factor` (ν0 + ν), so that
+    |error| > 3σ happens at most 0.5 % of the time under the model (0.27 % for many pairs),
+    continuous from one pair (prior only) to many (×1).  The axes are pooled (one s for both,
+    twice the dof) when each has ≥ POOL_MIN_DOF dof and an F-test does not find their variances
+    different; otherwise each has its own.  Added in quadrature and not averaged down: the
+    plate solutions' common error (``plate_common_factor`` × the pairs' rms formal σ), the model
+    floor and the ``systematic_arcsec`` terms (e.g. an assumed level without tiltmeter
+    readings)."""
     B = np.atleast_2d(np.asarray(between_arcsec, float))
     n = B.shape[0]
     F = np.atleast_2d(np.asarray(formal_arcsec, float))
@@ -402,31 +466,19 @@ def honest_sigma(between_arcsec: np.ndarray, within_arcsec: np.ndarray | None, f
         cdf = float(stats.f.cdf(ratio, dof[0], dof[1]))
         p_aniso = 2.0 * min(cdf, 1.0 - cdf)
         pooled = p_aniso >= anisotropy_alpha
-    def update(s0sq, ss_, dof_):
-        # a prior that yields to data that contradict it: its weight shrinks by s0²/ŝ² when the
-        # data's variance ŝ² exceeds it (only ever a larger σ), and, once the data have
-        # YIELD_MIN_DOF dof of their own (then the classical Student-t interval holds without
-        # it), by ŝ²/s0² when it is smaller: a quiet axis is not held up by the prior
-        r = 1.0
-        if dof_ > 0 and ss_ > 0:
-            v = ss_ / dof_
-            r = min(1.0, s0sq / v) if dof_ < YIELD_MIN_DOF else min(s0sq / v, v / s0sq)
-        nu0 = prior_dof * r
-        nu = nu0 + dof_
-        return (nu0 * s0sq + ss_) / nu, nu
-
     if pooled:
-        s_sq, nu = update(float(s0_sq.mean()), float(ss.sum()), float(dof.sum()))
+        s_sq, nu = _posterior_variance(float(s0_sq.mean()), float(ss.sum()), float(dof.sum()), prior_dof)
         s_post = np.full(2, s_sq)
         nu_post = np.full(2, nu)
     else:
-        upd = [update(float(s0_sq[a]), float(ss[a]), float(dof[a])) for a in range(2)]
+        upd = [_posterior_variance(float(s0_sq[a]), float(ss[a]), float(dof[a]), prior_dof) for a in range(2)]
         s_post = np.array([u[0] for u in upd])
         nu_post = np.array([u[1] for u in upd])
     factor = np.array([honest_factor(v) for v in nu_post])
     sig_mean = np.sqrt(s_post / n) * factor
     sys_ = np.asarray(systematic_arcsec, float)
-    sig = np.sqrt(sig_mean ** 2 + floor_arcsec ** 2 + sys_ ** 2)
+    plate_common = plate_common_factor * np.sqrt(np.mean(F ** 2, axis=0))
+    sig = np.sqrt(sig_mean ** 2 + plate_common ** 2 + floor_arcsec ** 2 + sys_ ** 2)
     formal = np.sqrt(np.sum(F ** 2, axis=0)) / n
     return Uncertainty(
         sigma_lat_arcsec=float(sig[0]), sigma_lon_arcsec=float(sig[1]),
@@ -435,6 +487,7 @@ def honest_sigma(between_arcsec: np.ndarray, within_arcsec: np.ndarray | None, f
         dof_lat=float(nu_post[0]), dof_lon=float(nu_post[1]), pooled=pooled, anisotropy_p=p_aniso, n_pairs=n,
         between=between, within=within, formal_lat_arcsec=float(formal[0]), formal_lon_arcsec=float(formal[1]),
         systematic_lat_arcsec=float(sys_[0]), systematic_lon_arcsec=float(sys_[1]),
+        plate_common_lat_arcsec=float(plate_common[0]), plate_common_lon_arcsec=float(plate_common[1]),
         prior_pair_sigma_arcsec=prior_pair_sigma_arcsec, prior_dof=prior_dof, floor_arcsec=floor_arcsec)
 
 
