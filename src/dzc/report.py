@@ -47,7 +47,7 @@ import numpy as np
 
 from ._io import atomic_write_bytes
 from .errors import DzcError, ReportError
-from .geometry import east_arc_arcsec, wrap_deg
+from .geometry import east_arc_arcsec
 
 __all__ = [
     "ReportError",
@@ -1260,15 +1260,13 @@ def _pairs_table(result: dict) -> str:
         return '<p class="note">No pairs listed.</p>'
     lat0 = float(result["astronomical_latitude_deg"])
     lon0 = float(result["astronomical_longitude_deg"])
-    cphi = math.cos(math.radians(lat0))
     number = {str(f.get("file")): i + 1 for i, f in enumerate(_frames(result))}
     head = ("<tr><th>#</th><th class='l'>frames</th><th>Φ − mean [″]</th><th>(Λ − mean)·cos Φ [″]</th><th>axis x [px]</th>"
             "<th>axis y [px]</th><th>tilt corr. lat [″]</th><th>tilt corr. lon [″]</th><th>stars</th>"
             "<th>rms [″]</th><th class='l'>used</th></tr>")
     out = ["<table>", head]
     for p in pairs:
-        dn = (_num(p.get("astronomical_latitude_deg")) - lat0) * 3600.0
-        de = wrap_deg(_num(p.get("astronomical_longitude_deg")) - lon0) * 3600.0 * cphi
+        de, dn = _pair_offset_arcsec(p, lat0, lon0)
         stars = p.get("stars_used") or []
         rms = p.get("rms_arcsec") or []
         used = p.get("used", True)

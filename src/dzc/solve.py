@@ -28,7 +28,7 @@ import numpy as np
 from . import __version__
 from .errors import DzcError, SolveError
 from .frames import FrameInfo, Session, read_frame_data, read_session
-from .geometry import ARCSEC_PER_RAD, east_arc_arcsec, gnomonic, lonlat_deg, pixel_angle_rad, tangent_basis, unit_from_lonlat_deg, wrap_deg
+from .geometry import ARCSEC_PER_RAD, east_arc_arcsec, gnomonic, lonlat_deg, pixel_angle_rad, tangent_basis, unit_from_lonlat_deg
 from .zenith import (
     axis_covariance, axis_point, check_tilt_readings, deflection_arcsec, honest_sigma, joint_adjustment,
     pair_tilt_half_sum, pair_tilt_vector, plumb_line, session_mean, sky_axes, tilt_gain, within_pair_residuals,
@@ -1099,8 +1099,7 @@ def _uncertainty(pairs: list[PairSolution], mean, settings: SolveSettings, syste
     """The honest σ (dzc.zenith.honest_sigma) of the mean of the used pairs ``pairs``."""
     lat = np.array([p.astronomical_latitude_deg for p in pairs])
     lon = np.array([p.astronomical_longitude_deg for p in pairs])
-    c = math.cos(math.radians(mean.lat_deg))
-    between = np.c_[(lat - mean.lat_deg) * 3600.0, wrap_deg(lon - mean.lon_deg) * 3600.0 * c]
+    between = np.c_[(lat - mean.lat_deg) * 3600.0, east_arc_arcsec(lon, mean.lon_deg, mean.lat_deg)]
     formal = np.array([[p.formal_sigma_latitude_arcsec, p.formal_sigma_longitude_arcsec] for p in pairs])
     within = None
     if len(pairs) > 1:

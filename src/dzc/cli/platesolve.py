@@ -7,9 +7,8 @@ also importable from here): arguments, the printed table or JSON, the ``--write-
 from __future__ import annotations
 
 import logging
-import sys
 
-from .._io import dumps_json
+from .._io import print_json
 from ..platesolve import (DEFAULT_EPOCH_JYEAR, PLATE_MODELS, check_wcs_output, frame_epoch_jyear,
                           plate_scale_rad_per_px, platesolve, write_wcs_frame)
 
@@ -58,7 +57,7 @@ def run(args) -> int:
         write_wcs_frame(args.write_wcs, data, header, plate)
         result["wcs_file"] = str(args.write_wcs)
     if args.json:
-        sys.stdout.write(dumps_json(result, indent=2))
+        print_json(result)
     else:
         print(summary_text(result))
     return 0
