@@ -24,9 +24,13 @@ The forward model is written independently of the solver (the solver is its inve
    centre; the sensor has an arbitrary azimuth zero and a parity (+1: the sky as seen from
    below, i.e. +x = west when +y = north; −1: mirrored).  Pixels: gnomonic projection about O
    with focal length f and the pixel sizes, plus radial distortion x' = x·(1 + k1·r²) with k1
-   chosen from the displacement at the sensor corner.  For a frame whose true turn is θ the
-   whole camera is the camera at θ = 0 turned about A by θ **clockwise seen from above** (north
-   through east), i.e. by −θ about A in the right-handed sense; ``ROTATANG`` = θ + encoder noise.
+   chosen from the displacement at the sensor corner, and optional Brown–Conrady decentering
+   (``distortion_p1``, ``distortion_p2``, fixed to the sensor; :func:`decentering`).  For a frame
+   whose true turn is θ the whole camera is the camera at θ = 0 turned about A by θ **clockwise
+   seen from above** (north through east), i.e. by −θ about A in the right-handed sense;
+   ``ROTATANG`` = θ + e·sin(θ − φ) (encoder eccentricity, default e = 0) + encoder noise.
+   Tiltmeter: TILTX, TILTY = diag(sx, sy)·R(α)·(tx, ty) + zero + noise, (tx, ty) = (A − U)·(ux, uy)
+   (calibration errors ``tilt_scale_x/y``, ``tilt_axes_angle_deg``; defaults 1, 1, 0: exact).
 
 4. **Pixels.**  Stars from the catalogue plus fainter non-catalogue stars (random, fixed on the
    sky for the session, counts scaled from the catalogue's own density), trailed (sub-steps),
@@ -35,9 +39,9 @@ The forward model is written independently of the solver (the solver is its inve
    sensor, cosmic rays, seeing-induced whole-frame image motion (random per image axis, or —
    ``image_motion_east/north_arcsec`` — drawn on the sky along local east/north and projected
    through the frame's pose), cloud masks, tiltmeter and meteo keywords (see
-   :mod:`dzc.simulate_render` for the pixel kernels).  ``timing_jitter_s``: the written
-   DATE-OBS is the true start plus a random clock error (own stream); stars are rendered at the
-   true epochs.
+   :mod:`dzc.simulate_render` for the pixel kernels).  ``timing_jitter_s``, ``clock_offset_s``:
+   the written DATE-OBS is the true start plus the constant offset plus a random clock error
+   (own stream); stars are rendered at the true epochs.
 
 5. **Detector defects** (``defects``: none | typical | harsh, and the ``defect_*`` fields):
    extra hot pixels, pixels stuck at a fixed level or at the ADC maximum, warm clusters, hot
@@ -74,6 +78,7 @@ __all__ = [
     "PRESETS",
     "SessionSimulator",
     "CameraPose",
+    "decentering",
     "simulate_session",
     "render_frame",
     "synthetic_catalog",
@@ -169,11 +174,25 @@ class SimConfig:
     azimuth_zero_deg: float = 23.0  # position angle of image +y at θ = 0
     parity: int = 1  # +1: sky as seen from below; −1: mirrored
     distortion_corner_px: float = 0.3  # radial distortion at the sensor corner (+ = outward)
+    # decentering (tangential, Brown-Conrady) distortion fixed to the sensor, dimensionless, per tan²
+    # of the field angle like k1: X' = X(1 + k1 r²) + 2 p1 X Y + p2 (r² + 2X²),
+    # Y' = Y(1 + k1 r²) + p1 (r² + 2Y²) + 2 p2 X Y (see decentering_corner_px)
+    distortion_p1: float = 0.0
+    distortion_p2: float = 0.0
     rotation_error_arcsec: float = 20.0  # positioning scatter of the true turn
     encoder_noise_arcsec: float = 1.0  # ROTATANG − true turn
+    # encoder eccentricity: ROTATANG = θ + e·sin(θ − φ) + noise (e in arcsec, φ in deg, θ the true turn)
+    encoder_eccentricity_arcsec: float = 0.0
+    encoder_eccentricity_phase_deg: float = 0.0
     tilt_zero_x_arcsec: float = 1.5  # tiltmeter zero offsets (turn with the instrument)
     tilt_zero_y_arcsec: float = -0.8
     tilt_noise_arcsec: float = 0.05
+    # tiltmeter calibration: with t = (tx, ty) the axis tilt A − U along image +x, +y and
+    # R(α) = [[cos α, sin α], [−sin α, cos α]] (the meter's axes turned by α from image +x toward +y),
+    # TILTX, TILTY = diag(tilt_scale_x, tilt_scale_y)·R(α)·t + tilt_zero_x/y_arcsec + noise
+    tilt_scale_x: float = 1.0
+    tilt_scale_y: float = 1.0
+    tilt_axes_angle_deg: float = 0.0  # α
     # --- atmosphere
     pressure_hpa: float | None = None  # None: standard atmosphere at height_m
     temperature_c: float = 10.0
@@ -187,6 +206,7 @@ class SimConfig:
     image_motion_north_arcsec: float | None = None
     # --- clock
     timing_jitter_s: float = 0.0  # rms error of each frame's recorded DATE-OBS (stars: the true epoch)
+    clock_offset_s: float = 0.0  # constant clock error: DATE-OBS = true start + clock_offset_s + jitter
     # --- PSF
     psf: str = "gaussian"  # gaussian | moffat
     psf_fwhm_arcsec: float = 8.0
@@ -339,6 +359,40 @@ class SimConfig:
         rc = math.hypot(self.nx * self.pixel_size_x_um, self.ny * self.pixel_size_y_um) / 2e3 / self.focal_length_mm
         return self.distortion_corner_px / (rc ** 3 * self.focal_length_mm * 1e3 / self.pixel_size_x_um)
 
+    @property
+    def decentering_corner_px(self) -> float:
+        """For orientation: the largest displacement (px) that the decentering distortion
+        (``distortion_p1``, ``distortion_p2``) gives at one of the four sensor corners, taken about
+        the sensor centre as for :attr:`k1`: max |(f_x·ΔX, f_y·ΔY)| with ΔX, ΔY from
+        :func:`decentering` at X = ±nx·p_x / 2f, Y = ±ny·p_y / 2f.  On the kaf16803 preset
+        (corner at tan 0.0307 along each axis, f = 66 667 px) p1 = 2e-5 gives 0.0056 px and
+        p1 = 1e-3 gives 0.28 px (|Δ| = √5·|p1|·r² at a corner of a square sensor)."""
+        a = self.nx * self.pixel_size_x_um / 2e3 / self.focal_length_mm
+        b = self.ny * self.pixel_size_y_um / 2e3 / self.focal_length_mm
+        fx = self.focal_length_mm * 1e3 / self.pixel_size_x_um
+        fy = self.focal_length_mm * 1e3 / self.pixel_size_y_um
+        best = 0.0
+        for X, Y in ((a, b), (-a, b), (a, -b), (-a, -b)):
+            dX, dY = decentering(X, Y, self.distortion_p1, self.distortion_p2)
+            best = max(best, math.hypot(fx * dX, fy * dY))
+        return best
+
+    def tilt_meter_arcsec(self, tx_arcsec, ty_arcsec) -> tuple[float, float]:
+        """The tiltmeter's calibrated response (arcsec) to the axis tilt (tx, ty) along image
+        +x, +y (arcsec), without zero offsets and noise: diag(tilt_scale_x, tilt_scale_y)·R(α)·(tx, ty)
+        with α = ``tilt_axes_angle_deg`` and R(α) = [[cos α, sin α], [−sin α, cos α]] (the meter's
+        x axis is cos α·ux + sin α·uy, its y axis −sin α·ux + cos α·uy).  Defaults: (tx, ty) exactly."""
+        a = math.radians(self.tilt_axes_angle_deg)
+        c, s = math.cos(a), math.sin(a)
+        return self.tilt_scale_x * (c * tx_arcsec + s * ty_arcsec), self.tilt_scale_y * (-s * tx_arcsec + c * ty_arcsec)
+
+    def encoder_eccentricity_deg(self, theta_deg):
+        """The encoder's eccentricity error (deg) at the true turn ``theta_deg`` (deg):
+        e·sin(θ − φ), e = ``encoder_eccentricity_arcsec`` / 3600, φ = ``encoder_eccentricity_phase_deg``
+        (ROTATANG = θ + this + encoder noise).  Zero (±0.0) with the default e = 0."""
+        th = np.asarray(theta_deg, float)
+        return self.encoder_eccentricity_arcsec / 3600.0 * np.sin(np.radians(th - self.encoder_eccentricity_phase_deg))
+
     def angles_deg(self) -> np.ndarray:
         """The nominal turn of each frame (deg, before positioning error)."""
         return rotation_angles_deg(self.scheme, self.n_frames, self.rotation_angles_deg) + self.rotation_offset_deg
@@ -399,22 +453,8 @@ class SimConfig:
         if not (isinstance(self.timing_jitter_s, (int, float)) and math.isfinite(self.timing_jitter_s)
                 and 0.0 <= self.timing_jitter_s <= 10.0):
             bad("timing_jitter_s", "the rms timing error must be within [0, 10] s")
-        if self.humidity_pct > 100:
-            bad("humidity_pct", "must be within [0, 100] %")
-        if not 0.0 <= self.obstruction < 1.0:
-            bad("obstruction", "must be within [0, 1)")
-        if not 0.0 <= self.cloud_transmission <= 1.0:
-            bad("cloud_transmission", "must be within [0, 1]")
-        if self.cloud_cover is not None and not 0.0 < self.cloud_cover < 1.0:
-            bad("cloud_cover", "must be within (0, 1)")
-        if self.pressure_hpa is not None and not 0 <= self.pressure_hpa <= 1100:
-            bad("pressure_hpa", "must be within [0, 1100] hPa")
-        if not -80 <= self.temperature_c <= 60:
-            bad("temperature_c", "must be within [-80, 60] °C")
-        if not 0.3 <= self.wavelength_um <= 2.0:
-            bad("wavelength_um", "must be within [0.3, 2] µm")
-        if not abs(self.sky_gradient) < 2.0:
-            bad("sky_gradient", "must be within (-2, 2)")
+        self._check_instrument(bad)
+        self._check_environment(bad)
         if self.dtype not in ("uint16", "float32"):
             bad("dtype", "choose uint16 or float32")
         if not 1 <= self.adc_max <= 65535:
@@ -437,6 +477,42 @@ class SimConfig:
         except Exception:
             bad("start_utc", "not an ISO 8601 UTC epoch (YYYY-MM-DDThh:mm:ss)")
 
+
+    def _check_environment(self, bad) -> None:
+        """Atmosphere, optics obstruction, clouds, sky (ranges)."""
+        if self.humidity_pct > 100:
+            bad("humidity_pct", "must be within [0, 100] %")
+        if not 0.0 <= self.obstruction < 1.0:
+            bad("obstruction", "must be within [0, 1)")
+        if not 0.0 <= self.cloud_transmission <= 1.0:
+            bad("cloud_transmission", "must be within [0, 1]")
+        if self.cloud_cover is not None and not 0.0 < self.cloud_cover < 1.0:
+            bad("cloud_cover", "must be within (0, 1)")
+        if self.pressure_hpa is not None and not 0 <= self.pressure_hpa <= 1100:
+            bad("pressure_hpa", "must be within [0, 1100] hPa")
+        if not -80 <= self.temperature_c <= 60:
+            bad("temperature_c", "must be within [-80, 60] °C")
+        if not 0.3 <= self.wavelength_um <= 2.0:
+            bad("wavelength_um", "must be within [0.3, 2] µm")
+        if not abs(self.sky_gradient) < 2.0:
+            bad("sky_gradient", "must be within (-2, 2)")
+
+    def _check_instrument(self, bad) -> None:
+        """The instrument defects: tiltmeter calibration, encoder eccentricity, decentering, clock offset."""
+        def number(v):
+            return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+        for name in ("tilt_scale_x", "tilt_scale_y"):
+            if not (number(getattr(self, name)) and getattr(self, name) > 0):
+                bad(name, "the tiltmeter scale must be a positive number (1: calibrated)")
+        for name in ("tilt_axes_angle_deg", "encoder_eccentricity_arcsec", "encoder_eccentricity_phase_deg"):
+            if not number(getattr(self, name)):
+                bad(name, "must be a finite number")
+        for name in ("distortion_p1", "distortion_p2"):
+            if not (number(getattr(self, name)) and abs(getattr(self, name)) <= 0.01):
+                bad(name, "the decentering coefficient must be a number within ±0.01 (typical: 1e-5 … 1e-3)")
+        if not (number(self.clock_offset_s) and abs(self.clock_offset_s) <= 3600.0):
+            bad("clock_offset_s", "the clock offset must be a number within ±3600 s")
 
     def _check_defects(self, bad) -> None:
         if self.defects not in DEFECT_PRESETS:
@@ -535,11 +611,22 @@ def _min_rotation(a, b) -> Rotation:
     return Rotation.from_rotvec(c / s * ang)
 
 
+def decentering(X, Y, p1: float, p2: float):
+    """Brown–Conrady decentering (tangential) distortion of the gnomonic coordinates X, Y
+    (tangents of the field angle about the optical axis, dimensionless; arrays broadcast):
+    (ΔX, ΔY) = (2·p1·X·Y + p2·(r² + 2X²), p1·(r² + 2Y²) + 2·p2·X·Y), r² = X² + Y²,
+    to be added to the radially distorted X·(1 + k1·r²), Y·(1 + k1·r²)."""
+    r2 = X * X + Y * Y
+    xy2 = 2.0 * X * Y
+    return p1 * xy2 + p2 * (r2 + 2.0 * X * X), p1 * (r2 + 2.0 * Y * Y) + p2 * xy2
+
+
 @dataclass
 class CameraPose:
     """The camera of one frame: ITRS unit vectors of the optical axis and of the sky directions
     of image +x and +y (at the optical axis), the rotation axis, the principal point (px,
-    origin 0), the focal length in pixels along x and y and the radial distortion k1."""
+    origin 0), the focal length in pixels along x and y, the radial distortion k1 and the
+    decentering distortion p1, p2 (dimensionless, fixed to the sensor; :func:`decentering`)."""
 
     optical: np.ndarray
     ux: np.ndarray
@@ -550,16 +637,24 @@ class CameraPose:
     f_x_px: float
     f_y_px: float
     k1: float
+    p1: float = 0.0
+    p2: float = 0.0
 
     def project(self, s) -> tuple[np.ndarray, np.ndarray]:
         """Pixel (x, y), origin 0, of ITRS directions ``s`` (..., 3): gnomonic about the optical
-        axis, X = s·ux / s·O, Y = s·uy / s·O, then radial distortion (1 + k1·r²)."""
+        axis, X = s·ux / s·O, Y = s·uy / s·O, then X' = X·(1 + k1·r²) + ΔX, Y' = Y·(1 + k1·r²) + ΔY
+        (:func:`decentering`; r² = X² + Y²), x = x_pp + f_x·X', y = y_pp + f_y·Y'.  Every star,
+        axis, zenith and image-motion pixel of the simulator goes through here."""
         s = np.asarray(s, float)
         d = s @ self.optical
         X = (s @ self.ux) / d
         Y = (s @ self.uy) / d
         fac = 1.0 + self.k1 * (X * X + Y * Y)
-        return self.pp_x_px + self.f_x_px * X * fac, self.pp_y_px + self.f_y_px * Y * fac
+        x, y = self.pp_x_px + self.f_x_px * X * fac, self.pp_y_px + self.f_y_px * Y * fac
+        if self.p1 != 0.0 or self.p2 != 0.0:  # (without: exactly the projection before decentering)
+            dX, dY = decentering(X, Y, self.p1, self.p2)
+            x, y = x + self.f_x_px * dX, y + self.f_y_px * dY
+        return x, y
 
 
 def camera_poses(cfg: SimConfig, E, N, U, theta_deg, wobble_rad) -> tuple[list[CameraPose], np.ndarray]:
@@ -590,7 +685,7 @@ def camera_poses(cfg: SimConfig, E, N, U, theta_deg, wobble_rad) -> tuple[list[C
         R = _min_rotation(A0, A) * Rotation.from_rotvec(-math.radians(th) * A0)
         o, x, y = R.apply(np.stack([O0, ux0, uy0]))
         poses.append(CameraPose(optical=o, ux=x, uy=y, axis=A, pp_x_px=ppx, pp_y_px=ppy,
-                                f_x_px=fx, f_y_px=fy, k1=cfg.k1))
+                                f_x_px=fx, f_y_px=fy, k1=cfg.k1, p1=cfg.distortion_p1, p2=cfg.distortion_p2))
     return poses, A0
 
 
@@ -695,10 +790,11 @@ class SessionSimulator:
         self.phi_deg, self.lam_deg = cfg.plumb_line_deg
         self.E, self.N, self.U = local_frame(self.phi_deg, self.lam_deg)
         # --- epochs (DATE-OBS has ms precision: the true epochs are whole ms; without timing
-        # jitter the written epochs are exactly the true ones)
+        # jitter and clock offset the written epochs are exactly the true ones)
         nominal = cfg.angles_deg()
         self.n = len(nominal)
-        #: drawn clock error of each frame (s), its own stream ("timing"): DATE-OBS = true start + it
+        #: drawn clock jitter of each frame (s), its own stream ("timing"):
+        #: DATE-OBS = true start + clock_offset_s + it (rounded to ms)
         self.timing_error_drawn_s = self._rng("timing").normal(0.0, cfg.timing_jitter_s, self.n)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # erfa "dubious year" beyond the leap-second table
@@ -706,18 +802,21 @@ class SessionSimulator:
             starts = t0 + np.arange(self.n) * cfg.interval_s * u.s
             self.t_start = Time(list(starts.utc.isot), scale="utc")  # true starts (stars are rendered at these)
             self.t_mid = self.t_start + 0.5 * cfg.exptime_s * u.s
-            if cfg.timing_jitter_s > 0:
-                hdr = self.t_start + self.timing_error_drawn_s * u.s
+            if cfg.timing_jitter_s > 0 or cfg.clock_offset_s != 0:
+                hdr = self.t_start + (cfg.clock_offset_s + self.timing_error_drawn_s) * u.s
                 self.t_start_header = Time(list(hdr.utc.isot), scale="utc")  # DATE-OBS, rounded to ms
             else:
                 self.t_start_header = self.t_start
-            #: DATE-OBS − true start (s): the drawn error rounded to the header's ms
+            #: DATE-OBS − true start (s): clock offset + the drawn jitter, rounded to the header's ms
             self.timing_error_s = np.round((self.t_start_header - self.t_start).to_value(u.s), 6)
             self._check_eop(iers)
         # --- random parameters of the session (independent streams, reproducible per seed)
         rng = self._rng("instrument")
         self.theta_deg = nominal + rng.normal(0, cfg.rotation_error_arcsec, self.n) / 3600.0
-        self.rotatang_deg = self.theta_deg + rng.normal(0, cfg.encoder_noise_arcsec, self.n) / 3600.0
+        encoder_noise_deg = rng.normal(0, cfg.encoder_noise_arcsec, self.n) / 3600.0
+        #: the encoder's eccentricity error e·sin(θ − φ) of each frame (deg; ±0 without eccentricity)
+        self.encoder_eccentricity_deg = cfg.encoder_eccentricity_deg(self.theta_deg)
+        self.rotatang_deg = self.theta_deg + self.encoder_eccentricity_deg + encoder_noise_deg
         self.wobble_rad = rng.normal(0, cfg.axis_wobble_arcsec, (self.n, 2)) * ARCSEC
         self.tilt_noise_arcsec = rng.normal(0, cfg.tilt_noise_arcsec, (self.n, 2))
         self.poses, self.A0 = camera_poses(cfg, self.E, self.N, self.U, self.theta_deg, self.wobble_rad)
@@ -961,19 +1060,23 @@ class SessionSimulator:
 
     def frame_geometry(self, i: int) -> dict:
         """Pixels (origin 0) of the rotation axis, the plumb line and the principal point in
-        frame ``i``, and the tiltmeter reading."""
+        frame ``i``, and the tiltmeter: ``tilt_true_x/y_arcsec`` = (A − U)·ux, ·uy (image axes),
+        ``tilt_meter_true_x/y_arcsec`` = the calibrated response to it
+        (:meth:`SimConfig.tilt_meter_arcsec`), ``tilt_x/y_arcsec`` = that + zero + noise (TILTX/Y)."""
         p = self.poses[i]
         ax, ay = p.project(p.axis)
         zx, zy = p.project(self.U)
         d = p.axis - self.U
         tx, ty = float(d @ p.ux) / ARCSEC, float(d @ p.uy) / ARCSEC
+        mx, my = self.cfg.tilt_meter_arcsec(tx, ty)
         return {"axis_x_px": float(ax), "axis_y_px": float(ay), "zenith_x_px": float(zx),
                 "zenith_y_px": float(zy), "principal_x_px": p.pp_x_px, "principal_y_px": p.pp_y_px,
                 "axis_tilt_east_arcsec": float(p.axis @ self.E) / ARCSEC,
                 "axis_tilt_north_arcsec": float(p.axis @ self.N) / ARCSEC,
                 "tilt_true_x_arcsec": tx, "tilt_true_y_arcsec": ty,
-                "tilt_x_arcsec": tx + self.cfg.tilt_zero_x_arcsec + float(self.tilt_noise_arcsec[i, 0]),
-                "tilt_y_arcsec": ty + self.cfg.tilt_zero_y_arcsec + float(self.tilt_noise_arcsec[i, 1])}
+                "tilt_meter_true_x_arcsec": mx, "tilt_meter_true_y_arcsec": my,
+                "tilt_x_arcsec": mx + self.cfg.tilt_zero_x_arcsec + float(self.tilt_noise_arcsec[i, 0]),
+                "tilt_y_arcsec": my + self.cfg.tilt_zero_y_arcsec + float(self.tilt_noise_arcsec[i, 1])}
 
     # ------------------------------------------------------------------ rendering
     def _noise_model(self):
@@ -1054,36 +1157,44 @@ class SessionSimulator:
         if frame_defects is None:
             frame_defects = self._frame_defects_record(i, [], cosmic_tracks, [], [])
         tm["noise"] = time.perf_counter()
-        geo = self.frame_geometry(i)
-        gi = sel[keep]
-        stars = {"catalog_id": [int(c) if ic else None for c, ic in zip(self.star_id[gi], self.star_in_cat[gi])],
-                 "in_catalog": self.star_in_cat[gi].tolist(),
-                 "x_px": np.round(mean_x[keep], 6).tolist(), "y_px": np.round(mean_y[keep], 6).tolist(),
-                 "mag": np.round(self.star_mag[gi], 4).tolist(), "flux_e": np.round(flux[keep], 2).tolist(),
-                 "transmission": np.round(trans[keep], 6).tolist()}
-        truth = {"file": frame_name(i), "index": i,
-                 "t_start_utc": self.t_start[i].isot, "t_mid_utc": self.t_mid[i].utc.isot,
-                 "t_start_header_utc": self.t_start_header[i].utc.isot,
-                 "timing_error_s": float(self.timing_error_s[i]),
-                 "rotation_deg": float(self.theta_deg[i]), "rotatang_deg": float(self.rotatang_deg[i]),
-                 **geo,
-                 "image_motion_x_px": float(mx), "image_motion_y_px": float(my),
-                 "image_motion_x_arcsec": float(self.motion_arcsec[i, 0]),
-                 "image_motion_y_arcsec": float(self.motion_arcsec[i, 1]),
-                 "image_motion_east_arcsec": float(self.motion_en_arcsec[i, 0]),
-                 "image_motion_north_arcsec": float(self.motion_en_arcsec[i, 1]),
-                 "trail_substeps": int(tx.shape[1]), "cosmic_rays": n_cosmic, "cloud": cloud,
-                 "zenith_ra_deg": float(self.zenith_ra_deg[i]), "zenith_dec_deg": float(self.zenith_dec_deg[i]),
-                 "n_stars": len(keep), "n_catalog_stars": int(self.star_in_cat[gi].sum()),
-                 "stars": stars, "defects": frame_defects}
-        if frame_defects.get("bleeding"):
-            self._bleeding_stars(frame_defects["bleeding"], mean_x[keep], mean_y[keep], flux[keep], stars)
+        truth = self._truth_record(i, sel[keep], mean_x[keep], mean_y[keep], flux[keep], trans[keep],
+                                   int(tx.shape[1]), n_cosmic, frame_defects)
         tm["truth"] = time.perf_counter()
         keys = list(tm)
         #: seconds spent in the stages of the last render (apparent places, star stamps, noise, truth)
         self.last_timing_s = {k: tm[k] - tm[p] for p, k in zip(keys, keys[1:])}
         self.last_timing_s["total"] = tm["truth"] - tm["start"]
         return data, truth
+
+    def _truth_record(self, i, gi, x_px, y_px, flux_e, trans, substeps, n_cosmic, frame_defects) -> dict:
+        """The truth record of frame ``i``: ``gi`` the listed stars (indices into the session's
+        stars), their mean pixels ``x_px``, ``y_px`` (origin 0, with the image motion), electrons
+        ``flux_e`` and cloud transmission ``trans``; ``substeps`` along the trail."""
+        mx, my = self.motion_px[i, 0], self.motion_px[i, 1]
+        stars = {"catalog_id": [int(c) if ic else None for c, ic in zip(self.star_id[gi], self.star_in_cat[gi])],
+                 "in_catalog": self.star_in_cat[gi].tolist(),
+                 "x_px": np.round(x_px, 6).tolist(), "y_px": np.round(y_px, 6).tolist(),
+                 "mag": np.round(self.star_mag[gi], 4).tolist(), "flux_e": np.round(flux_e, 2).tolist(),
+                 "transmission": np.round(trans, 6).tolist()}
+        truth = {"file": frame_name(i), "index": i,
+                 "t_start_utc": self.t_start[i].isot, "t_mid_utc": self.t_mid[i].utc.isot,
+                 "t_start_header_utc": self.t_start_header[i].utc.isot,
+                 "timing_error_s": float(self.timing_error_s[i]),
+                 "rotation_deg": float(self.theta_deg[i]), "rotatang_deg": float(self.rotatang_deg[i]),
+                 "encoder_eccentricity_error_arcsec": float(self.encoder_eccentricity_deg[i]) * 3600.0,
+                 **self.frame_geometry(i),
+                 "image_motion_x_px": float(mx), "image_motion_y_px": float(my),
+                 "image_motion_x_arcsec": float(self.motion_arcsec[i, 0]),
+                 "image_motion_y_arcsec": float(self.motion_arcsec[i, 1]),
+                 "image_motion_east_arcsec": float(self.motion_en_arcsec[i, 0]),
+                 "image_motion_north_arcsec": float(self.motion_en_arcsec[i, 1]),
+                 "trail_substeps": substeps, "cosmic_rays": n_cosmic, "cloud": self.clouds.get(i),
+                 "zenith_ra_deg": float(self.zenith_ra_deg[i]), "zenith_dec_deg": float(self.zenith_dec_deg[i]),
+                 "n_stars": len(gi), "n_catalog_stars": int(self.star_in_cat[gi].sum()),
+                 "stars": stars, "defects": frame_defects}
+        if frame_defects.get("bleeding"):
+            self._bleeding_stars(frame_defects["bleeding"], x_px, y_px, flux_e, stars)
+        return truth
 
     def _cosmics(self, star_e, i, record=None) -> int:
         """Cosmic-ray tracks (straight, 0–15 px long, ~1500 e- per px) added to ``star_e``;
@@ -1434,6 +1545,8 @@ class SessionSimulator:
             "derived": {
                 "pixel_scale_x_arcsec": self.scale_x_arcsec, "pixel_scale_y_arcsec": self.scale_y_arcsec,
                 "psf_fwhm_px": self.fwhm_px, "k1": cfg.k1, "pressure_hpa": cfg.pressure_used_hpa,
+                "decentering_corner_px": cfg.decentering_corner_px,
+                "instrument_model": INSTRUMENT_MODEL,
                 "sky_e_per_px": self.sky_e, "collecting_area_m2": cfg.collecting_area_m2,
                 "image_motion_mode": "sky (east, north)" if self.image_motion_on_sky else "image axes (x, y)",
                 "rotation_axis_itrs": self.A0.tolist(), "plumb_line_itrs": self.U.tolist(),
@@ -1494,6 +1607,16 @@ def _sph(lon, lat):
 
     return UnitSphericalRepresentation(lon=lon, lat=lat)
 
+
+#: the instrument-defect conventions, as written to truth.json (derived.instrument_model)
+INSTRUMENT_MODEL = (
+    "TILTX, TILTY = diag(tilt_scale_x, tilt_scale_y) R(a) (tilt_true_x, tilt_true_y) + tilt_zero + noise, "
+    "R(a) = [[cos a, sin a], [-sin a, cos a]], a = tilt_axes_angle_deg (meter x = cos a ux + sin a uy); "
+    "tilt_meter_true_x/y_arcsec = the first term; ROTATANG = rotation_deg + e sin(rotation_deg - phase) + noise, "
+    "e = encoder_eccentricity_arcsec, phase = encoder_eccentricity_phase_deg (encoder_eccentricity_error_arcsec "
+    "= the second term); pixel = principal point + f (X (1 + k1 r^2) + 2 p1 X Y + p2 (r^2 + 2 X^2), "
+    "Y (1 + k1 r^2) + p1 (r^2 + 2 Y^2) + 2 p2 X Y), X, Y gnomonic about the optical axis, p1, p2 = "
+    "distortion_p1/p2; DATE-OBS = true start + clock_offset_s + jitter (timing_error_s = DATE-OBS - t_start_utc)")
 
 #: file name of the synthetic catalogue written beside a session simulated with one
 SYNTHETIC_STORE = "synthetic_catalog.dzcat"
