@@ -237,3 +237,20 @@ def test_bad_input():
             fit_plate(xy, dirs, model="poly9")
         except exc as e:
             assert "\n" not in str(e)
+
+
+def test_summary_says_whether_a_camera_model_was_used_and_standard_dxy():
+    """``summary()["camera"]`` is False without a camera model; ``pixel_to_standard_dxy`` is
+    ∂(ξ, η)/∂(x, y) (checked by finite differences, radial model)."""
+    rng = np.random.default_rng(12)
+    A, k1 = _truth("affine+radial", rng)
+    xy, dirs = _stars(rng, A, k1, _vec(40.0, -10.0), n=60)
+    sol = fit_plate(xy, dirs, model="affine+radial", shape=SHAPE)
+    assert sol.summary()["camera"] is False and sol.camera is None
+    pts = np.array([[5.0, 7.0], [700.0, 500.0]])
+    jac = sol.pixel_to_standard_dxy(pts)
+    for k in range(2):
+        e = np.zeros(2)
+        e[k] = 1e-3
+        num = (sol.pixel_to_standard(pts + e) - sol.pixel_to_standard(pts - e)) / 2e-3
+        assert np.allclose(num, jac[:, :, k], rtol=1e-7, atol=0)

@@ -21,6 +21,13 @@ fit is a weighted least-squares fit (Gauss–Newton for the radial model) made r
 ``center_px`` (i.e. until ``b`` vanishes), so the model's constant term then carries the
 centre's uncertainty.
 
+With a fixed camera model (``camera=``, a :class:`dzc.camera.CameraModel`: the sensor's
+distortion and pixel-grid shape, fitted once from many frames by
+:func:`dzc.camera.fit_camera_model`) the measured pixels are corrected first,
+``d = camera.correct(xy) − camera.correct(center_px)``, and every mapping of the solution
+(``pixel_to_*``, ``dir_to_pixel``, the Jacobians, ``to_wcs``) takes and gives raw measured
+pixels.  Without one (the default) ``d = xy − center_px`` and nothing else changes.
+
 Orientation conventions (public; the result JSON and the WCS use them):
 
 * ``scale_arcsec_per_px`` = √|det A| · 206 264.8…
@@ -34,13 +41,21 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from .errors import SolveError
 from .geometry import ARCSEC_PER_RAD, angle_between_rad, dir_to_radec, gnomonic, gnomonic_inverse, tangent_basis
 
+if TYPE_CHECKING:
+    from .camera import CameraModel
+
 MODELS = ("similarity", "affine", "affine+radial")
+
+#: a camera model's WCS: the SIP orders tried (lowest first) and the accuracy aimed at (arcsec)
+SIP_ORDERS = (3, 4, 5)
+SIP_TOLERANCE_ARCSEC = 1e-4
 
 #: floor of a star's positional σ in the plate fit's weights, added in quadrature (arcsec): the
 #: centroid's systematics and the per-star atmospheric jitter
@@ -259,7 +274,8 @@ class PlateSolution(LinearOrientation):
     ``inliers`` marks the stars the final fit used.  ``rms_arcsec`` is the per-coordinate RMS of
     the inliers' residuals, √(Σ|res|²/2n).  ``sigma0``: with ``weights`` the square root of the
     reduced χ² (dimensionless, ≈ 1 when the σ's are right); without, the unit-weight σ per
-    coordinate in arcsec.
+    coordinate in arcsec.  ``camera``: the fixed camera model the pixels were corrected with
+    (None: none); every mapping then takes raw measured pixels.
     """
 
     model: str
@@ -275,6 +291,7 @@ class PlateSolution(LinearOrientation):
     n_iterations: int
     weighted: bool = False
     param_names: tuple = field(default=())
+    camera: "CameraModel | None" = None
 
     # ---- derived quantities
     @property
@@ -305,11 +322,24 @@ class PlateSolution(LinearOrientation):
         return self.pixel_to_dir(self.center_px[None, :])[0]
 
     # ---- mappings
-    def _d(self, xy) -> np.ndarray:
+    def _xy(self, xy) -> np.ndarray:
         xy = np.atleast_2d(np.asarray(xy, dtype=float))
         if xy.shape[-1] != 2:
             raise SolveError(f"pixel coordinates must have shape (N, 2), got {xy.shape}")
-        return xy - self.center_px[None, :]
+        return xy
+
+    def _center_ideal_px(self) -> np.ndarray:
+        """``center_px`` corrected by the camera model (``center_px`` itself without one)."""
+        if self.camera is None:
+            return self.center_px
+        return self.camera.correct(self.center_px[None, :])[0]
+
+    def _d(self, xy) -> np.ndarray:
+        """The model's pixel offsets d (N, 2): (corrected) pixels − (corrected) ``center_px``."""
+        xy = self._xy(xy)
+        if self.camera is None:
+            return xy - self.center_px[None, :]
+        return self.camera.correct(xy) - self._center_ideal_px()[None, :]
 
     def pixel_to_standard(self, xy) -> np.ndarray:
         """Standard coordinates (N, 2, radians, about ``tangent``) of pixels ``xy`` (N, 2)."""
@@ -321,7 +351,9 @@ class PlateSolution(LinearOrientation):
         return gnomonic_inverse(self.pixel_to_standard(xy), self.tangent)
 
     def standard_to_pixel(self, xi_eta, *, tol_px: float = 1e-10, max_iter: int = 20) -> np.ndarray:
-        """Pixels (N, 2) of standard coordinates (N, 2, radians); Newton iteration for the radial model."""
+        """Pixels (N, 2) of standard coordinates (N, 2, radians); Newton iteration for the radial
+        model; with a camera model the ideal pixels are distorted (``camera.distort``) and then
+        polished by Newton's method on the full map to ``tol_px``."""
         s = np.atleast_2d(np.asarray(xi_eta, dtype=float))
         A = self.linear_matrix
         b = self.params[_constant_slice(self.model)]
@@ -334,7 +366,19 @@ class PlateSolution(LinearOrientation):
                 d = d + step
                 if np.nanmax(np.abs(step), initial=0.0) < tol_px:
                     break
-        return d + self.center_px[None, :]
+        if self.camera is None:
+            return d + self.center_px[None, :]
+        return self._polish_pixel(s, self.camera.distort(d + self._center_ideal_px()[None, :]), tol_px, max_iter)
+
+    def _polish_pixel(self, s: np.ndarray, xy: np.ndarray, tol_px: float, max_iter: int) -> np.ndarray:
+        """Newton's method on the full map (camera and plate) from raw pixels ``xy`` (N, 2) to the
+        standard coordinates ``s`` (N, 2; rad), until the step is below ``tol_px``."""
+        for _ in range(max_iter):
+            step = np.linalg.solve(self.pixel_to_standard_dxy(xy), (s - self.pixel_to_standard(xy))[..., None])[..., 0]
+            xy = xy + step
+            if not np.nanmax(np.abs(step), initial=0.0) >= tol_px:
+                break
+        return xy
 
     def dir_to_pixel(self, dirs) -> np.ndarray:
         """Pixels (N, 2; origin 0) of unit vectors (N, 3); NaN for directions ≥ 90° from the tangent."""
@@ -348,11 +392,20 @@ class PlateSolution(LinearOrientation):
         G = _gnomonic_inverse_jacobian(f, self.tangent)
         return G @ J
 
+    def pixel_to_standard_dxy(self, xy) -> np.ndarray:
+        """∂(ξ, η)/∂(x, y): (N, 2, 2) (radians per pixel), with the camera model's Jacobian."""
+        d = self._d(xy)
+        jac = _model_dxy(self.model, self.params, d, self.flip)
+        return jac if self.camera is None else jac @ self.camera.jacobian(self._xy(xy))
+
     def pixel_to_dir_dxy(self, xy) -> np.ndarray:
         """∂(unit vector)/∂(x, y): (N, 3, 2) (radians per pixel)."""
         d = self._d(xy)
         f, _ = _model_eval(self.model, self.params, d, self.flip)
-        return _gnomonic_inverse_jacobian(f, self.tangent) @ _model_dxy(self.model, self.params, d, self.flip)
+        jac = _model_dxy(self.model, self.params, d, self.flip)
+        if self.camera is not None:
+            jac = jac @ self.camera.jacobian(self._xy(xy))
+        return _gnomonic_inverse_jacobian(f, self.tangent) @ jac
 
     def pixel_to_dir_cov(self, xy) -> np.ndarray:
         """Covariance (N, 3, 3, radians²) of the directions of pixels ``xy`` from ``param_cov``."""
@@ -366,10 +419,16 @@ class PlateSolution(LinearOrientation):
 
     # ---- export
     def to_wcs(self, shape=None):
-        """An ``astropy.wcs.WCS`` (TAN; TAN-SIP for ``affine+radial``), taking the directions as ICRS.
+        """An ``astropy.wcs.WCS`` (TAN; TAN-SIP for ``affine+radial`` or with a camera model),
+        taking the directions as ICRS.
 
         ``shape`` is the image's numpy shape ``(ny, nx)`` (sets ``pixel_shape``).  FITS pixel
-        coordinates are dzc's + 1, so ``CRPIX = center_px + 1``.
+        coordinates are dzc's + 1, so ``CRPIX = center_px + 1``.  With a camera model the SIP
+        polynomial (no inverse polynomial: astropy inverts it iteratively) is fitted to the full
+        map on a grid of the sensor (``shape``, default the camera's sensor), of the lowest order
+        in :data:`SIP_ORDERS` that reproduces ``pixel_to_dir`` within
+        :data:`SIP_TOLERANCE_ARCSEC` there (else the highest); ``wcs_sip_error_arcsec`` on the
+        returned object is the largest difference found on a finer check grid.
         """
         from astropy.wcs import WCS, Sip
 
@@ -385,7 +444,9 @@ class PlateSolution(LinearOrientation):
         w.wcs.crval = [float(ra), float(dec)]
         w.wcs.cunit = ["deg", "deg"]
         w.wcs.radesys = "ICRS"
-        if self.model == "affine+radial":
+        if self.camera is not None:
+            self._fit_sip(w, shape, shift)
+        elif self.model == "affine+radial":
             w.wcs.ctype = ["RA---TAN-SIP", "DEC--TAN-SIP"]
             k = float(self.params[6])
             a = np.zeros((4, 4))
@@ -401,6 +462,27 @@ class PlateSolution(LinearOrientation):
         w.wcs.set()
         return w
 
+    def _fit_sip(self, w, shape, shift: np.ndarray) -> None:
+        """Set ``w``'s CD matrix and SIP polynomial (TAN-SIP) fitted to the full map (camera and
+        plate) over the sensor; ``w.wcs_sip_error_arcsec``: the largest error on a check grid."""
+        from astropy.wcs import Sip
+
+        ny, nx = self.camera.sensor_shape if shape is None else (int(shape[0]), int(shape[1]))
+        crpix0 = self.center_px - shift
+        norm = float(np.hypot(nx, ny)) / 2.0
+        fit_xy, check_xy = _sensor_grid_px(nx, ny, 33), _sensor_grid_px(nx, ny, 48)
+        fit_z, check_z = self.pixel_to_standard(fit_xy), self.pixel_to_standard(check_xy)
+        for order in SIP_ORDERS:
+            cd, a, b = _sip_fit(fit_xy - crpix0, fit_z, order, norm)
+            err = _sip_eval(check_xy - crpix0, cd, a, b) - check_z
+            err_arcsec = float(np.max(np.hypot(err[:, 0], err[:, 1]))) * ARCSEC_PER_RAD
+            if err_arcsec <= SIP_TOLERANCE_ARCSEC:
+                break
+        w.wcs.ctype = ["RA---TAN-SIP", "DEC--TAN-SIP"]
+        w.wcs.cd = np.degrees(cd)
+        w.sip = Sip(a, b, None, None, w.wcs.crpix)
+        w.wcs_sip_error_arcsec = err_arcsec
+
     def summary(self) -> dict:
         """JSON-ready summary (units in the names)."""
         return {
@@ -413,7 +495,51 @@ class PlateSolution(LinearOrientation):
             "stars_rejected": self.n_stars - self.n_inliers,
             "rms_arcsec": self.rms_arcsec,
             "sigma0": self.sigma0,
+            "camera": self.camera is not None,
         }
+
+
+def _sensor_grid_px(nx: int, ny: int, n: int) -> np.ndarray:
+    """An n×n grid (n², 2) of pixels over a sensor of nx × ny pixels, edges included."""
+    gx, gy = np.meshgrid(np.linspace(0.0, nx - 1.0, n), np.linspace(0.0, ny - 1.0, n))
+    return np.column_stack([gx.ravel(), gy.ravel()])
+
+
+def _sip_monomials(u: np.ndarray, order: int) -> tuple[list, np.ndarray]:
+    """The SIP monomials uᵖ·vᑫ, 2 ≤ p + q ≤ ``order``: their (p, q) and values (N, M)."""
+    pq = [(p, t - p) for t in range(2, order + 1) for p in range(t, -1, -1)]
+    return pq, np.stack([u[:, 0] ** p * u[:, 1] ** q for p, q in pq], axis=1)
+
+
+def _sip_fit(u_px: np.ndarray, z_rad: np.ndarray, order: int, norm_px: float):
+    """Least-squares TAN-SIP fit: z = CD·(u + f(u)), f the SIP polynomial of ``order``.
+
+    ``u_px`` (N, 2): pixel − CRPIX; ``z_rad`` (N, 2): standard coordinates.  Fitted as
+    z = L·u + Σ H_pq uᵖvᑫ (in units of ``norm_px`` for conditioning); CD = L, f = L⁻¹·H.
+    Returns CD (2×2, rad/px) and the SIP arrays A, B ((order+1)², px)."""
+    s = u_px / norm_px
+    pq, mono = _sip_monomials(s, order)
+    design = np.column_stack([s, mono])
+    coef, *_ = np.linalg.lstsq(design, z_rad, rcond=None)   # (2 + M, 2)
+    cd = coef[:2].T / norm_px
+    h = np.linalg.solve(cd, coef[2:].T)                      # (2, M), px·norm^(p+q)
+    a, b = np.zeros((order + 1, order + 1)), np.zeros((order + 1, order + 1))
+    for k, (p, q) in enumerate(pq):
+        a[p, q] = h[0, k] / norm_px ** (p + q)
+        b[p, q] = h[1, k] / norm_px ** (p + q)
+    return cd, a, b
+
+
+def _sip_eval(u_px: np.ndarray, cd: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Standard coordinates (N, 2, rad) of the TAN-SIP CD·(u + f(u), v + g(u, v))."""
+    out = u_px.copy()
+    for p in range(a.shape[0]):
+        for q in range(a.shape[1] - p):
+            if a[p, q] or b[p, q]:
+                m = u_px[:, 0] ** p * u_px[:, 1] ** q
+                out[:, 0] += a[p, q] * m
+                out[:, 1] += b[p, q] * m
+    return out @ cd.T
 
 
 def _check_inputs(xy, dirs, weights):
@@ -435,6 +561,17 @@ def _check_inputs(xy, dirs, weights):
         if not np.all(np.isfinite(weights)) or np.any(weights < 0):
             raise SolveError("plate fit: weights must be finite and ≥ 0 (1/σ² in arcsec⁻²)")
     return xy, dirs / norms[:, None], weights
+
+
+def _check_camera(camera, shape) -> None:
+    """A camera model must have ``correct``/``jacobian`` and be made for the frame's sensor."""
+    if camera is None:
+        return
+    if not (hasattr(camera, "correct") and hasattr(camera, "jacobian") and hasattr(camera, "sensor_shape")):
+        raise SolveError(f"plate fit: camera must be a dzc.camera.CameraModel, got {type(camera).__name__}")
+    if shape is not None and tuple(int(s) for s in shape[:2]) != tuple(camera.sensor_shape):
+        raise SolveError(f"plate fit: the camera model is for a sensor of shape {tuple(camera.sensor_shape)}, "
+                         f"the frame has shape {tuple(int(s) for s in shape[:2])}")
 
 
 def _check_fit_options(model: str, robust) -> None:
@@ -550,7 +687,7 @@ def _recentre_tangent(fit: _PlateFit, c: np.ndarray):
     return c, moved
 
 
-def _plate_solution(fit: _PlateFit, dirs, c, center, robust, clip_sigma: float, weighted: bool) -> PlateSolution:
+def _plate_solution(fit: _PlateFit, dirs, c, center, robust, clip_sigma: float, weighted: bool, camera=None) -> PlateSolution:
     """Residuals, σ0 and the a-posteriori covariance with the converged tangent point; for
     ``"huber"`` the inliers are the stars within ``clip_sigma`` σ."""
     zeta, _ = gnomonic(dirs, c)
@@ -565,7 +702,7 @@ def _plate_solution(fit: _PlateFit, dirs, c, center, robust, clip_sigma: float, 
         model=fit.model, params=fit.params, param_cov=cov_post, param_cov_apriori=cov, tangent=c,
         center_px=center, flip=fit.flip, residuals_arcsec=res * ARCSEC_PER_RAD, inliers=inl,
         sigma0=s0 if weighted else s0 * ARCSEC_PER_RAD, n_iterations=fit.iterations,
-        weighted=weighted, param_names=PARAM_NAMES[fit.model],
+        weighted=weighted, param_names=PARAM_NAMES[fit.model], camera=camera,
     )
 
 
@@ -582,6 +719,7 @@ def fit_plate(
     clip_sigma: float = 3.0,
     huber_k: float = 1.5,
     max_iter: int = 20,
+    camera: "CameraModel | None" = None,
 ) -> PlateSolution:
     """Fit a plate model from pixels ``xy_px`` (N, 2; origin 0) to unit vectors ``dirs`` (N, 3).
 
@@ -593,7 +731,9 @@ def fit_plate(
     direction); it is iterated to the direction of ``center_px``.  ``robust``: ``"clip"``
     (iterative rejection of stars whose normalised residual exceeds ``clip_sigma`` σ),
     ``"huber"`` (iteratively reweighted, Huber threshold ``huber_k`` σ with σ from the median
-    residual; ``inliers`` then marks residuals within ``clip_sigma`` σ) or None.
+    residual; ``inliers`` then marks residuals within ``clip_sigma`` σ) or None.  ``camera``: a
+    fixed :class:`dzc.camera.CameraModel`; the pixels are corrected with it before the fit
+    (``d = camera.correct(xy) − camera.correct(center_px)``) and the solution keeps it.
 
     Raises :class:`~dzc.errors.SolveError` for malformed input or too few stars.
     """
@@ -604,12 +744,17 @@ def fit_plate(
     if len(xy) < need:
         raise SolveError(f"plate fit: {len(xy)} stars are too few for the {model} model (need ≥ {need})")
     center = _plate_center_px(center_px, shape, xy)
+    _check_camera(camera, shape)
     if tangent is None:
         tangent = dirs.sum(axis=0)
     c, _, _ = tangent_basis(tangent)
     # weights in rad⁻² (residuals are computed in radians)
     w0 = np.ones(len(xy)) if weights is None else weights * ARCSEC_PER_RAD**2
-    fit = _PlateFit(model, xy - center[None, :], w0, need, len(PARAM_NAMES[model]), inl=w0 > 0,
+    if camera is None:
+        d = xy - center[None, :]
+    else:
+        d = camera.correct(xy) - camera.correct(center[None, :])
+    fit = _PlateFit(model, d, w0, need, len(PARAM_NAMES[model]), inl=w0 > 0,
                     robust_w=np.ones(len(xy)))
     for _tangent_iter in range(10):
         zeta, front = gnomonic(dirs, c)
@@ -620,4 +765,4 @@ def fit_plate(
         c, moved = _recentre_tangent(fit, c)
         if moved < 1e-14:
             break
-    return _plate_solution(fit, dirs, c, center, robust, clip_sigma, weights is not None)
+    return _plate_solution(fit, dirs, c, center, robust, clip_sigma, weights is not None, camera)
