@@ -1102,6 +1102,8 @@ def _solve_option_values(tmp_path):
     calib.mkdir()
     for name in MASTER_FILES.values():
         (calib / name).write_bytes(b"x")
+    instrument = tmp_path / "instrument.json"
+    instrument.write_text('{"format": "dzc-instrument", "format_version": 1}')
     values = {}
     for a in p._actions:
         if not a.option_strings or a.dest == "help":
@@ -1117,6 +1119,8 @@ def _solve_option_values(tmp_path):
             values[opt] = [[opt, "affine+radial"]]
         elif a.dest == "calib":
             values[opt] = [[opt, str(calib)]]
+        elif a.dest == "instrument":
+            values[opt] = [[opt, str(instrument)]]
         else:   # a file name
             values[opt] = [[opt, str(some_file)]]
     return values

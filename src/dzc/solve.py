@@ -75,6 +75,7 @@ class SolveSettings:
     max_gap_s: float = 1800.0                     # split the frames at longer gaps (new set-up)
     max_deflection_arcsec: float = MAX_HEADER_OFFSET_ARCSEC   # |ξ| or |η| beyond: the header position is wrong
     prior_pair_sigma_arcsec: float = 0.25         # a-priori σ of one pair per axis (docs/method.md, "Uncertainty")
+    instrument: str | None = None                 # instrument calibration file (docs/calibration.md)
 
     def to_dict(self) -> dict:
         return {k: getattr(self, k) for k in self.__dataclass_fields__}
@@ -98,7 +99,7 @@ class SolveSettings:
 
 
 #: the settings that name input files
-FILE_SETTINGS = ("catalog", "eop_file", "dark", "flat", "bias", "bad_pixels")
+FILE_SETTINGS = ("catalog", "eop_file", "dark", "flat", "bias", "bad_pixels", "instrument")
 
 
 @dataclass(frozen=True)
@@ -172,6 +173,29 @@ def earth_orientation(settings: SolveSettings):
     if key not in _RESOURCES:
         _RESOURCES[key] = EarthOrientation(eop_file=settings.eop_file, allow_extrapolation=settings.allow_eop_extrapolation)
     return _RESOURCES[key]
+
+
+def instrument_of(settings: SolveSettings):
+    """The instrument calibration of these settings (:class:`dzc.instrument.Instrument`, read once
+    per process and file version), or None."""
+    if settings.instrument is None:
+        return None
+    from .instrument import load_instrument
+
+    st = os.stat(settings.instrument) if os.path.isfile(settings.instrument) else None
+    key = ("instrument", settings.instrument, st and (st.st_mtime_ns, st.st_size))
+    if key not in _RESOURCES:
+        _RESOURCES[key] = load_instrument(settings.instrument)
+    return _RESOURCES[key]
+
+
+def plate_choice(settings: SolveSettings):
+    """``(plate model, camera model or None)`` of each frame's fit: the instrument's fixed camera
+    model and its per-frame model when there is one, else the settings' plate model."""
+    ins = instrument_of(settings)
+    if ins is not None and ins.camera is not None:
+        return ins.camera.plate_model, ins.camera
+    return settings.plate_model, None
 
 
 def _catalog(settings: SolveSettings):
@@ -260,7 +284,7 @@ def process_frame(info: FrameInfo, settings: SolveSettings, catalog=None, eop=No
     identify_frame(work, settings, catalog, eop)
     if work.outcome.ok:   # the first plate here, in parallel; the main process refines it
         t3 = time.perf_counter()
-        work.plate0 = _fit(work, work.approx_zenith, settings.plate_model)
+        work.plate0 = _fit(work, work.approx_zenith, settings)
         work.timing_s["plate"] = time.perf_counter() - t3
     return work
 
@@ -426,9 +450,10 @@ def _refracted(dirs: np.ndarray, zenith: np.ndarray, info: FrameInfo) -> np.ndar
     return refract(dirs, zenith, atm)
 
 
-def _fit(work: FrameWork, zenith: np.ndarray, plate_model: str, extra=None) -> FramePlate:
+def _fit(work: FrameWork, zenith: np.ndarray, settings: SolveSettings, extra=None) -> FramePlate:
     from .plate import fit_plate
 
+    plate_model, camera = plate_choice(settings)
     info = work.info
     xy = np.c_[work.stars["x_px"][work.img_idx], work.stars["y_px"][work.img_idx]]
     dirs = _refracted(work.dirs, zenith, info)
@@ -444,8 +469,9 @@ def _fit(work: FrameWork, zenith: np.ndarray, plate_model: str, extra=None) -> F
     if len(xy) < MIN_STARS:
         return FramePlate(None, xy, dirs, w, ids, filled, FrameOutcome.dropped(f"only {len(xy)} identified stars"))
     try:
+        kw = {} if camera is None else {"camera": camera}
         plate = fit_plate(xy, dirs, weights=w, model=plate_model, center_px=np.array(info.center_px),
-                          shape=info.shape, tangent=zenith)
+                          shape=info.shape, tangent=zenith, **kw)
     except DzcError as exc:
         return FramePlate(None, xy, dirs, w, ids, filled, FrameOutcome.dropped(f"plate solution failed ({exc.message})"))
     return FramePlate(plate, xy, dirs, w, ids, filled, FRAME_OK)
@@ -813,7 +839,7 @@ def solve_sessions(source, settings: SolveSettings | None = None, *, progress: C
     t_start = time.perf_counter()
     settings = (settings if settings is not None else SolveSettings()).replace(**overrides)
     _check_settings(settings)
-    full = read_session(source, require_pairs=True, split=True)
+    full = _with_instrument(read_session(source, require_pairs=True, split=True), settings)
     cat, eop = _session_resources(full, settings)
     works_all, dmap = _stage1(full, settings, executor=executor, workers=workers, cache=cache, progress=progress,
                               defect_map=defect_map)
@@ -842,6 +868,18 @@ def solve_session(source, settings: SolveSettings | None = None, **kwargs) -> Se
 
 solve_sessions.__doc__ += _SOLVE_DOC
 solve_session.__doc__ += _SOLVE_DOC
+
+
+def _with_instrument(full: Session, settings: SolveSettings) -> Session:
+    """The session's frames with the instrument's tiltmeter and encoder calibration applied
+    (docs/calibration.md); refused in one line when it is for another sensor."""
+    ins = instrument_of(settings)
+    if ins is None:
+        return full
+    from .instrument import check_frames_fit
+
+    check_frames_fit(ins, full.frames[0].shape, ins.path)
+    return dataclasses.replace(full, frames=[ins.apply_to_frame(f) for f in full.frames])
 
 
 def _session_resources(full: Session, settings: SolveSettings):
@@ -1006,15 +1044,15 @@ def _plates_and_pairs(works: list[FrameWork], session: Session, settings: SolveS
     fill_notes: list[str] = []
     for it in range(max(1, settings.refraction_iterations) + 1):
         if it == 0:   # refraction about each frame's approximate zenith: the workers' first plates
-            plates = [(w.plate0 if w.plate0 is not None else _fit(w, w.approx_zenith, settings.plate_model))
+            plates = [(w.plate0 if w.plate0 is not None else _fit(w, w.approx_zenith, settings))
                       if w.outcome.ok else None for w in works]
         else:
-            plates = [(_fit(w, zenith, settings.plate_model, extras.get(k)) if w.outcome.ok else None)
+            plates = [(_fit(w, zenith, settings, extras.get(k)) if w.outcome.ok else None)
                       for k, w in enumerate(works)]
         if it == 0 and settings.fill:
             extras = _fill_extras(works, plates, session, fill_notes, settings.fill_method, eop)
             for k in extras:   # refit the filled frames only
-                plates[k] = _fit(works[k], works[k].approx_zenith, settings.plate_model, extras[k])
+                plates[k] = _fit(works[k], works[k].approx_zenith, settings, extras[k])
         pairs = _solve_pairs(works, plates, session, use_tilt)
         if not pairs:
             break
@@ -1217,8 +1255,11 @@ def _session_sigma(pairs: list[PairSolution], mean, settings: SolveSettings, war
 def _session_result(part: _Part, plates, pairs: list[PairSolution], mean, check, timing) -> SessionResult:
     """Σ, the joint adjustment, ξ/η, the cycles and the warnings of a solved part → its result."""
     works, settings, warnings = part.works, part.settings, part.warnings
+    ins = instrument_of(settings)
+    _remove_reference_bias(ins, pairs, mean)
     unc, systematic = _session_sigma(pairs, mean, settings, warnings)
-    joint = _joint(plates, works, pairs, mean, warnings, use_tilt=check.ok)
+    _add_instrument_sigma(ins, unc, [p for p in pairs if p.used])
+    joint = _joint(plates, works, pairs, mean, warnings, use_tilt=check.ok, instrument=ins)
     ok_frames = [k for k, p in enumerate(plates) if p is not None and p.plate is not None]
     site = _mean_site([works[k].info for k in ok_frames] or [part.session.frames[0]])
     xi, eta = deflection_arcsec(mean.lat_deg, mean.lon_deg, site[0], site[1])
@@ -1247,6 +1288,36 @@ def _session_result(part: _Part, plates, pairs: list[PairSolution], mean, check,
             "pairs": [p.to_dict() for p in pairs], "cycles": cycles, "frames": frames_out,
             **_provenance(part, eop_info), "timing_s": _timing(works, timing)}
     return SessionResult(data=data, works=works, plates=plates, defect_map=part.defects, pairs=pairs)
+
+
+def _remove_reference_bias(ins, pairs: list[PairSolution], mean) -> None:
+    """The reference station's constant biases taken out of the pairs and their mean."""
+    if ins is None or ins.bias_lat_arcsec is None:
+        return
+    for p in pairs:
+        p.astronomical_latitude_deg, p.astronomical_longitude_deg = ins.position(p.astronomical_latitude_deg,
+                                                                                 p.astronomical_longitude_deg)
+    mean.lat_deg, mean.lon_deg = ins.position(mean.lat_deg, mean.lon_deg)
+
+
+def _add_instrument_sigma(ins, unc, used: list[PairSolution]) -> None:
+    """The instrument calibration's own σ added in quadrature (not reduced by averaging:
+    systematic): the reference biases' σ and the tiltmeter calibration's σ on this tilt."""
+    if ins is None:
+        return
+    tilt = float(np.mean([math.hypot(p.tilt_correction_lat_arcsec, p.tilt_correction_lon_arcsec)
+                          for p in used if p.tilt_available] or [0.0]))
+    st = ins.tilt_sigma_arcsec(tilt)
+    sl = math.hypot(ins.sigma_bias_lat_arcsec if ins.bias_lat_arcsec is not None else 0.0, st)
+    so = math.hypot(ins.sigma_bias_lon_arcsec if ins.bias_lat_arcsec is not None else 0.0, st)
+    if sl == 0.0 and so == 0.0:
+        return
+    unc.sigma_lat_arcsec = math.hypot(unc.sigma_lat_arcsec, sl)
+    unc.sigma_lon_arcsec = math.hypot(unc.sigma_lon_arcsec, so)
+    unc.systematic_lat_arcsec = math.hypot(unc.systematic_lat_arcsec, sl)
+    unc.systematic_lon_arcsec = math.hypot(unc.systematic_lon_arcsec, so)
+    if unc.sigma_arcsec is not None:
+        unc.sigma_arcsec = max(unc.sigma_lat_arcsec, unc.sigma_lon_arcsec)
 
 
 def _result_head(part: _Part, used_times) -> dict:
@@ -1287,12 +1358,25 @@ def _provenance(part: _Part, eop_info) -> dict:
     return {
         "defects": part.defects.summary() if part.defects is not None else {"source": "off"},
         "calibration": calib.to_dict() if calib is not None else None,
+        "instrument_calibration": _instrument_record(part),
         "warnings": part.warnings,
         "catalog": {k: v for k, v in part.cat.describe().items() if isinstance(v, (str, int, float, bool)) or v is None},
         "eop": {"source": getattr(eop_info, "source", "astropy-iers-data"), "predicted": bool(getattr(eop_info, "predicted", False))},
         "meteo": {"source": "; ".join(meteo_sources)},
         "settings": part.settings.to_dict(),
     }
+
+
+def _instrument_record(part: _Part) -> dict | None:
+    """The result's ``instrument_calibration`` (docs/result.md), and a warning when the camera
+    model overrides the settings' plate model."""
+    ins = instrument_of(part.settings)
+    if ins is None:
+        return None
+    if ins.camera is not None and part.settings.plate_model != SolveSettings.plate_model:
+        part.warnings.append(f"--plate-model {part.settings.plate_model} not used: the instrument's camera model is, "
+                             f"with the {ins.camera.plate_model} model per frame")
+    return ins.record()
 
 
 def _timing(works, timing) -> dict:
@@ -1309,7 +1393,7 @@ def _mean_site(infos) -> tuple[float, float, float]:
     return lat, lon, float(np.mean([f.site_height_m for f in infos]))
 
 
-def _joint(plates, works, pairs: list[PairSolution], mean, warnings, use_tilt: bool = True) -> dict | None:
+def _joint(plates, works, pairs: list[PairSolution], mean, warnings, use_tilt: bool = True, instrument=None) -> dict | None:
     """The joint adjustment of all frames (a check on the pairs' mean); the tilt readings only
     when they are used (``use_tilt``)."""
     ok_frames = [k for k, p in enumerate(plates) if p is not None and p.plate is not None]
@@ -1323,9 +1407,10 @@ def _joint(plates, works, pairs: list[PairSolution], mean, warnings, use_tilt: b
     except (ValueError, ArithmeticError, np.linalg.LinAlgError, DzcError) as exc:  # the pair solution stands on its own
         warnings.append(f"joint adjustment failed: {exc}")
         return None
-    d_lat = (j.lat_deg - mean.lat_deg) * 3600.0
-    d_lon = float(east_arc_arcsec(j.lon_deg, mean.lon_deg, mean.lat_deg))
-    return {"astronomical_latitude_deg": j.lat_deg, "astronomical_longitude_deg": j.lon_deg,
+    lat, lon = instrument.position(j.lat_deg, j.lon_deg) if instrument is not None else (j.lat_deg, j.lon_deg)
+    d_lat = (lat - mean.lat_deg) * 3600.0
+    d_lon = float(east_arc_arcsec(lon, mean.lon_deg, mean.lat_deg))
+    return {"astronomical_latitude_deg": lat, "astronomical_longitude_deg": lon,
             "sigma_latitude_arcsec": j.sigma_lat_arcsec, "sigma_longitude_arcsec": j.sigma_lon_arcsec,
             "axis_x_px": float(j.pixel[0]), "axis_y_px": float(j.pixel[1]), "frames": len(ok_frames),
             "rms_arcsec": j.rms_arcsec,

@@ -562,7 +562,11 @@ def check_tilt_readings(tilts_arcsec: Sequence[tuple[float, float]], gain: float
         return TiltCheck(gain, sigma_gain, True, "the readings vary too little to check them against the astrometric axis")
     crit = float(stats.t.ppf(1.0 - TILT_CHECK_ALPHA / 2.0, dof))
     if abs(gain - 1.0) > max(crit * sigma_gain, 0.35):
-        hint = " (reversed sign?)" if gain < 0 else (" (stuck or not read?)" if abs(gain) < 0.35 else " (wrong scale?)")
+        varies = len(t) >= 2 and (np.ptp(t[:, 0]) > 1.0 or np.ptp(t[:, 1]) > 1.0)
+        hint = " (reversed sign?)" if gain < 0 else (" (stuck or not read?)" if abs(gain) < 0.35 and not varies
+                                                      else " (wrong scale or axes?")
+        if not hint.endswith(")"):
+            hint += " calibrate the tiltmeter: dzc calibrate, docs/calibration.md)"
         return TiltCheck(gain, sigma_gain, False, f"the tilt readings disagree with the astrometric axis: gain "
                          f"{gain:+.2f} ± {sigma_gain:.2f}, 1 expected{hint}")
     return TiltCheck(gain, sigma_gain, True, f"the readings follow the astrometric axis (gain {gain:+.2f} ± {sigma_gain:.2f})")

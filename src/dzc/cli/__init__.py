@@ -27,6 +27,7 @@ COMMANDS = [
     "calib",
     "platesolve",
     "solve",
+    "calibrate",
     "trajectory",
     "fill",
     "study",

@@ -30,6 +30,9 @@ def add_solve_options(p) -> None:
                    "header position fails")
     p.add_argument("--approx-lat", type=float, help="approximate latitude (deg) instead of SITELAT")
     p.add_argument("--approx-lon", type=float, help="approximate longitude (deg, east) instead of SITELONG")
+    p.add_argument("--instrument", metavar="JSON",
+                   help="instrument calibration written by 'dzc calibrate' (tiltmeter, camera model, encoder, "
+                   "reference biases; docs/calibration.md): applied and recorded in the result")
     add_calibration_options(p)
     add_session_options(p)
 
@@ -47,7 +50,7 @@ def settings_from_args(args, *, defects: str = "auto"):
         catalog=args.catalog, plate_model=args.plate_model, fill=not args.no_fill, fill_method=args.fill_method,
         eop_file=args.eop, allow_eop_extrapolation=bool(args.allow_eop_extrapolation),
         approx_lat_deg=args.approx_lat, approx_lon_deg=args.approx_lon, blind=not args.no_blind,
-        defects=args.defect_map or defects, **_calibration_files(args),
+        defects=args.defect_map or defects, **_calibration_files(args), instrument=_instrument_file(args),
         assume_level_arcsec=None if args.assume_level is None else float(args.assume_level),
         max_gap_s=float(args.max_gap) * 60.0, max_deflection_arcsec=float(args.max_deflection))
 
@@ -79,6 +82,17 @@ def add_calibration_options(p) -> None:
                    help="hot pixels and columns found by the turning camera itself: auto (default for solve/batch: "
                    "from the session's frames, else the instrument's cached map), session, cache (default for "
                    "watch), off")
+
+
+def _instrument_file(args) -> str | None:
+    """``--instrument``: checked now (a missing or wrong file is refused before any work)."""
+    v = getattr(args, "instrument", None)
+    if not v:
+        return None
+    from ..instrument import load_instrument
+
+    load_instrument(v)
+    return str(v)
 
 
 def _calibration_files(args) -> dict:
@@ -140,7 +154,7 @@ def summary_lines(d: dict) -> list[str]:
 
 
 #: the options that name input files or folders (besides the frames): no output may be one of them
-INPUT_OPTIONS = ("catalog", "eop", "calib", "dark", "flat", "bias", "bad_pixels", "study")
+INPUT_OPTIONS = ("catalog", "eop", "calib", "dark", "flat", "bias", "bad_pixels", "study", "instrument")
 
 
 def option_inputs(args) -> list[str]:
