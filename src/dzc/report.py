@@ -19,7 +19,16 @@ Contents (see ``docs/report.md``):
 * the tilt readings over the session;
 * the filled points of cloudy frames (paper 001, fig. 7);
 * the approximate-position study when one was run (paper 000, fig. 8);
+* with ``instrument=`` (``dzc report … --instrument instrument.json``) the instrument
+  calibration of ``dzc calibrate`` (docs/calibration.md): whether the result was solved with it
+  (the sha256 of the file against ``instrument_calibration.sha256``), its estimates with σ, what
+  it could not determine, its sessions, and the figures of its diagnostics (tiltmeter readings
+  against the astrometric tilt, the camera's residual field on the sensor, encoder residuals,
+  the axis pixel over time);
 * tables of the frames and the pairs, and the processing settings.
+
+Given an instrument calibration instead of a result (recognised by ``"format":
+"dzc-instrument"``), ``write_report`` writes the calibration's report alone.
 
 Residuals are those stored in ``result.json`` (docs/result.md): plate model − catalogue (the
 plate model's sky position of the measured pixel minus the catalogue position), along (east,
@@ -33,6 +42,7 @@ Figures are drawn with matplotlib's Agg canvas (no display needed, no global pyp
 from __future__ import annotations
 
 import base64
+import hashlib
 import html
 import io
 import json
@@ -52,9 +62,16 @@ from .geometry import east_arc_arcsec
 __all__ = [
     "ReportError",
     "ReportFigure",
+    "CalibrationSection",
     "load_result",
+    "load_instrument",
+    "is_instrument",
+    "is_instrument_file",
     "build_figures",
+    "build_calibration_figures",
+    "build_calibration_section",
     "render_html",
+    "render_calibration_html",
     "write_report",
     "format_dms",
 ]
@@ -104,23 +121,33 @@ class _Notes:
 # reading and small helpers
 # ------------------------------------------------------------------------------------------
 
+def _read_json(path: str | os.PathLike, *, missing: str, expected: str) -> tuple[Any, bytes]:
+    """The parsed JSON of a file and its bytes; :class:`ReportError` naming the file when it is
+    missing (``missing``: the message), a folder, not text or not JSON (``expected``: what it
+    should have been, e.g. "a result.json written by 'dzc solve'")."""
+    p = Path(path)
+    try:
+        raw = p.read_bytes()
+    except FileNotFoundError:
+        raise ReportError(missing, path=p) from None
+    except IsADirectoryError:
+        raise ReportError(f"is a folder, expected {expected}", path=p) from None
+    except OSError as exc:
+        raise ReportError(f"cannot read: {exc.strerror or exc}", path=p) from None
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError:
+        raise ReportError(f"not a text (JSON) file; expected {expected}", path=p) from None
+    try:
+        return json.loads(text), raw
+    except json.JSONDecodeError as exc:
+        raise ReportError(f"not valid JSON (line {exc.lineno}, column {exc.colno}: {exc.msg})", path=p) from None
+
+
 def load_result(path: str | os.PathLike) -> dict:
     """Read a ``result.json`` (docs/result.md); raise :class:`ReportError` naming the file."""
     p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise ReportError("no such result file", path=p) from None
-    except IsADirectoryError:
-        raise ReportError("is a folder, expected a result.json written by 'dzc solve'", path=p) from None
-    except OSError as exc:
-        raise ReportError(f"cannot read: {exc.strerror or exc}", path=p) from None
-    except UnicodeDecodeError:
-        raise ReportError("not a text (JSON) file; expected a result.json written by 'dzc solve'", path=p) from None
-    try:
-        result = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise ReportError(f"not valid JSON (line {exc.lineno}, column {exc.colno}: {exc.msg})", path=p) from None
+    result, _ = _read_json(p, missing="no such result file", expected="a result.json written by 'dzc solve'")
     _check_result(result, p)
     return result
 
@@ -128,6 +155,9 @@ def load_result(path: str | os.PathLike) -> dict:
 def _check_result(result: Any, path: str | os.PathLike | None) -> None:
     if not isinstance(result, dict):
         raise ReportError("not a dzc result (expected a JSON object, see docs/result.md)", path=path)
+    if result.get("format") == INSTRUMENT_FORMAT:
+        raise ReportError("is an instrument calibration (dzc calibrate), not a result: give it with "
+                          "--instrument, or alone for a calibration report", path=path)
     missing = [k for k in REQUIRED_KEYS if k not in result]
     if missing:
         raise ReportError(f"not a dzc result: missing {', '.join(missing)} (see docs/result.md)", path=path)
@@ -1077,13 +1107,520 @@ def build_figures(result: dict, *, study: Any = None) -> tuple[list[ReportFigure
 
 
 # ------------------------------------------------------------------------------------------
+# the instrument calibration (dzc calibrate, docs/calibration.md)
+# ------------------------------------------------------------------------------------------
+
+#: the "format" of an instrument.json, and the newest "format_version" this report reads
+INSTRUMENT_FORMAT = "dzc-instrument"
+INSTRUMENT_FORMAT_VERSION = 1
+
+#: the blocks of an instrument calibration, in the order of the report, with their titles
+_CALIB_BLOCKS = (("tiltmeter", "Tiltmeter"), ("camera", "Camera model"), ("encoder", "Rotation encoder"),
+                 ("axis_pixel", "Axis pixel"), ("reference", "Reference deflection"))
+
+_INSTRUMENT_EXPECTED = "an instrument.json written by 'dzc calibrate'"
+
+#: colours of the sessions in the calibration figures (matplotlib's tab10, fixed here)
+_SESSION_COLOURS = ("#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2",
+                    "#7f7f7f", "#bcbd22", "#17becf")
+
+
+@dataclass
+class CalibrationSection:
+    """The "Instrument calibration" section: the calibration, its figures and notes, and the
+    sha256 of the file it was read from (None when it was given as a dictionary)."""
+
+    instrument: dict
+    figures: list[ReportFigure]
+    notes: list[tuple[str, str]]
+    sha256: str | None = None
+    file: str | None = None
+
+
+def is_instrument(obj: Any) -> bool:
+    """True for a dictionary that says it is an instrument calibration (``"format": "dzc-instrument"``)."""
+    return isinstance(obj, dict) and obj.get("format") == INSTRUMENT_FORMAT
+
+
+def _check_instrument(obj: Any, path: str | os.PathLike | None) -> None:
+    """Raise :class:`ReportError` for anything but a dzc-instrument calibration this dzc reads."""
+    if not isinstance(obj, dict):
+        raise ReportError("not a dzc instrument calibration (expected a JSON object, see docs/calibration.md)",
+                          path=path)
+    fmt = obj.get("format")
+    if fmt != INSTRUMENT_FORMAT:
+        what = "this is a result.json; " if "astronomical_latitude_deg" in obj else ""
+        raise ReportError(f"not a dzc instrument calibration: {what}format is {fmt!r}, expected "
+                          f"{INSTRUMENT_FORMAT!r} (see docs/calibration.md)", path=path)
+    ver = obj.get("format_version")
+    if isinstance(ver, bool) or not isinstance(ver, int) or ver < 1:
+        raise ReportError(f"format_version is not a version number: {ver!r}", path=path)
+    if ver > INSTRUMENT_FORMAT_VERSION:
+        raise ReportError(f"format_version {ver} is newer than this dzc reads ({INSTRUMENT_FORMAT_VERSION}); "
+                          "update dzc", path=path)
+    for key, _ in _CALIB_BLOCKS + (("diagnostics", ""), ("instrument", "")):
+        if obj.get(key) is not None and not isinstance(obj[key], dict):
+            raise ReportError(f"'{key}' should be an object or null", path=path)
+    for key in ("sessions", "undetermined"):
+        if obj.get(key) is not None and not isinstance(obj[key], list):
+            raise ReportError(f"'{key}' should be a list", path=path)
+
+
+def _read_instrument(path: str | os.PathLike) -> tuple[dict, str]:
+    """An instrument calibration read from a file and checked, and the sha256 of the file's bytes."""
+    p = Path(path)
+    obj, raw = _read_json(p, missing="no such instrument file", expected=_INSTRUMENT_EXPECTED)
+    _check_instrument(obj, p)
+    return obj, hashlib.sha256(raw).hexdigest()
+
+
+def load_instrument(path: str | os.PathLike) -> dict:
+    """Read an ``instrument.json`` (docs/calibration.md); raise :class:`ReportError` naming the
+    file when it is missing, not JSON, not a dzc-instrument file or of a newer format_version."""
+    return _read_instrument(path)[0]
+
+
+def is_instrument_file(path: str | os.PathLike) -> bool:
+    """True if ``path`` is a JSON file whose "format" is "dzc-instrument" (by content, not by
+    name); False for anything else, also for a file that cannot be read."""
+    try:
+        obj, _ = _read_json(path, missing="", expected="")
+    except ReportError:
+        return False
+    return is_instrument(obj)
+
+
+def _block(instrument: dict, key: str) -> dict:
+    b = instrument.get(key)
+    return b if isinstance(b, dict) else {}
+
+
+def _diagnostics(instrument: dict, key: str) -> Any:
+    d = instrument.get("diagnostics")
+    return d.get(key) if isinstance(d, dict) else None
+
+
+def _diag_rows(instrument: dict, key: str) -> list[dict]:
+    rows = _diagnostics(instrument, key)
+    return [r for r in rows if isinstance(r, dict)] if isinstance(rows, list) else []
+
+
+def _session_numbers(rows: list[dict]) -> np.ndarray:
+    """The ``session`` of each diagnostics row as an integer (0 when absent)."""
+    out = []
+    for r in rows:
+        v = _num(r.get("session"), 0.0)
+        out.append(int(v) if math.isfinite(v) else 0)
+    return np.array(out, dtype=int)
+
+
+def _session_label(instrument: dict, number: int) -> str:
+    for s in instrument.get("sessions") or []:
+        if isinstance(s, dict) and _num(s.get("index")) == number and s.get("source"):
+            src = str(s["source"]).rstrip("/\\")
+            return f"{number}: {Path(src).name or src}"      # a session folder by its name
+    return f"session {number}" if number else "session ?"
+
+
+def _session_colour(number: int) -> str:
+    return _SESSION_COLOURS[(number - 1) % len(_SESSION_COLOURS)]
+
+
+def _columns(rows: list[dict], keys: Iterable[str]) -> dict[str, np.ndarray]:
+    """Float columns (NaN for null or missing) of diagnostics rows."""
+    return {k: np.array([_num(r.get(k)) for r in rows], dtype=float) for k in keys}
+
+
+def _session_legend(fig, instrument: dict, sessions: Iterable[int], extra=()) -> None:
+    """One legend for the figure: a coloured dot per session, then ``extra`` (handle, label)."""
+    from matplotlib.lines import Line2D
+
+    handles = [Line2D([], [], ls="none", marker="o", ms=6, color=_session_colour(s)) for s in sessions]
+    labels = [_session_label(instrument, s) for s in sessions]
+    for h, lab in extra:
+        handles.append(h)
+        labels.append(lab)
+    fig.legend(handles, labels, loc="upper center", ncol=min(6, max(1, len(labels))), fontsize=7.5, frameon=False)
+
+
+def _rms(v: np.ndarray) -> float:
+    v = np.asarray(v, dtype=float)
+    v = v[np.isfinite(v)]
+    return float(np.sqrt(np.mean(v**2))) if v.size else math.nan
+
+
+def _not_drawn(instrument: dict, key: str, missing: str) -> str:
+    """The note for a calibration figure without data: the block's state and what is missing."""
+    b = _block(instrument, key)
+    if b and b.get("determined") is False:
+        return f"Not determined: {b.get('reason') or 'no reason given'}. {missing}"
+    if not b:
+        return f"The calibration has no {key} block. {missing}"
+    return missing
+
+
+# --- tiltmeter ----------------------------------------------------------------------------
+
+def _tilt_pair_data(instrument: dict) -> tuple[dict[str, np.ndarray], np.ndarray] | None:
+    """Columns of ``diagnostics.tilt_pairs`` and their sessions; None when no pair has an
+    astrometric tilt with a reading or a calibrated reading on either axis."""
+    rows = _diag_rows(instrument, "tilt_pairs")
+    keys = [f"{q}_{a}_arcsec" for q in ("astrometric", "reading", "calibrated") for a in "xy"]
+    c = _columns(rows, keys)
+    if not rows:
+        return None
+    ok = False
+    for a in "xy":
+        have = np.isfinite(c[f"reading_{a}_arcsec"]) | np.isfinite(c[f"calibrated_{a}_arcsec"])
+        ok |= bool((np.isfinite(c[f"astrometric_{a}_arcsec"]) & have).any())
+    return (c, _session_numbers(rows)) if ok else None
+
+
+def _draw_tilt_axis(ax, axr, c: dict[str, np.ndarray], sessions: np.ndarray, a: str) -> None:
+    """One axis (x or y) of the tiltmeter figure: readings against the astrometric tilt (``ax``)
+    and the calibrated residuals (``axr``)."""
+    t = c[f"astrometric_{a}_arcsec"]
+    rd, cal = c[f"reading_{a}_arcsec"], c[f"calibrated_{a}_arcsec"]
+    for s in np.unique(sessions):
+        m = (sessions == s) & np.isfinite(t)
+        col = _session_colour(int(s))
+        ax.plot(t[m], rd[m], ls="none", marker="o", ms=6, mfc="none", mec=col, mew=1.0)
+        ax.plot(t[m], cal[m], ls="none", marker="o", ms=3.2, color=col)
+        axr.plot(t[m], cal[m] - t[m], ls="none", marker="o", ms=4, color=col)
+    vals = np.r_[t, rd, cal]
+    vals = vals[np.isfinite(vals)]
+    lo, hi = (float(vals.min()), float(vals.max())) if vals.size else (-1.0, 1.0)
+    pad = 0.05 * max(hi - lo, 1e-3)
+    ax.plot([lo - pad, hi + pad], [lo - pad, hi + pad], color="#57606a", lw=0.9, zorder=0)
+    ax.set_title(f"image {a}: rms reading − astrometric {_fmt(_rms(rd - t))}″, "
+                 f"calibrated − astrometric {_fmt(_rms(cal - t))}″", fontsize=8.5)
+    ax.set_xlabel(f"astrometric tilt along image {a} [″]", fontsize=8)
+    ax.set_ylabel("reading (open), calibrated reading (filled) [″]", fontsize=8)
+    axr.axhline(0.0, color="#57606a", lw=0.9, zorder=0)
+    axr.set_xlabel(f"astrometric tilt along image {a} [″]", fontsize=8)
+    axr.set_ylabel(f"calibrated − astrometric, {a} [″]", fontsize=8)
+    for x in (ax, axr):
+        x.grid(True, color="#eaeef2", lw=0.6)
+        x.tick_params(labelsize=7)
+
+
+def _fig_calib_tilt(instrument: dict) -> ReportFigure | None:
+    """Tiltmeter: the pairs' readings and calibrated readings against the astrometric tilt."""
+    data = _tilt_pair_data(instrument)
+    if data is None:
+        return None
+    c, sessions = data
+    from matplotlib.lines import Line2D
+
+    fig = _figure(10.0, 8.6)
+    axes = fig.subplots(2, 2, gridspec_kw={"height_ratios": [1.6, 1.0]})
+    for k, a in enumerate("xy"):
+        _draw_tilt_axis(axes[0, k], axes[1, k], c, sessions, a)
+    extra = [(Line2D([], [], ls="none", marker="o", ms=6, mfc="none", mec="#57606a"), "reading (half difference)"),
+             (Line2D([], [], ls="none", marker="o", ms=3.2, color="#57606a"), "calibrated reading"),
+             (Line2D([], [], color="#57606a", lw=0.9), "y = x")]
+    _session_legend(fig, instrument, [int(s) for s in np.unique(sessions)], extra)
+    fig.tight_layout(rect=(0, 0, 1, 0.93))
+    b = _block(instrument, "tiltmeter")
+    caption = ("Each opposite pair of the calibration sessions (colour: session): the tiltmeter's reading "
+               "(half the difference of the two frames' readings, the zero offset cancels; open circles) "
+               "and the calibrated reading (the calibration's matrix⁻¹ · reading; dots) against the "
+               "astrometric tilt of the pair (its astrometric rotation axis minus the fitted plumb line), "
+               "per axis of the first frame's image, in arcsec. Calibrated readings on the line y = x mean "
+               "the scales (here " + f"{_fmt(b.get('scale_x'), '.4f')}, {_fmt(b.get('scale_y'), '.4f')}) and "
+               f"the axes' angle ({_fmt(b.get('axes_angle_deg'), '.3f')}°) are right. Bottom: the calibrated "
+               "reading minus the astrometric tilt: noise, no trend with the tilt.")
+    return _make("calib_tiltmeter", "Tiltmeter against the astrometric tilt", caption, fig)
+
+
+# --- camera -------------------------------------------------------------------------------
+
+@dataclass
+class _CameraField:
+    """``diagnostics.camera_field``: bin centres (px) and the mean residuals per bin (NaN: no
+    star), as (ny, nx) arrays; the sensor's size and the principal point when known."""
+
+    x_px: np.ndarray
+    y_px: np.ndarray
+    before: tuple[np.ndarray, np.ndarray] | None
+    after: tuple[np.ndarray, np.ndarray] | None
+    width_px: float
+    height_px: float
+    principal_px: tuple[float, float] | None
+
+
+def _grid_array(v: Any, ny: int, nx: int) -> np.ndarray | None:
+    """A [iy][ix] list of lists (null where no star) as a float (ny, nx) array; None if it is not one."""
+    if not isinstance(v, list) or len(v) != ny or not all(isinstance(r, list) and len(r) == nx for r in v):
+        return None
+    return np.array([[_num(e) for e in r] for r in v], dtype=float)
+
+
+def _field_pair(cf: dict, which: str, ny: int, nx: int) -> tuple[np.ndarray, np.ndarray] | None:
+    dx, dy = _grid_array(cf.get(f"{which}_dx_px"), ny, nx), _grid_array(cf.get(f"{which}_dy_px"), ny, nx)
+    if dx is None or dy is None or not (np.isfinite(dx) & np.isfinite(dy)).any():
+        return None
+    return dx, dy
+
+
+def _bin_edges_extent(centres: np.ndarray) -> float:
+    """The sensor size implied by evenly spaced bin centres (the last bin's far edge, origin 0)."""
+    step = float(np.median(np.diff(centres))) if centres.size > 1 else 2.0 * float(centres[0] + 0.5)
+    return float(centres[-1] + 0.5 * step + 0.5)
+
+
+def _camera_field(instrument: dict) -> _CameraField | None:
+    cf = _diagnostics(instrument, "camera_field")
+    if not isinstance(cf, dict):
+        return None
+    x = np.array([_num(v) for v in cf.get("x_px") or []], dtype=float)
+    y = np.array([_num(v) for v in cf.get("y_px") or []], dtype=float)
+    if not (x.size and y.size and np.isfinite(x).all() and np.isfinite(y).all()):
+        return None
+    before, after = _field_pair(cf, "before", y.size, x.size), _field_pair(cf, "after", y.size, x.size)
+    if before is None and after is None:
+        return None
+    inst, cam = _block(instrument, "instrument"), _block(instrument, "camera")
+    w, h = _num(inst.get("sensor_nx_px")), _num(inst.get("sensor_ny_px"))
+    w = w if math.isfinite(w) and w > 0 else _bin_edges_extent(x)
+    h = h if math.isfinite(h) and h > 0 else _bin_edges_extent(y)
+    px, py = _num(cam.get("principal_x_px")), _num(cam.get("principal_y_px"))
+    pp = (px, py) if math.isfinite(px) and math.isfinite(py) else None
+    return _CameraField(x, y, before, after, w, h, pp)
+
+
+def _field_rms_max(field: tuple[np.ndarray, np.ndarray] | None) -> tuple[float, float]:
+    if field is None:
+        return math.nan, math.nan
+    mag = np.hypot(*field)
+    mag = mag[np.isfinite(mag)]
+    return (float(np.sqrt(np.mean(mag**2))), float(mag.max())) if mag.size else (math.nan, math.nan)
+
+
+def _draw_field_panel(ax, d: _CameraField, field, scale: float, key: float, title: str) -> None:
+    """One quiver panel of the camera figure: the sensor outline, an arrow per bin, the key."""
+    from matplotlib.patches import Rectangle
+
+    ax.add_patch(Rectangle((-0.5, -0.5), d.width_px, d.height_px, fill=False, ec="#57606a", lw=1.0))
+    gx, gy = np.meshgrid(d.x_px, d.y_px)
+    if field is None:
+        ax.text(0.5, 0.5, "no residuals in the calibration", transform=ax.transAxes, ha="center",
+                va="center", fontsize=8, color="#57606a")
+    else:
+        dx, dy = field
+        ok = np.isfinite(dx) & np.isfinite(dy)
+        q = ax.quiver(gx[ok], gy[ok], dx[ok], dy[ok], angles="xy", scale_units="xy", scale=scale,
+                      color="#1f6feb", width=0.005)
+        ax.quiverkey(q, 0.70, 0.955, key, f"{key:g} px", labelpos="E", coordinates="axes",
+                     fontproperties={"size": 8})
+        if (~ok).any():
+            ax.plot(gx[~ok], gy[~ok], ls="none", marker="x", ms=4, color="#afb8c1", label="bin without stars")
+    if d.principal_px is not None:
+        ax.plot(*d.principal_px, ls="none", marker="+", ms=12, mew=1.6, color="#8250df", label="principal point")
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize=7, loc="upper left", framealpha=0.85)
+    ax.set_xlim(-0.5 - 0.06 * d.width_px, d.width_px - 0.5 + 0.06 * d.width_px)
+    ax.set_ylim(-0.5 - 0.06 * d.height_px, d.height_px * 1.15)   # a band above the sensor for the key
+    ax.set_aspect("equal")
+    ax.set_xlabel("sensor x = column [px] (origin 0)", fontsize=8)
+    ax.set_ylabel("sensor y = row [px] (origin 0)", fontsize=8)
+    ax.tick_params(labelsize=7)
+    ax.set_title(title, fontsize=8.5)
+
+
+def _fig_calib_camera(instrument: dict) -> ReportFigure | None:
+    """Camera model: the residual field on the sensor before and after, two quiver panels."""
+    d = _camera_field(instrument)
+    if d is None:
+        return None
+    rb, mb = _field_rms_max(d.before)
+    ra, ma = _field_rms_max(d.after)
+    key_b = _round_key(np.nanmax([mb, ma]))
+    # the field after on the scale of the one before, unless that would hide what is left
+    key_a = key_b if not (ma < 0.25 * mb) else _round_key(ma)
+    step = min(float(np.median(np.diff(d.x_px))) if d.x_px.size > 1 else d.width_px,
+               float(np.median(np.diff(d.y_px))) if d.y_px.size > 1 else d.height_px)
+    fig = _figure(11.0, 5.9)
+    ax_b, ax_a = fig.subplots(1, 2)
+    # an arrow of the key's length spans 0.8 of a bin
+    _draw_field_panel(ax_b, d, d.before, key_b / (0.8 * step), key_b, "before: each frame's own plate model\n"
+                      f"rms of the bins {_fmt(rb)} px, largest {_fmt(mb)} px")
+    same = "same scale" if key_a == key_b else f"arrows {key_b / key_a:g}× longer than on the left"
+    _draw_field_panel(ax_a, d, d.after, key_a / (0.8 * step), key_a, f"after: with the camera model ({same})\n"
+                      f"rms of the bins {_fmt(ra)} px, largest {_fmt(ma)} px")
+    fig.tight_layout()
+    cam = _block(instrument, "camera")
+    caption = ("The mean pixel residual (measured − model, in the sensor's x and y, px) of all calibration "
+               "frames' stars in bins of the sensor, drawn at the bin centres (the keys give the scale; the "
+               "right panel is magnified when what is left is much smaller, its title says so; +x = increasing "
+               "column, +y = increasing row, row 0 at the bottom). Left: "
+               "with each frame's own plate model (what the solver fits without a camera model); right: with "
+               f"the camera model ({cam.get('model') or '?'}, plate model {cam.get('plate_model') or '?'}). "
+               "A pattern left on the right is distortion the model misses; grey crosses are bins without "
+               "stars; the cross marks the principal point.")
+    return _make("calib_camera", "Camera residual field", caption, fig)
+
+
+# --- encoder ------------------------------------------------------------------------------
+
+def _model_curve(r_deg: np.ndarray, m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The encoder model as a curve over one turn through the frames' ``model_arcsec``: the
+    sinusoid c + a·cos R + b·sin R fitted to them when it passes through them, else a polyline."""
+    ok = np.isfinite(r_deg) & np.isfinite(m)
+    r, v = r_deg[ok], m[ok]
+    if r.size >= 3:
+        rad = np.radians(r)
+        design = np.stack([np.ones_like(rad), np.cos(rad), np.sin(rad)], axis=1)
+        coef, *_ = np.linalg.lstsq(design, v, rcond=None)
+        if np.max(np.abs(design @ coef - v)) <= 1e-3 * max(float(np.max(np.abs(v))), 1.0):
+            rr = np.linspace(0.0, 360.0, 361)
+            t = np.radians(rr)
+            return rr, coef[0] + coef[1] * np.cos(t) + coef[2] * np.sin(t)
+    order = np.argsort(r)
+    return r[order], v[order]
+
+
+def _fig_calib_encoder(instrument: dict) -> ReportFigure | None:
+    """Encoder: each frame's residual against ROTATANG with the model, and what the model leaves."""
+    rows = _diag_rows(instrument, "encoder_frames")
+    c = _columns(rows, ("rotatang_deg", "residual_arcsec", "model_arcsec"))
+    if not rows or not (np.isfinite(c["rotatang_deg"]) & np.isfinite(c["residual_arcsec"])).any():
+        return None
+    r = c["rotatang_deg"] % 360.0
+    res, mod = c["residual_arcsec"], c["model_arcsec"]
+    sessions = _session_numbers(rows)
+    fig = _figure(8.6, 6.6)
+    ax, ax2 = fig.subplots(2, 1, sharex=True, gridspec_kw={"height_ratios": [1.5, 1.0]})
+    for s in np.unique(sessions):
+        m = sessions == s
+        ax.plot(r[m], res[m], ls="none", marker="o", ms=4, color=_session_colour(int(s)))
+        ax2.plot(r[m], res[m] - mod[m], ls="none", marker="o", ms=4, color=_session_colour(int(s)))
+    extra = []
+    if np.isfinite(mod).any():
+        from matplotlib.lines import Line2D
+
+        ax.plot(*_model_curve(r, mod), color="#1f2328", lw=1.2)
+        extra = [(Line2D([], [], color="#1f2328", lw=1.2), "model")]
+    b = _block(instrument, "encoder")
+    ax.set_title(f"residual without the eccentricity: rms {_fmt(_rms(res), '.2f')}″; model e = "
+                 f"{_fmt(b.get('eccentricity_arcsec'), '.2f')}″, phase {_fmt(b.get('eccentricity_phase_deg'), '.2f')}°",
+                 fontsize=8.5)
+    ax2.set_title(f"residual after the model: rms {_fmt(_rms(res - mod), '.2f')}″", fontsize=8.5)
+    ax.set_ylabel("residual [″]", fontsize=8)
+    ax2.set_ylabel("residual − model [″]", fontsize=8)
+    ax2.set_xlabel("ROTATANG [deg]", fontsize=8)
+    ax2.set_xlim(-5, 365)
+    ax2.set_xticks(np.arange(0, 361, 45))
+    for a in (ax, ax2):
+        a.axhline(0.0, color="#57606a", lw=0.8, zorder=0)
+        a.grid(True, color="#eaeef2", lw=0.6)
+        a.tick_params(labelsize=7)
+    _session_legend(fig, instrument, [int(s) for s in np.unique(sessions)], extra)
+    fig.tight_layout(rect=(0, 0, 1, 0.93))
+    caption = ("Each calibration frame's encoder residual (what is left of its ROTATANG after the turn and the "
+               "session's offset, compared with the astrometric position angle of the image +y axis; in arcsec; "
+               "colour: session) against ROTATANG, with the fitted eccentricity a·cos R + b·sin R = e·sin(R − "
+               "phase) (line). Bottom: what is left after the model: noise, no wave over the turn.")
+    return _make("calib_encoder", "Encoder residuals", caption, fig)
+
+
+# --- axis pixel ---------------------------------------------------------------------------
+
+def _time_axis(seconds: np.ndarray) -> tuple[np.ndarray, str]:
+    """Times as hours (span < 2 days) or days since the first readable one, and the axis label;
+    the row number when no time can be read."""
+    if not np.isfinite(seconds).any():
+        return np.arange(seconds.size, dtype=float) + 1, "pair (the epochs cannot be read)"
+    t0 = float(np.nanmin(seconds))
+    span = float(np.nanmax(seconds)) - t0
+    from datetime import datetime, timezone
+
+    first = datetime.fromtimestamp(t0, timezone.utc).strftime("%Y-%m-%d %H:%M")
+    if span < 2 * 86400.0:
+        return (seconds - t0) / 3600.0, f"hours since {first} UTC"
+    return (seconds - t0) / 86400.0, f"days since {first} UTC"
+
+
+def _fig_calib_axis_pixel(instrument: dict) -> ReportFigure | None:
+    """Axis pixel: x_px and y_px of each pair's rotation axis on the sensor against time."""
+    rows = _diag_rows(instrument, "axis_pixels")
+    c = _columns(rows, ("x_px", "y_px"))
+    if not rows or not (np.isfinite(c["x_px"]) | np.isfinite(c["y_px"])).any():
+        return None
+    t, label = _time_axis(np.array([_utc_seconds(r.get("epoch_utc")) for r in rows], dtype=float))
+    sessions = _session_numbers(rows)
+    b = _block(instrument, "axis_pixel")
+    fig = _figure(8.6, 6.0)
+    axes = fig.subplots(2, 1, sharex=True)
+    for ax, a in zip(axes, "xy"):
+        v = c[f"{a}_px"]
+        for s in np.unique(sessions):
+            m = (sessions == s) & np.isfinite(v) & np.isfinite(t)
+            ax.plot(t[m], v[m], ls="none", marker="o", ms=4, color=_session_colour(int(s)))
+        mean = _num(b.get(f"mean_{a}_px"))
+        if math.isfinite(mean):
+            ax.axhline(mean, color="#57606a", lw=0.9, ls="--", zorder=0)
+        ax.set_ylabel(f"axis {a} [px]", fontsize=8)
+        ax.set_title(f"{a}: mean {_fmt(mean, '.2f')} px, scatter {_fmt(b.get(f'scatter_{a}_px'), '.3f')} px, "
+                     f"drift {_fmt(b.get(f'drift_{a}_px_per_day'), '+.3f')} ± "
+                     f"{_fmt(b.get(f'sigma_drift_{a}_px_per_day'), '.3f')} px/day", fontsize=8.5)
+        ax.grid(True, color="#eaeef2", lw=0.6)
+        ax.tick_params(labelsize=7)
+        ax.ticklabel_format(axis="y", useOffset=False)
+    axes[1].set_xlabel(label, fontsize=8)
+    from matplotlib.lines import Line2D
+
+    _session_legend(fig, instrument, [int(s) for s in np.unique(sessions)],
+                    [(Line2D([], [], color="#57606a", lw=0.9, ls="--"), "mean")])
+    fig.tight_layout(rect=(0, 0, 1, 0.93))
+    caption = ("The pixel of the rotation axis on the sensor (x = column, y = row, origin 0) from each "
+               "opposite pair of the calibration sessions (colour: session) against the pair's epoch; dashed: "
+               "the mean. A stable axis stays within its scatter; a jump between sessions or a drift means "
+               "the camera moved on the rotation stage.")
+    return _make("calib_axis_pixel", "Axis pixel over time", caption, fig)
+
+
+def build_calibration_figures(instrument: dict) -> tuple[list[ReportFigure], list[tuple[str, str]]]:
+    """The figures of an instrument calibration's diagnostics (docs/calibration.md), and notes for
+    those without data: tiltmeter, camera residual field, encoder residuals, axis pixel."""
+    notes = _Notes()
+    figs: list[ReportFigure] = []
+    for builder, key, title, missing in (
+        (_fig_calib_tilt, "tiltmeter", "Tiltmeter against the astrometric tilt",
+         "No pair readings to draw (diagnostics.tilt_pairs is empty)."),
+        (_fig_calib_camera, "camera", "Camera residual field",
+         "No residual field to draw (diagnostics.camera_field is empty)."),
+        (_fig_calib_encoder, "encoder", "Encoder residuals",
+         "No encoder residuals to draw (diagnostics.encoder_frames is empty)."),
+        (_fig_calib_axis_pixel, "axis_pixel", "Axis pixel over time",
+         "No axis pixels to draw (diagnostics.axis_pixels is empty)."),
+    ):
+        f = builder(instrument)
+        figs.append(f) if f else notes.add(title, _not_drawn(instrument, key, missing))
+    return figs, notes.items
+
+
+def build_calibration_section(instrument: dict | str | os.PathLike) -> CalibrationSection:
+    """The calibration section of a report from an instrument calibration (a dictionary, or the
+    path of an ``instrument.json``, read and checked with its sha256)."""
+    sha = file = None
+    if isinstance(instrument, (str, os.PathLike)):
+        file = str(instrument)
+        instrument, sha = _read_instrument(instrument)
+    else:
+        _check_instrument(instrument, None)
+    figs, notes = build_calibration_figures(instrument)
+    return CalibrationSection(instrument, figs, notes, sha, file)
+
+
+# ------------------------------------------------------------------------------------------
 # HTML
 # ------------------------------------------------------------------------------------------
 
 _CSS = """
 body{font-family:-apple-system,"Segoe UI",Helvetica,Arial,sans-serif;margin:0;color:#1f2328;background:#f6f8fa}
 main{max-width:1180px;margin:0 auto;padding:16px 24px 48px;background:#fff}
-h1{font-size:1.45em;margin:.4em 0 .1em}h2{font-size:1.15em;margin:1.6em 0 .3em;border-bottom:1px solid #d0d7de;padding-bottom:.2em}
+h1{font-size:1.45em;margin:.4em 0 .1em}h3{font-size:1.0em;margin:1.3em 0 .3em}h2{font-size:1.15em;margin:1.6em 0 .3em;border-bottom:1px solid #d0d7de;padding-bottom:.2em}
 .sub{color:#57606a;font-size:.9em;margin:0 0 1em}
 table{border-collapse:collapse;font-size:.88em;margin:.4em 0}
 td,th{border:1px solid #d0d7de;padding:3px 8px;text-align:right;white-space:nowrap}
@@ -1293,7 +1830,7 @@ def _pairs_table(result: dict) -> str:
 
 #: the result keys listed in the "Processing" section, in this order
 _SETTINGS_KEYS = ("session", "pixel_origin", "settings", "catalog", "eop", "meteo", "tilt", "defects",
-                  "calibration", "part", "timing_s")
+                  "calibration", "instrument_calibration", "part", "timing_s")
 
 #: at most this many elements of a list are shown in the "Processing" section
 _LIST_ITEMS_SHOWN = 5
@@ -1369,13 +1906,255 @@ def _settings_html(result: dict) -> str:
     return "\n".join(out)
 
 
-def render_html(result: dict, figures: list[ReportFigure], notes: list[tuple[str, str]] = ()) -> str:
-    """The report as one HTML string (figures inlined as ``data:`` PNG URIs)."""
+# --- the instrument calibration's section -------------------------------------------------
+
+#: the estimates shown per block: (quantity, key, key of its σ or None, format, unit); a row is
+#: left out when the block has no such key, "—" when the key is null.  Format "s": text,
+#: "yes/no": a boolean.
+_CALIB_ROWS: dict[str, tuple[tuple[str, str, str | None, str, str], ...]] = {
+    "tiltmeter": (
+        ("scale x", "scale_x", "sigma_scale_x", ".4f", ""),
+        ("scale y", "scale_y", "sigma_scale_y", ".4f", ""),
+        ("angle of the meter's axes to the image axes", "axes_angle_deg", "sigma_axes_angle_deg", "+.3f", "°"),
+        ("non-orthogonality of the meter's axes", "nonorthogonality_deg", "sigma_nonorthogonality_deg", "+.3f", "°"),
+        ("rms of the calibrated residuals", "rms_residual_arcsec", None, ".3f", "″"),
+        ("span of the astrometric tilts", "tilt_span_arcsec", None, ".1f", "″"),
+    ),
+    "camera": (
+        ("model", "model", None, "s", ""),
+        ("plate model of each frame", "plate_model", None, "s", ""),
+        ("radial k1", "radial_k1_px2", "sigma_radial_k1_px2", ".3e", " px⁻²"),
+        ("principal point x", "principal_x_px", "sigma_principal_x_px", ".2f", " px"),
+        ("principal point y", "principal_y_px", "sigma_principal_y_px", ".2f", " px"),
+        ("scale", "scale_arcsec_per_px", "sigma_scale_arcsec_per_px", ".5f", "″/px"),
+        ("rms of the star residuals before", "rms_before_arcsec", None, ".3f", "″"),
+        ("rms of the star residuals after", "rms_after_arcsec", None, ".3f", "″"),
+        ("largest correction", "max_correction_px", None, ".3f", " px"),
+    ),
+    "encoder": (
+        ("eccentricity e", "eccentricity_arcsec", "sigma_eccentricity_arcsec", ".2f", "″"),
+        ("phase of the eccentricity", "eccentricity_phase_deg", "sigma_eccentricity_phase_deg", ".2f", "°"),
+        ("rms of the residuals before", "rms_residual_before_arcsec", None, ".2f", "″"),
+        ("rms of the residuals after", "rms_residual_arcsec", None, ".2f", "″"),
+    ),
+    "axis_pixel": (
+        ("mean x", "mean_x_px", None, ".2f", " px"),
+        ("mean y", "mean_y_px", None, ".2f", " px"),
+        ("scatter x", "scatter_x_px", None, ".3f", " px"),
+        ("scatter y", "scatter_y_px", None, ".3f", " px"),
+        ("drift x", "drift_x_px_per_day", "sigma_drift_x_px_per_day", "+.3f", " px/day"),
+        ("drift y", "drift_y_px_per_day", "sigma_drift_y_px_per_day", "+.3f", " px/day"),
+        ("stable", "stable", None, "yes/no", ""),
+        ("χ² test of the sessions' axis pixels, p", "chi2_p", None, ".3f", ""),
+    ),
+    "reference": (
+        ("bias of the latitude", "bias_latitude_arcsec", "sigma_bias_latitude_arcsec", "+.3f", "″"),
+        ("bias of the longitude (as arc)", "bias_longitude_arcsec", "sigma_bias_longitude_arcsec", "+.3f", "″"),
+        ("clock offset", "clock_offset_s", "sigma_clock_offset_s", "+.4f", " s"),
+        ("ξ of the reference station (given)", "xi_arcsec", None, "+.3f", "″"),
+        ("η of the reference station (given)", "eta_arcsec", None, "+.3f", "″"),
+        ("ξ measured", "measured_xi_arcsec", None, "+.3f", "″"),
+        ("η measured", "measured_eta_arcsec", None, "+.3f", "″"),
+    ),
+}
+
+#: keys of a block that are not estimates (never listed as extra rows of the reference block)
+_CALIB_META_KEYS = {"determined", "reason", "model", "n_frames", "n_pairs", "n_sessions", "n_stars", "direction"}
+
+
+def _calib_value(v: Any, fmt: str, unit: str) -> str:
+    if fmt == "s":
+        return "—" if v is None else str(v)
+    if fmt == "yes/no":
+        return "—" if v is None else ("yes" if v else "no")
+    return _fmt(v, fmt, unit)
+
+
+def _calib_rows(key: str, b: dict) -> list[tuple[str, str, str]]:
+    """(quantity, value, σ) rows of a determined block; for the reference block (its content is
+    free) also every other number it has, by its key."""
+    rows = []
+    for label, k, sk, fmt, unit in _CALIB_ROWS.get(key, ()):
+        if k in b:
+            sig = f"± {_fmt(b.get(sk), fmt.lstrip('+'), unit)}" if sk and b.get(sk) is not None else ""
+            rows.append((label, _calib_value(b.get(k), fmt, unit), sig))
+    if key == "reference":
+        shown = {k for _, k, sk, _, _ in _CALIB_ROWS["reference"]} | {sk for *_, sk, _, _ in _CALIB_ROWS["reference"]}
+        for k, v in b.items():
+            if k not in shown and k not in _CALIB_META_KEYS and not k.startswith("sigma_") and _is_number(v):
+                sig = b.get(f"sigma_{k}")
+                rows.append((k, f"{v:.6g}", f"± {sig:.3g}" if _is_number(sig) else ""))
+    return rows
+
+
+def _block_heading(title: str, b: dict) -> str:
+    counts = [f"{b[k]} {k[2:]}" for k in ("n_frames", "n_pairs", "n_sessions", "n_stars") if _is_number(b.get(k))]
+    state = "determined" if b.get("determined") else "not determined (not applied)"
+    text = f"{title}: {state}" + (f", {', '.join(counts)}" if counts else "")
+    reason = f"<br><span class='note'>{_e(b.get('reason'))}</span>" if b.get("reason") else ""
+    return f"<tr><th class='l' colspan='3'>{_e(text)}{reason}</th></tr>"
+
+
+def _calibration_table_html(instrument: dict) -> str:
+    """The estimates of each block with their σ, and per block whether it was determined and
+    from how many frames."""
+    out = ['<table class="calibration"><tr><th class="l">quantity</th><th>value</th><th>σ (1σ)</th></tr>']
+    for key, title in _CALIB_BLOCKS:
+        b = instrument.get(key)
+        if not isinstance(b, dict):
+            if key != "reference":
+                out.append(f"<tr><th class='l' colspan='3'>{_e(title)}: not in the calibration</th></tr>")
+            continue
+        out.append(_block_heading(title, b))
+        if not b.get("determined"):
+            continue
+        for label, value, sig in _calib_rows(key, b):
+            out.append(f"<tr><td class='l'>{_e(label)}</td><td>{_e(value)}</td><td>{_e(sig)}</td></tr>")
+    out.append("</table>")
+    if not isinstance(instrument.get("reference"), dict):
+        out.append("<p class='note'>No reference deflection was given ('dzc calibrate … --reference-deflection "
+                   "XI,ETA'): no bias of the latitude and longitude, no clock offset.</p>")
+    return "\n".join(out)
+
+
+def _undetermined_html(instrument: dict) -> str:
+    """The calibration's ``undetermined`` list (what, why), and the blocks not determined."""
+    li = []
+    for u in (instrument.get("undetermined") or []):
+        if isinstance(u, dict):
+            li.append(f"<li><b>{_e(u.get('what', '?'))}</b>: {_e(u.get('why', ''))}</li>")
+        elif u:
+            li.append(f"<li>{_e(u)}</li>")
+    for key, title in _CALIB_BLOCKS:
+        b = instrument.get(key)
+        if isinstance(b, dict) and not b.get("determined"):
+            li.append(f"<li><b>{_e(title)}</b> ({_e(key)}): not determined, not applied — "
+                      f"{_e(b.get('reason') or 'no reason given')}</li>")
+    if not li:
+        return "<p class='ok'>Every quantity of the calibration was determined.</p>"
+    return "<div class='warn'><ul>" + "".join(li) + "</ul></div>"
+
+
+def _calib_sessions_table(instrument: dict) -> str:
+    sessions = [s for s in (instrument.get("sessions") or []) if isinstance(s, dict)]
+    if not sessions:
+        return "<p class='note'>The calibration lists no sessions.</p>"
+    head = ("<tr><th>#</th><th class='l'>source</th><th class='l'>frames (first – last)</th><th class='l'>start (UTC)</th>"
+            "<th class='l'>end (UTC)</th><th>frames</th><th>pairs</th><th>station</th><th>latitude</th>"
+            "<th>longitude</th><th>axis tilt E [″]</th><th>axis tilt N [″]</th><th>tilt zero x [″]</th>"
+            "<th>tilt zero y [″]</th></tr>")
+    out = ["<table>", head]
+    for s in sessions:
+        out.append(
+            f"<tr><td>{_e(s.get('index', ''))}</td><td class='l'>{_e(s.get('source', ''))}</td>"
+            f"<td class='l'>{_e(s.get('first_frame', ''))} – {_e(s.get('last_frame', ''))}</td>"
+            f"<td class='l'>{_e(s.get('start_utc', ''))}</td><td class='l'>{_e(s.get('end_utc', ''))}</td>"
+            f"<td>{_e(s.get('frames', '—'))}</td><td>{_e(s.get('pairs', '—'))}</td><td>{_e(s.get('station', '—'))}</td>"
+            f"<td>{_fmt(s.get('site_lat_deg'), '.5f', '°')}</td><td>{_fmt(s.get('site_lon_deg'), '.5f', '°')}</td>"
+            f"<td>{_fmt(s.get('axis_tilt_east_arcsec'), '+.2f')}</td><td>{_fmt(s.get('axis_tilt_north_arcsec'), '+.2f')}</td>"
+            f"<td>{_fmt(s.get('tilt_zero_x_arcsec'), '+.2f')}</td><td>{_fmt(s.get('tilt_zero_y_arcsec'), '+.2f')}</td></tr>")
+    out.append("</table>")
+    return "\n".join(out)
+
+
+def _calibration_status(result: dict, sec: CalibrationSection) -> tuple[str, str]:
+    """(CSS class, sentence): was the result solved with the calibration shown?  The sha256 the
+    result records (``instrument_calibration.sha256``) against that of the file's bytes."""
+    ic = result.get("instrument_calibration")
+    if not isinstance(ic, dict) or not ic:
+        return "note", "This result was solved without an instrument calibration."
+    used = str(ic.get("sha256") or "").strip().lower()
+    if sec.sha256 is None:
+        return "note", (f"This result was solved with an instrument calibration (sha256 {used or 'not recorded'}); "
+                        "the calibration shown was given as a dictionary, not a file, so the two are not compared.")
+    if used == sec.sha256:
+        return "ok", f"This result was solved with this calibration (sha256 {sec.sha256})."
+    return "warn", (f"This result was solved with another calibration (sha256 {used or 'not recorded'}, file "
+                    f"{ic.get('file') or '?'}, created {ic.get('created_utc') or '?'}); the calibration shown is "
+                    f"{sec.file} (sha256 {sec.sha256}), created {sec.instrument.get('created_utc') or '?'}.")
+
+
+def _calibration_status_html(result: dict, sec: CalibrationSection) -> str:
+    cls, text = _calibration_status(result, sec)
+    ic = result.get("instrument_calibration") if isinstance(result.get("instrument_calibration"), dict) else {}
+    items = []
+    if ic.get("applied"):
+        items.append("Applied in the solve: " + ", ".join(str(a) for a in ic["applied"]) + ".")
+    changes = ic.get("changes") if isinstance(ic.get("changes"), dict) else {}
+    items += [f"{k}: {v}" for k, v in changes.items()]
+    tag = "p" if cls == "note" else "div"
+    body = f"<{tag} class='{cls}' data-calibration-status='{cls}'>{_e(text)}"
+    if items:
+        body += "<ul>" + "".join(f"<li>{_e(i)}</li>" for i in items) + "</ul>"
+    return body + f"</{tag}>"
+
+
+def _figure_html(f: ReportFigure, heading: str = "h2") -> str:
+    b64 = base64.b64encode(f.png).decode("ascii")
+    return (f'<{heading} id="fig-{f.name}">{_e(f.title)}</{heading}>\n'
+            f'<figure data-figure="{f.name}"><img alt="{_e(f.title)}" width="{f.width_px}" '
+            f'height="{f.height_px}" src="data:image/png;base64,{b64}">'
+            f"<figcaption>{_e(f.caption)}</figcaption></figure>")
+
+
+def _calibration_section_html(sec: CalibrationSection, result: dict | None = None) -> str:
+    """The "Instrument calibration" section (its h2 heading included); with a result, first
+    whether the result was solved with this calibration."""
+    inst = sec.instrument
+    src = f"<code>{_e(sec.file)}</code>, " if sec.file else ""
+    parts = ['<h2 id="instrument">Instrument calibration</h2>',
+             f"<p class='sub'>{src}created {_e(inst.get('created_utc') or '?')} by {_e(inst.get('software') or '?')}, "
+             f"format {_e(inst.get('format'))} {_e(inst.get('format_version'))}"
+             + (f", sha256 <code>{_e(sec.sha256)}</code>" if sec.sha256 else "") + "</p>"]
+    if result is not None:
+        parts.append(_calibration_status_html(result, sec))
+    parts += [_calibration_table_html(inst), '<h3 id="undetermined">Not determined</h3>', _undetermined_html(inst),
+              '<h3 id="calibration-sessions">Calibration sessions</h3>', _calib_sessions_table(inst)]
+    parts += [_figure_html(f, "h3") for f in sec.figures]
+    parts += [f"<h3>{_e(t)}</h3><p class='note'>{_e(text)}</p>" for t, text in sec.notes]
+    return "\n".join(parts)
+
+
+def _instrument_title(sec: CalibrationSection) -> str:
+    ident = _block(sec.instrument, "instrument")
+    names = [str(ident[k]) for k in ("telescope", "instrument") if ident.get(k)]
+    return " / ".join(names) or (Path(sec.file).name if sec.file else "instrument")
+
+
+def render_calibration_html(sec: CalibrationSection) -> str:
+    """The calibration-only report (``dzc report instrument.json``) as one HTML string."""
+    inst = sec.instrument
+    title = f"dzc calibration report — {_instrument_title(sec)}"
+    ident = _block(inst, "instrument")
+    rows = [(k, ident.get(k)) for k in ident] + [("software", inst.get("software")),
+                                                  ("created (UTC)", inst.get("created_utc"))]
+    table = ['<table class="details">'] + [f"<tr><th class='l'>{_e(k)}</th><td class='l'>{_e(_scalar_text(v))}</td></tr>"
+                                             for k, v in rows] + ["</table>"]
+    nav = ['<a href="#identification">instrument</a>', '<a href="#instrument">estimates</a>',
+           '<a href="#undetermined">not determined</a>', '<a href="#calibration-sessions">sessions</a>']
+    nav += [f'<a href="#fig-{f.name}">{_e(f.title.lower())}</a>' for f in sec.figures]
+    parts = ["<!DOCTYPE html>", '<html lang="en"><head><meta charset="utf-8">',
+             '<meta name="viewport" content="width=device-width, initial-scale=1">',
+             f"<title>{_e(title)}</title>", f"<style>{_CSS}</style></head><body><main>",
+             f"<h1>{_e(title)}</h1>", "<nav>" + "".join(nav) + "</nav>",
+             '<h2 id="identification">Instrument</h2>', "\n".join(table),
+             _calibration_section_html(sec),
+             "<footer>Written by dzc from an instrument calibration of 'dzc calibrate' (docs/calibration.md). "
+             "Pixel coordinates: origin 0 = centre of the first pixel, x = column, y = row. σ are 1σ.</footer>",
+             "</main></body></html>"]
+    return "\n".join(parts)
+
+
+def render_html(result: dict, figures: list[ReportFigure], notes: list[tuple[str, str]] = (), *,
+                calibration: CalibrationSection | None = None) -> str:
+    """The report as one HTML string (figures inlined as ``data:`` PNG URIs); with
+    ``calibration`` (:func:`build_calibration_section`) its "Instrument calibration" section too."""
     session = str(result.get("session") or "session")
     parts_ = [q for q in Path(session).parts if q not in ("/", "\\")]
     title = f"dzc report — {'/'.join(parts_[-2:]) or session}"
     nav = ['<a href="#summary">summary</a>', '<a href="#warnings">warnings</a>']
     nav += [f'<a href="#fig-{f.name}">{_e(f.title.lower())}</a>' for f in figures]
+    nav += ['<a href="#instrument">instrument calibration</a>'] if calibration is not None else []
     nav += ['<a href="#frames">frames</a>', '<a href="#pairs-table">pairs</a>', '<a href="#settings">settings</a>']
     parts = [
         "<!DOCTYPE html>",
@@ -1392,14 +2171,11 @@ def render_html(result: dict, figures: list[ReportFigure], notes: list[tuple[str
         '<h2 id="warnings">Warnings</h2>',
         _warnings_html(result),
     ]
-    for f in figures:
-        b64 = base64.b64encode(f.png).decode("ascii")
-        parts.append(f'<h2 id="fig-{f.name}">{_e(f.title)}</h2>')
-        parts.append(f'<figure data-figure="{f.name}"><img alt="{_e(f.title)}" width="{f.width_px}" '
-                     f'height="{f.height_px}" src="data:image/png;base64,{b64}">'
-                     f"<figcaption>{_e(f.caption)}</figcaption></figure>")
+    parts += [_figure_html(f) for f in figures]
     for t, text in notes:
         parts.append(f"<h2>{_e(t)}</h2><p class='note'>{_e(text)}</p>")
+    if calibration is not None:
+        parts.append(_calibration_section_html(calibration, result))
     parts += [
         '<h2 id="frames">Frames</h2>', _frames_table(result),
         '<h2 id="pairs-table">Opposite pairs</h2>', _pairs_table(result),
@@ -1422,38 +2198,28 @@ def _load_study(path: Path) -> Any:
         raise ReportError(f"cannot read the study (JSON expected): {exc}", path=path) from None
 
 
-def write_report(result: dict | str | os.PathLike, path: str | os.PathLike, *,
-                 png_dir: str | os.PathLike | None = None, study: Any = None) -> Path:
-    """Write the self-contained HTML report of a solved session.
+def _report_input(result: dict | str | os.PathLike) -> tuple[dict, str | None, str | None]:
+    """The report's input read and checked: (dictionary, sha256 of the file or None, file or None).
+    An instrument calibration (by its "format", not its name) is checked as one, anything else
+    as a result."""
+    if not isinstance(result, (str, os.PathLike)):
+        if is_instrument(result):
+            _check_instrument(result, None)
+        else:
+            _check_result(result, None)
+        return result, None, None
+    p = Path(result)
+    obj, raw = _read_json(p, missing="no such result file",
+                          expected=f"a result.json written by 'dzc solve' or {_INSTRUMENT_EXPECTED}")
+    if is_instrument(obj):
+        _check_instrument(obj, p)
+        return obj, hashlib.sha256(raw).hexdigest(), str(p)
+    _check_result(obj, p)
+    return obj, None, str(p)
 
-    Parameters
-    ----------
-    result:
-        The result dictionary (``SessionResult.to_dict()``, docs/result.md), or the path of a
-        ``result.json``.
-    path:
-        The HTML file to write (atomically: temporary file + rename).
-    png_dir:
-        If given, each figure is also written there as ``<name>.png`` (``pairs.png``,
-        ``pairs_time.png``, ``stars_per_frame.png``, ``star_fields.png``, ``residuals.png``, ``tilt.png``,
-        ``defects.png``, ``filled.png``, ``study.png`` — those that have something to show).
-    study:
-        An approximate-position study: the dictionary of
-        :func:`dzc.study.approx_position_study` or the path of its JSON
-        (``dzc study approx-position … --json``); default ``result["study"]`` if present.
 
-    Returns the path written.  Raises :class:`ReportError` for a result that is not one.
-    """
-    t0 = time.perf_counter()
-    if isinstance(result, (str, os.PathLike)):
-        result = load_result(result)
-    else:
-        _check_result(result, None)
-    if isinstance(study, (str, os.PathLike)):
-        study = _load_study(Path(study))
-    figures, notes = build_figures(result, study=study)
-    text = render_html(result, figures, notes)
-    out = Path(path)
+def _write_outputs(out: Path, text: str, figures: list[ReportFigure], png_dir) -> None:
+    """The HTML file and the PNGs, each atomically; :class:`ReportError` naming the file on failure."""
     try:
         atomic_write_bytes(out, text.encode("utf-8"), mkdir=True)
         if png_dir is not None:
@@ -1467,6 +2233,56 @@ def write_report(result: dict | str | os.PathLike, path: str | os.PathLike, *,
         why = exc.message[len("cannot write"):].strip() if exc.message.startswith("cannot write") else exc.message
         raise ReportError(f"cannot write the report {why}" if why.startswith("(") else
                           f"cannot write the report: {why}", path=exc.path or out) from None
+
+
+def write_report(result: dict | str | os.PathLike, path: str | os.PathLike, *,
+                 png_dir: str | os.PathLike | None = None, study: Any = None,
+                 instrument: dict | str | os.PathLike | None = None) -> Path:
+    """Write the self-contained HTML report of a solved session, or of an instrument calibration.
+
+    Parameters
+    ----------
+    result:
+        The result dictionary (``SessionResult.to_dict()``, docs/result.md), or the path of a
+        ``result.json``.  An instrument calibration instead (its dictionary or the path of an
+        ``instrument.json``, recognised by ``"format": "dzc-instrument"``) gives the
+        calibration-only report.
+    path:
+        The HTML file to write (atomically: temporary file + rename).
+    png_dir:
+        If given, each figure is also written there as ``<name>.png`` (``pairs.png``,
+        ``pairs_time.png``, ``stars_per_frame.png``, ``star_fields.png``, ``residuals.png``, ``tilt.png``,
+        ``defects.png``, ``filled.png``, ``study.png``, ``calib_tiltmeter.png``, ``calib_camera.png``,
+        ``calib_encoder.png``, ``calib_axis_pixel.png`` — those that have something to show).
+    study:
+        An approximate-position study: the dictionary of
+        :func:`dzc.study.approx_position_study` or the path of its JSON
+        (``dzc study approx-position … --json``); default ``result["study"]`` if present.
+    instrument:
+        An instrument calibration (docs/calibration.md): the path of an ``instrument.json``
+        (read with :func:`load_instrument`; its sha256 is compared with the one the result was
+        solved with) or its dictionary.  Adds the "Instrument calibration" section.
+
+    Returns the path written.  Raises :class:`ReportError` for a result or a calibration that is
+    not one; nothing is written then.
+    """
+    t0 = time.perf_counter()
+    data, sha, file = _report_input(result)
+    if is_instrument(data):
+        if instrument is not None or study is not None:
+            raise ReportError("is an instrument calibration: its report takes no --instrument or --study "
+                              "(give a result.json for a session report)", path=file)
+        sec = CalibrationSection(data, *build_calibration_figures(data), sha256=sha, file=file)
+        figures, text = sec.figures, render_calibration_html(sec)
+    else:
+        sec = build_calibration_section(instrument) if instrument is not None else None
+        if isinstance(study, (str, os.PathLike)):
+            study = _load_study(Path(study))
+        figures, notes = build_figures(data, study=study)
+        text = render_html(data, figures, notes, calibration=sec)
+        figures = figures + (sec.figures if sec is not None else [])
+    out = Path(path)
+    _write_outputs(out, text, figures, png_dir)
     import logging
 
     logging.getLogger("dzc").debug("report %s: %d figures in %.2f s", out, len(figures), time.perf_counter() - t0)
