@@ -868,6 +868,47 @@ def _fig_pairs_time(result: dict) -> ReportFigure | None:
     return _make("pairs_time", "Per-pair solutions over time", caption, fig)
 
 
+def _fig_cycles(result: dict) -> ReportFigure | None:
+    """The per-cycle solutions of a long occupation against time, with the trend line
+    (result ``cycles`` and ``time_series``, docs/method.md "Long occupations")."""
+    from astropy.time import Time
+
+    cyc = [c for c in (result.get("cycles") or []) if isinstance(c, dict) and c.get("epoch_utc")]
+    if len(cyc) < 2:
+        return None
+    t = Time([c["epoch_utc"] for c in cyc], scale="utc").jd
+    t_h = (t - t[0]) * 24.0
+    lat0, lon0 = _num(result.get("astronomical_latitude_deg")), _num(result.get("astronomical_longitude_deg"))
+    if lat0 is None or lon0 is None:
+        return None
+    y_n = np.array([(c["astronomical_latitude_deg"] - lat0) * 3600.0 for c in cyc])
+    y_e = np.array([float(east_arc_arcsec(c["astronomical_longitude_deg"], lon0, lat0)) for c in cyc])
+    ts = result.get("time_series") if isinstance(result.get("time_series"), dict) else {}
+    fig = _figure(8.0, 5.0)
+    axes = fig.subplots(2, 1, sharex=True)
+    for ax, y, key, axis, col in ((axes[0], y_n, "sigma_latitude_arcsec", "latitude", "#1f6feb"),
+                                  (axes[1], y_e, "sigma_longitude_arcsec", "longitude", "#d9480f")):
+        ax.errorbar(t_h, y, yerr=[_num(c.get(key)) or 0.0 for c in cyc], fmt="o", color=col, ms=4, capsize=2)
+        ax.axhline(0.0, color="0.5", lw=0.8)
+        slope = _num(ts.get(f"trend_{axis}_arcsec_per_hour"))
+        if slope is not None:
+            tc = t_h - t_h.mean()
+            ax.plot(t_h, y.mean() + slope * tc, "--", color="0.2", lw=1,
+                    label=f"trend {slope:+.3f}″/h ± {_num(ts.get(f'sigma_trend_{axis}_arcsec_per_hour')) or 0:.3f}"
+                    + (" (detected)" if ts.get(f"trend_detected_{axis}") else ""))
+            ax.legend(fontsize=7, frameon=False)
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("Φ_cycle − Φ [″]", fontsize=8)
+    axes[1].set_ylabel("(Λ_cycle − Λ)·cos Φ [″]", fontsize=8)
+    axes[1].set_xlabel("hours since the first cycle", fontsize=8)
+    fig.suptitle("Per-cycle solutions over the occupation", fontsize=10)
+    fig.tight_layout()
+    caption = ("Each cycle of 8 pairs solved on its own (result cycles[]), minus the session value, with its σ. "
+               "Dashed: the weighted trend (time_series); anomalous refraction drifting over hours shows as a "
+               "trend, and errors shared by consecutive cycles make the session's σ larger (time_series.sigma_*).")
+    return _make("cycles", "Per-cycle solutions over time", caption, fig)
+
+
 def _fig_tilt(frames: list[dict]) -> ReportFigure | None:
     tx = np.array([_num(f.get("tilt_x_arcsec")) for f in frames])
     ty = np.array([_num(f.get("tilt_y_arcsec")) for f in frames])
@@ -1077,6 +1118,9 @@ def build_figures(result: dict, *, study: Any = None) -> tuple[list[ReportFigure
     f = _fig_pairs_time(result)
     figs.append(f) if f else notes.add("Per-pair solutions over time", "The pairs carry no epochs "
                                        "(pairs[].epoch_utc; results of older dzc versions).")
+    f = _fig_cycles(result)
+    if f:
+        figs.append(f)
     f = _fig_stars_per_frame(frames)
     figs.append(f) if f else notes.add("Stars per frame", "The result lists no frames.")
     f = _fig_star_fields(result, frames)

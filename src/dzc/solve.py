@@ -1269,6 +1269,7 @@ def _session_result(part: _Part, plates, pairs: list[PairSolution], mean, check,
         warnings.append(f"{n_blind} of {len(works)} frames identified without a prior (blind identification): "
                         "the local identification about the header position failed")
     cycles = _cycles(pairs, settings, systematic) if len(pairs) > CYCLE_PAIRS else []
+    series = _night_series(cycles, unc, warnings)
     bad_pairs = [f"{p.frames[0]}+{p.frames[1]}" for p in pairs if not p.used]
     if bad_pairs:
         warnings.append(f"pairs rejected as outliers: {', '.join(bad_pairs)}")
@@ -1285,9 +1286,34 @@ def _session_result(part: _Part, plates, pairs: list[PairSolution], mean, check,
             "frames_dropped": len(works) - len(ok_frames) + len(part.session.skipped),
             "frames_skipped": [{"file": Path(f).name, "reason": why} for f, why in part.session.skipped],
             "tilt": _tilt_summary(pairs, settings, check), "joint": joint,
-            "pairs": [p.to_dict() for p in pairs], "cycles": cycles, "frames": frames_out,
+            "pairs": [p.to_dict() for p in pairs], "cycles": cycles, "time_series": series, "frames": frames_out,
             **_provenance(part, eop_info), "timing_s": _timing(works, timing)}
     return SessionResult(data=data, works=works, plates=plates, defect_map=part.defects, pairs=pairs)
+
+
+def _night_series(cycles: list[dict], unc, warnings: list[str]) -> dict | None:
+    """The cycles' trend test and correlated σ (:mod:`dzc.timeseries`); the session's σ raised to
+    the cycles' σ of the mean where that is larger (errors correlated from cycle to cycle)."""
+    from .timeseries import night_series
+
+    from .timeseries import MIN_CYCLES_SIGMA
+
+    series = night_series(cycles)
+    if series is None:
+        return None
+    raised = []
+    for axis, attr in (("latitude", "sigma_lat_arcsec"), ("longitude", "sigma_lon_arcsec")):
+        s = series[f"sigma_{axis}_arcsec"]
+        if len(cycles) >= MIN_CYCLES_SIGMA and s > getattr(unc, attr):
+            setattr(unc, attr, s)
+            raised.append(axis)
+        if series[f"trend_detected_{axis}"]:
+            warnings.append(f"the per-cycle {axis}s drift by {series[f'trend_{axis}_arcsec_per_hour']:+.3f}\"/h "
+                            f"(p = {series[f'trend_p_{axis}']:.1e}): anomalous refraction changing over the night?")
+    if raised and unc.sigma_arcsec is not None:
+        unc.sigma_arcsec = max(unc.sigma_lat_arcsec, unc.sigma_lon_arcsec)
+    series["session_sigma_raised"] = raised
+    return series
 
 
 def _remove_reference_bias(ins, pairs: list[PairSolution], mean) -> None:
