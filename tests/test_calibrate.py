@@ -251,3 +251,18 @@ def test_instrument_for_another_sensor_is_refused(tilted, tmp_path):
     path = _write(doc, tmp_path / "other.json")
     with pytest.raises(DzcError, match="4096 x 4096 px sensor but the frames are 1024 x 1024"):
         solve_session(tilted["dirs"][4], instrument=str(path), workers=2)
+
+
+def test_a_new_instrument_file_changes_the_batch_settings_hash(tmp_path):
+    """Re-calibrating into the same file name re-solves the sessions of a batch database."""
+    import os
+
+    from dzc.batch import batch_settings, settings_hash
+
+    p = tmp_path / "instrument.json"
+    p.write_text('{"format": "dzc-instrument", "format_version": 1}')
+    h1 = settings_hash(batch_settings(instrument=str(p)))
+    assert h1 != settings_hash(batch_settings())
+    p.write_text('{"format": "dzc-instrument", "format_version": 1, "tiltmeter": null}')
+    os.utime(p, ns=(1, 2))
+    assert settings_hash(batch_settings(instrument=str(p))) != h1

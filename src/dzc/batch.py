@@ -152,7 +152,8 @@ def _file_identity(path: str, what: str) -> dict:
 
 #: the input files of the solve settings, and what they are (for messages)
 _SETTINGS_FILES = {"eop_file": "Earth-orientation file", "dark": "calibration file", "flat": "calibration file",
-                   "bias": "calibration file", "bad_pixels": "calibration file"}
+                   "bias": "calibration file", "bad_pixels": "calibration file",
+                   "instrument": "instrument calibration file"}
 
 
 def batch_settings(settings=None, **overrides) -> dict:
@@ -160,8 +161,8 @@ def batch_settings(settings=None, **overrides) -> dict:
     the :class:`dzc.solve.SolveSettings` (``settings`` with ``overrides``, SolveSettings field
     names) with the file names resolved, the software version (a new dzc reprocesses) and, under
     ``"files"``, the identity (resolved path, size, mtime) of each input file: the catalogue
-    (or the default store with the versions of the packages it is built from), the EOP file and
-    the calibration files.
+    (or the default store with the versions of the packages it is built from), the EOP file,
+    the calibration files and the instrument calibration (``--instrument``).
     """
     from . import __version__
     from .solve import SolveSettings
