@@ -683,6 +683,103 @@ class StationDB:
         return fc
 
 
+#: columns of the station export (``dzc db export --what stations``, docs/result.md "Stations")
+STATION_COLUMNS = [
+    "station", "n_sessions", "n_sessions_total", "epoch_first_utc", "epoch_last_utc",
+    "geodetic_latitude_deg", "geodetic_longitude_deg", "geodetic_height_m", "geodetic_datum",
+    "astronomical_latitude_deg", "astronomical_longitude_deg",
+    "sigma_latitude_arcsec", "sigma_longitude_arcsec", "xi_arcsec", "eta_arcsec",
+    "between_session_sigma_latitude_arcsec", "between_session_sigma_longitude_arcsec",
+    "model_xi_arcsec", "model_eta_arcsec", "model_name", "error",
+]
+#: the geodetic positions are the frames' header positions (SITELAT/SITELONG/SITEELEV), as the
+#: GNSS receiver gave them: dzc does not transform them
+GEODETIC_DATUM = "as given by GNSS in the frame headers (SITELAT/SITELONG/SITEELEV); WGS 84 / ITRF assumed"
+
+
+def station_summaries(db: "StationDB") -> list[dict]:
+    """Each station of the database combined over its sessions (the latest ok row of each
+    session folder) with :func:`dzc.station.combine_results`: ``[{"station": name,
+    "combined": station dict or None, "error": None or the one-line reason}]``."""
+    from .station import combine_results
+
+    groups: dict[str, list[tuple[str, dict]]] = {}
+    for row in db.sessions(latest=True, status="ok"):
+        res = db.result(row["session_id"])
+        if res is not None:
+            groups.setdefault(row["station"] or "", []).append((row["path"], res))
+    out = []
+    for name in sorted(groups):
+        paths = [p for p, _ in groups[name]]
+        try:
+            st = combine_results([r for _, r in groups[name]], names=paths)
+            out.append({"station": name, "combined": st, "error": None})
+        except DzcError as exc:
+            out.append({"station": name, "combined": None, "error": exc.message})
+    return out
+
+
+def station_row(summary: dict) -> dict:
+    """One station's export row (:data:`STATION_COLUMNS`)."""
+    st = summary["combined"] or {}
+    row = {k: st.get(k) for k in STATION_COLUMNS}
+    row.update(station=summary["station"], error=summary["error"],
+               n_sessions_total=len(st.get("sessions") or []) or None,
+               geodetic_datum=GEODETIC_DATUM if st else None)
+    return row
+
+
+def export_stations_csv(db: "StationDB") -> str:
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(STATION_COLUMNS)
+    for s in station_summaries(db):
+        row = station_row(s)
+        w.writerow([_csv_cell(row[k]) for k in STATION_COLUMNS])
+    return buf.getvalue()
+
+
+def export_stations_geojson(db: "StationDB") -> dict:
+    """The combined stations as an RFC 7946 FeatureCollection: one Point per station at its
+    geodetic [longitude, latitude], the :data:`STATION_COLUMNS` as properties."""
+    feats = []
+    for s in station_summaries(db):
+        row = station_row(s)
+        lat, lon = row["geodetic_latitude_deg"], row["geodetic_longitude_deg"]
+        if lat is None or lon is None:
+            continue
+        lon = wrap_deg(lon) if not -180.0 <= lon <= 180.0 else lon
+        feats.append({"type": "Feature", "id": row["station"],
+                      "geometry": {"type": "Point", "coordinates": [round(lon, 9), round(lat, 9)]},
+                      "properties": row})
+    fc: dict[str, Any] = {"type": "FeatureCollection", "features": feats}
+    if feats:
+        xs = [f["geometry"]["coordinates"][0] for f in feats]
+        ys = [f["geometry"]["coordinates"][1] for f in feats]
+        fc["bbox"] = [min(xs), min(ys), max(xs), max(ys)]
+    return fc
+
+
+def format_stations(summaries: list[dict]) -> str:
+    """The table of ``dzc db stations``."""
+    head = f"{'station':<16} {'n':>3} {'Φ [deg]':>13} {'Λ [deg]':>14} {'ξ [″]':>8} {'η [″]':>8} {'σΦ':>6} {'σΛ':>6} {'τΦ':>6} {'τΛ':>6}"
+    lines = [head]
+    for s in summaries:
+        st = s["combined"]
+        if st is None:
+            lines.append(f"{s['station']:<16} not combined: {s['error']}")
+            continue
+
+        def f(v, fmt):
+            return format(v, fmt) if isinstance(v, (int, float)) else "—"
+        lines.append(f"{s['station']:<16} {st['n_sessions']:>3} {f(st['astronomical_latitude_deg'], '13.7f')} "
+                     f"{f(st['astronomical_longitude_deg'], '14.7f')} {f(st.get('xi_arcsec'), '+8.3f')} "
+                     f"{f(st.get('eta_arcsec'), '+8.3f')} {f(st['sigma_latitude_arcsec'], '6.3f')} "
+                     f"{f(st['sigma_longitude_arcsec'], '6.3f')} {f(st.get('between_session_sigma_latitude_arcsec'), '6.3f')} "
+                     f"{f(st.get('between_session_sigma_longitude_arcsec'), '6.3f')}")
+    return "\n".join(lines) + "\n"
+
+
 def _csv_cell(v):
     if v is None:
         return ""
@@ -701,11 +798,15 @@ def write_text_atomic(path: str | os.PathLike, text: str) -> None:
 
 
 def export(db_path: str | os.PathLike, fmt: str, out: str | os.PathLike | None = None, *,
-           latest: bool = True) -> str:
-    """Export a station database as ``csv`` or ``geojson`` text; written atomically to ``out``
-    if given.  Returns the text."""
+           latest: bool = True, what: str = "sessions") -> str:
+    """Export a station database as ``csv`` or ``geojson`` text: its sessions, or (``what =
+    "stations"``) its stations combined over their sessions; written atomically to ``out`` if
+    given.  Returns the text."""
     with StationDB(db_path, create=False) as db:
-        if fmt == "csv":
+        if what == "stations":
+            text = export_stations_csv(db) if fmt == "csv" else \
+                json.dumps(export_stations_geojson(db), indent=1, allow_nan=False) + "\n"
+        elif fmt == "csv":
             text = db.export_csv(latest=latest)
         elif fmt == "geojson":
             text = json.dumps(db.export_geojson(latest=latest), indent=1, allow_nan=False) + "\n"

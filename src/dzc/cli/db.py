@@ -25,12 +25,19 @@ def register(sub) -> None:
     ex.add_argument("-o", "--output", metavar="OUT", help="output file (default: standard output)")
     ex.add_argument("--all", action="store_true",
                     help="every row (default: the latest row of each session folder)")
+    ex.add_argument("--what", choices=("sessions", "stations"), default="sessions",
+                    help="sessions (default: one row per session) or stations (each station combined over its "
+                    "sessions: docs/station.md)")
     ex.set_defaults(func=run_export)
+    st = dsub.add_parser("stations", help="each station combined over its sessions (random effects, outliers)")
+    st.add_argument("--db", required=True, metavar="FILE", help="station database")
+    st.add_argument("--json", action="store_true", help="print the stations' combinations as JSON")
+    st.set_defaults(func=run_stations)
     p.set_defaults(func=lambda args: _no_action(p))
 
 
 def _no_action(parser) -> int:
-    raise DzcError("dzc db needs an action: show or export (see 'dzc db --help')")
+    raise DzcError("dzc db needs an action: show, stations or export (see 'dzc db --help')")
 
 
 def run_show(args) -> int:
@@ -64,7 +71,21 @@ def run_export(args) -> int:
     from ..db import export
 
     check_output(args.output, option="--output", inputs=[args.db], create=False)
-    text = export(args.db, args.format, args.output, latest=not args.all)
+    text = export(args.db, args.format, args.output, latest=not args.all, what=args.what)
     if args.output is None:
         sys.stdout.write(text)
+    return 0
+
+
+def run_stations(args) -> int:
+    from .._io import print_json
+    from ..db import StationDB, format_stations, station_summaries
+
+    with StationDB(args.db, create=False) as db:
+        summaries = station_summaries(db)
+    if args.json:
+        print_json([{"station": s["station"], "error": s["error"], **(s["combined"] or {})} for s in summaries])
+    else:
+        sys.stdout.write(format_stations(summaries))
+        print(f"{len(summaries)} station(s)")
     return 0
