@@ -868,6 +868,21 @@ def _fig_pairs_time(result: dict) -> ReportFigure | None:
     return _make("pairs_time", "Per-pair solutions over time", caption, fig)
 
 
+def _model_rows(result: dict, s_lat, s_lon) -> list[tuple[str, str, str, str]]:
+    """The gravity-field model's deflection beside the measured one, and measured − model."""
+    mx, me = _num(result.get("model_xi_arcsec")), _num(result.get("model_eta_arcsec"))
+    name = result.get("model_name")
+    if mx is None or me is None:
+        return [("Gravity-field model", "—", "", "not available: pip install 'dzc[geoid]' (docs/geoid.md)"
+                 if "model_xi_arcsec" in result else "")]
+    rows = [(f"Model ξ, η ({name})", f"{mx:+.3f}″, {me:+.3f}″", "", "")]
+    xi, eta = _num(result.get("xi_arcsec")), _num(result.get("eta_arcsec"))
+    if xi is not None and eta is not None:
+        rows.append(("Measured − model ξ, η", f"{xi - mx:+.3f}″, {eta - me:+.3f}″", "",
+                     f"± {_fmt(s_lat)}″, ± {_fmt(s_lon)}″ (measurement only)"))
+    return rows
+
+
 def _fig_cycles(result: dict) -> ReportFigure | None:
     """The per-cycle solutions of a long occupation against time, with the trend line
     (result ``cycles`` and ``time_series``, docs/method.md "Long occupations")."""
@@ -1763,6 +1778,7 @@ def _summary_html(result: dict) -> str:
         ("Deflection η = (Λ − λ)·cos φ (east–west)", f"{_fmt(result.get('eta_arcsec'), '+.3f')}″", "",
          f"± {_fmt(s_lon)}″"),
     ]
+    rows += _model_rows(result, s_lat, s_lon)
     glat, glon = _num(result.get("geodetic_latitude_deg")), _num(result.get("geodetic_longitude_deg"))
     rows += [
         ("Geodetic latitude φ (GNSS, header)", _fmt(glat, ".8f", "°"), format_dms(glat), ""),

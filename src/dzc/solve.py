@@ -1281,7 +1281,7 @@ def _session_result(part: _Part, plates, pairs: list[PairSolution], mean, check,
     if dropped:
         warnings.append(f"frames dropped: {'; '.join(dropped)}")
     data = {**_result_head(part, [works[k].info.t_mid for k in ok_frames]),
-            **_position(mean, unc, site, xi, eta),
+            **_position(mean, unc, site, xi, eta), **model_values(site),
             "pairs_used": mean.n_used, "frames_used": len(ok_frames),
             "frames_dropped": len(works) - len(ok_frames) + len(part.session.skipped),
             "frames_skipped": [{"file": Path(f).name, "reason": why} for f, why in part.session.skipped],
@@ -1289,6 +1289,19 @@ def _session_result(part: _Part, plates, pairs: list[PairSolution], mean, check,
             "pairs": [p.to_dict() for p in pairs], "cycles": cycles, "time_series": series, "frames": frames_out,
             **_provenance(part, eop_info), "timing_s": _timing(works, timing)}
     return SessionResult(data=data, works=works, plates=plates, defect_map=part.defects, pairs=pairs)
+
+
+def model_values(site) -> dict:
+    """The gravity-field model's deflection at the station (``model_xi_arcsec``,
+    ``model_eta_arcsec``, ``model_name``; docs/geoid.md): EGM2008 when the optional extra
+    ``dzc[geoid]`` is installed, else None (the report says how to get it)."""
+    from .geoid import GeoidUnavailable, model_deflection
+
+    try:
+        m = model_deflection(site[0], site[1], site[2])
+    except GeoidUnavailable:
+        return {"model_xi_arcsec": None, "model_eta_arcsec": None, "model_name": None}
+    return {k: m[k] for k in ("model_xi_arcsec", "model_eta_arcsec", "model_name")}
 
 
 def _night_series(cycles: list[dict], unc, warnings: list[str]) -> dict | None:
