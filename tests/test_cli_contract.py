@@ -88,6 +88,12 @@ BAD = {
               (["nope"], "nope")],
     "report": [(["nope.json"], "nope.json"), (["result.json", "-o", "result.json"], "inputs"),
                (["result.json", "-o", "sess/frame_000.fits"], "frame suffix"), (["result.json"], "result")],
+    "profile": [(["nope.csv", "--out", "p.csv"], "nope.csv"), (["stars.csv", "--out", "stars.csv"], "inputs"),
+                (["stars.csv", "--out", "p.csv"], "missing column"), (["stars.csv", "--out", "sess/frame_000.fits"], "frame suffix"),
+                (["stars.csv"], "--out")],
+    "combine": [(["nope.json", "--out", "s.json"], "nope.json"), (["result.json", "--out", "result.json"], "inputs"),
+                (["result.json", "--out", "s.json"], "result"), (["result.json", "--out", "sess/frame_000.fits"], "frame suffix"),
+                (["result.json"], "--out")],
     "watch": [(["nope", "--idle", "0.1"], "nope"), (["sess", "--out", "sess/frame_000.fits", "--idle", "0.1"], "frame suffix"),
               (["sess", "--idle", "-1"], "idle")],
     "demo": [(["--out", "ro"], "ro"), (["--out", "sess"], "sess"), (["--preset", "nope"], "preset")],
@@ -95,7 +101,8 @@ BAD = {
               (["sess", "--db", "ro/s.db"], "ro"), (["sess", "--db", "sess"], "inputs")],
     "db": [([], "action"), (["export", "--db", "s.db", "--format", "csv", "-o", "sess/frame_000.fits"], "frame suffix"),
            (["show", "--db", "nope.db"], "nope.db"), (["export", "--db", "nope.db", "--format", "csv"], "nope.db"),
-           (["export", "--db", "nope.db", "--format", "xml"], "format")],
+           (["export", "--db", "nope.db", "--format", "xml"], "format"), (["stations", "--db", "nope.db"], "nope.db"),
+           (["export", "--db", "nope.db", "--format", "csv", "--what", "planets"], "what")],
 }
 
 

@@ -32,6 +32,8 @@ COMMANDS = [
     "fill",
     "study",
     "report",
+    "combine",
+    "profile",
     "watch",
     "demo",
     "batch",
