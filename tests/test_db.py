@@ -395,8 +395,8 @@ def _v1_db(path):
 def test_migrate_schema_1_in_place(tmp_path, capsys):
     f = _v1_db(tmp_path / "old.sqlite")
     with StationDB(f, create=False) as db:
-        assert db.schema_version == SCHEMA_VERSION == 3
-        assert [tuple(r) for r in db.conn.execute("SELECT version FROM schema_version")] == [(3,)]
+        assert db.schema_version == SCHEMA_VERSION == 4
+        assert [tuple(r) for r in db.conn.execute("SELECT version FROM schema_version")] == [(4,)]
         assert db.leases(live=False) == []  # the table of schema 3 is there too
         cols = {r[1] for r in db.conn.execute("PRAGMA table_info(sessions)")}
         assert {"pairs_used", "pairs_total", "frames_total", "frames_dropped", "warnings", "n_warnings",
@@ -412,7 +412,7 @@ def test_migrate_schema_1_in_place(tmp_path, capsys):
         db.record_session(rec(path="/s/new", res=weak_result()))  # writes with the new schema
         assert db.conn.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
     with StationDB(f, create=False) as db:  # opening again changes nothing
-        assert db.schema_version == 3 and len(db.sessions()) == 4
+        assert db.schema_version == SCHEMA_VERSION and len(db.sessions()) == 4
         assert {r["path"]: r["n_warnings"] for r in db.sessions()}["/s/new"] == 3
     assert main(["db", "show", "--db", str(_v1_db(tmp_path / "old2.sqlite")), "--warnings"]) == 0
     out = capsys.readouterr().out
@@ -425,7 +425,7 @@ def test_migration_failure_is_a_dzc_error(tmp_path):
     con.execute("CREATE TRIGGER no_updates BEFORE UPDATE ON sessions BEGIN SELECT RAISE(ABORT, 'read only'); END")
     con.commit()
     con.close()
-    with pytest.raises(DzcError, match=r"old.sqlite: cannot upgrade the station database from schema version 1 to 3 \(read only\)"):
+    with pytest.raises(DzcError, match=rf"old.sqlite: cannot upgrade the station database from schema version 1 to {SCHEMA_VERSION} \(read only\)"):
         StationDB(f, create=False)
     con = sqlite3.connect(f)  # rolled back: still schema 1, no half-added columns
     assert con.execute("SELECT version FROM schema_version").fetchone()[0] == 1
@@ -473,12 +473,12 @@ def _v2_db(path):
 def test_migrate_schema_2_adds_the_leases_table(tmp_path):
     f = _v2_db(tmp_path / "v2.sqlite")
     with StationDB(f, create=False) as db:
-        assert db.schema_version == SCHEMA_VERSION == 3
+        assert db.schema_version == SCHEMA_VERSION == 4
         assert [r["path"] for r in db.sessions()] == ["/s/a"]  # nothing else changes
         assert db.claim_session("/s/b", "h1", "stat:1", "run-1") == ("claimed", None)
         assert db.conn.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
     con = sqlite3.connect(f)
-    assert con.execute("SELECT version FROM schema_version").fetchone()[0] == 3
+    assert con.execute("SELECT version FROM schema_version").fetchone()[0] == 4
     cols = [r[1] for r in con.execute("PRAGMA table_info(leases)")]
     assert cols == ["path", "settings_hash", "owner", "claimed_utc", "expires_utc"]
     con.close()
@@ -578,3 +578,23 @@ def test_skipped_frames_count_as_dropped():
          "frames_skipped": [{"file": "f4.fits", "reason": "empty file (0 bytes)"}]}
     q = result_quality(r)
     assert (q["frames_total"], q["frames_dropped"]) == (4, 2)
+
+
+def test_migrate_to_schema_4_fills_the_model_columns(tmp_path):
+    """A schema-3 file gains model_xi/eta_arcsec and model_name, filled from the stored results."""
+    f = tmp_path / "v3.sqlite"
+    with StationDB(f) as db:
+        r = result()
+        r.update(model_xi_arcsec=6.6, model_eta_arcsec=1.1, model_name="EGM2008")
+        db.record_session(SessionRecord(path="/s/m", station="A", status="ok", inputs_checksum="x",
+                                        checksum_method="stat", settings_hash="h", settings={}, result=r))
+    con = sqlite3.connect(f)
+    for col in ("model_xi_arcsec", "model_eta_arcsec", "model_name"):
+        con.execute(f"ALTER TABLE sessions DROP COLUMN {col}")
+    con.execute("UPDATE schema_version SET version = 3")
+    con.commit()
+    con.close()
+    with StationDB(f, create=False) as db:
+        row = db.sessions()[0]
+        assert db.schema_version == 4
+        assert (row["model_xi_arcsec"], row["model_eta_arcsec"], row["model_name"]) == (6.6, 1.1, "EGM2008")

@@ -18,6 +18,8 @@ Tables (schema version :data:`SCHEMA_VERSION`, see ``docs/batch.md``):
     (the result's warnings as a JSON list of strings); see :func:`result_quality`.
 ``pairs``, ``frames``
     the per-pair and per-frame lines of the result, referring to their session (deleted with it).
+``sessions`` columns since schema version 4: ``model_xi_arcsec``, ``model_eta_arcsec``,
+``model_name`` (the gravity-field model at the station, docs/geoid.md; NULL without it).
 ``leases`` (since schema version 3)
     one row per (session folder, settings hash) that a ``dzc batch`` run is solving now: the
     run (``owner``, ``host:pid:random``), when it claimed it and when the claim expires unless
@@ -56,7 +58,7 @@ from .geometry import wrap_deg
 log = logging.getLogger("dzc")
 
 #: version of the schema written by this module; a file with a newer version is refused
-SCHEMA_VERSION = 3
+SCHEMA_VERSION = 4
 
 #: seconds a batch run's claim (lease) on a session lasts unless renewed (dzc.batch renews it
 #: every LEASE_S / 5 while the run is alive); an expired claim may be taken over by another run
@@ -71,6 +73,17 @@ _V2_COLUMNS = [
     ("frames_total", "INTEGER"), ("frames_dropped", "INTEGER"), ("n_warnings", "INTEGER"),
     ("warnings", "TEXT"),
 ]
+
+#: the columns added in schema version 4: the gravity-field model's deflection at the station
+#: (the result's model_xi_arcsec, model_eta_arcsec, model_name; docs/geoid.md)
+_V4_COLUMNS = [("model_xi_arcsec", "REAL"), ("model_eta_arcsec", "REAL"), ("model_name", "TEXT")]
+
+
+def _model_params(result: dict | None) -> tuple:
+    r = result if isinstance(result, dict) else {}
+    name = r.get("model_name")
+    return _num(r.get("model_xi_arcsec")), _num(r.get("model_eta_arcsec")), (str(name) if name is not None else None)
+
 
 #: the table of schema version 3: which batch run is solving which session, until when
 _LEASES_TABLE = """
@@ -132,6 +145,9 @@ CREATE TABLE IF NOT EXISTS sessions (
     frames_dropped INTEGER,
     n_warnings INTEGER,
     warnings TEXT,
+    model_xi_arcsec REAL,
+    model_eta_arcsec REAL,
+    model_name TEXT,
     UNIQUE (path, settings_hash)
 );
 CREATE INDEX IF NOT EXISTS sessions_station ON sessions(station_id);
@@ -178,7 +194,7 @@ EXPORT_COLUMNS = [
     "software_version", "catalog", "plate_model", "inputs_checksum", "checksum_method",
     "settings_hash", "started_utc", "finished_utc", "duration_s", "worker", "error",
     "sigma_arcsec", "pairs_used", "pairs_total", "frames_total", "frames_dropped",
-    "n_warnings", "warnings",
+    "n_warnings", "warnings", "model_xi_arcsec", "model_eta_arcsec", "model_name",
 ]
 
 #: separator of the warnings in one CSV cell
@@ -404,12 +420,30 @@ class StationDB:
                         c.execute(f"UPDATE sessions SET {sets} WHERE id = ?", (*_quality_params(res), sid))
                 if version < 3:
                     c.execute(_LEASES_TABLE)
+                if version < 4:
+                    self._add_columns(_V4_COLUMNS, _model_params)
                 if version < SCHEMA_VERSION:
                     c.execute("UPDATE schema_version SET version = ?", (SCHEMA_VERSION,))
         except sqlite3.Error as exc:
             raise DzcError(f"cannot upgrade the station database from schema version {old} to "
                            f"{SCHEMA_VERSION} ({exc})", path=self.path) from None
         self.schema_version = SCHEMA_VERSION
+
+    def _add_columns(self, columns, params) -> None:
+        """ALTER TABLE sessions ADD the ``columns`` missing, filled from each stored result."""
+        c = self.conn
+        have = {r[1] for r in c.execute("PRAGMA table_info(sessions)")}
+        for name, sql_type in columns:
+            if name not in have:
+                c.execute(f"ALTER TABLE sessions ADD COLUMN {name} {sql_type}")
+        sets = ", ".join(f"{name} = ?" for name, _ in columns)
+        for (sid,) in c.execute("SELECT id FROM sessions WHERE result_json IS NOT NULL ORDER BY id").fetchall():
+            text = c.execute("SELECT result_json FROM sessions WHERE id = ?", (sid,)).fetchone()[0]
+            try:
+                res = json.loads(text)
+            except (TypeError, ValueError):
+                continue  # unreadable: the new columns stay NULL
+            c.execute(f"UPDATE sessions SET {sets} WHERE id = ?", (*params(res), sid))
 
     def close(self) -> None:
         self.conn.close()
@@ -536,8 +570,8 @@ class StationDB:
             "sigma_longitude_arcsec, geodetic_latitude_deg, geodetic_longitude_deg, geodetic_height_m, "
             "xi_arcsec, eta_arcsec, n_frames, n_pairs_used, software_version, catalog, plate_model, "
             "inputs_checksum, checksum_method, settings_hash, settings_json, started_utc, finished_utc, "
-            "duration_s, worker, result_json, " + ", ".join(name for name, _ in _V2_COLUMNS)
-            + ") VALUES (" + ",".join("?" * (28 + len(_V2_COLUMNS))) + ")",
+            "duration_s, worker, result_json, " + ", ".join(name for name, _ in _V2_COLUMNS + _V4_COLUMNS)
+            + ") VALUES (" + ",".join("?" * (28 + len(_V2_COLUMNS) + len(_V4_COLUMNS))) + ")",
             (
                 rec.path, station_id, r.get("epoch_utc"), rec.status, rec.error,
                 _num(r.get("astronomical_latitude_deg")), _num(r.get("astronomical_longitude_deg")),
@@ -553,7 +587,7 @@ class StationDB:
                 json.dumps(settings, sort_keys=True),
                 rec.started_utc, rec.finished_utc, _num(rec.duration_s), rec.worker,
                 None if res is None else json.dumps(strict_json(res), allow_nan=False),
-                *_quality_params(res),
+                *_quality_params(res), *_model_params(res),
             ),
         )
         sid = cur.lastrowid
