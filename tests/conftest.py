@@ -39,6 +39,18 @@ def pytest_configure(config):
     build_default_store()
 
 
+#: the test files that take longest (minutes on 2 cores), started first so that the two xdist
+#: workers (``--dist loadfile``: a file stays on one worker) share them instead of one worker
+#: finishing the longest file alone at the end
+SLOW_FILES = ("test_statistics.py", "test_calibrate.py", "test_honest.py", "test_claims.py", "test_defects.py",
+              "test_batch.py", "test_report.py", "test_station_db.py", "test_solve.py", "test_extract.py")
+
+
+def pytest_collection_modifyitems(session, config, items):
+    rank = {name: k for k, name in enumerate(SLOW_FILES)}
+    items.sort(key=lambda it: rank.get(Path(str(it.fspath)).name, len(SLOW_FILES)))
+
+
 def pytest_unconfigure(config):
     root = getattr(config, "_dzc_private_root", None)
     if root is not None:
