@@ -284,7 +284,7 @@ def _plumb_lines(D: _TiltData, x, cov) -> dict:
     return out
 
 
-def session_zero_offsets(pairs: list[PairObs], block: dict) -> dict:
+def session_zero_offsets(pairs: list[PairObs]) -> dict:
     """Each session's tiltmeter zero offset (the mean half sum of its pairs' readings, in the
     meter's axes; the tilt's share C·S·t removed, S = (B_i + B_j)/2 ≈ 0)."""
     D = _tilt_data(pairs)
@@ -542,7 +542,7 @@ def calibrate_sessions(sessions: list[SessionObs], *, reference_deflection: tupl
     tilt, tilt_diag, plumb = fit_tiltmeter(pairs)
     if not tilt["determined"]:
         plumb = {}
-    zeros = session_zero_offsets(pairs, tilt)
+    zeros = session_zero_offsets(pairs)
     encoder, enc_diag = fit_encoder(frames, pairs)
     axis, axis_diag = fit_axis_pixel(pairs)
     camera, cam_diag, undetermined = fit_camera(sessions, base_model)

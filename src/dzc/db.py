@@ -404,20 +404,7 @@ class StationDB:
             with self._transaction():
                 version = int(c.execute("SELECT version FROM schema_version").fetchone()[0])
                 if version < 2:
-                    have = {r[1] for r in c.execute("PRAGMA table_info(sessions)")}
-                    for name, sql_type in _V2_COLUMNS:
-                        if name not in have:
-                            c.execute(f"ALTER TABLE sessions ADD COLUMN {name} {sql_type}")
-                    ids = [r[0] for r in c.execute(
-                        "SELECT id FROM sessions WHERE result_json IS NOT NULL ORDER BY id")]
-                    sets = ", ".join(f"{name} = ?" for name, _ in _V2_COLUMNS)
-                    for sid in ids:  # one at a time: a result JSON can be a megabyte
-                        text = c.execute("SELECT result_json FROM sessions WHERE id = ?", (sid,)).fetchone()[0]
-                        try:
-                            res = json.loads(text)
-                        except (TypeError, ValueError):
-                            continue  # unreadable: the new columns stay NULL
-                        c.execute(f"UPDATE sessions SET {sets} WHERE id = ?", (*_quality_params(res), sid))
+                    self._add_columns(_V2_COLUMNS, _quality_params)
                 if version < 3:
                     c.execute(_LEASES_TABLE)
                 if version < 4:
@@ -437,7 +424,8 @@ class StationDB:
             if name not in have:
                 c.execute(f"ALTER TABLE sessions ADD COLUMN {name} {sql_type}")
         sets = ", ".join(f"{name} = ?" for name, _ in columns)
-        for (sid,) in c.execute("SELECT id FROM sessions WHERE result_json IS NOT NULL ORDER BY id").fetchall():
+        ids = [r[0] for r in c.execute("SELECT id FROM sessions WHERE result_json IS NOT NULL ORDER BY id")]
+        for sid in ids:  # one at a time: a result JSON can be a megabyte
             text = c.execute("SELECT result_json FROM sessions WHERE id = ?", (sid,)).fetchone()[0]
             try:
                 res = json.loads(text)

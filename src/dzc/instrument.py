@@ -114,22 +114,20 @@ class Instrument:
                 "applied": self.applied, "changes": self.changes()}
 
 
-def file_sha256(path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
 def read_instrument_doc(path) -> dict:
     """The JSON of an instrument file, checked for its format; :class:`DzcError` (one line
     naming the file) otherwise."""
+    return _read_doc(path)[0]
+
+
+def _read_doc(path) -> tuple[dict, str]:
+    """:func:`read_instrument_doc` and the sha256 of the same bytes (read once)."""
     path = Path(path)
     if not path.is_file():
         raise DzcError("instrument file: no such file", path)
     try:
-        doc = json.loads(path.read_text(encoding="utf-8"))
+        raw = path.read_bytes()
+        doc = json.loads(raw.decode("utf-8"))
     except (OSError, UnicodeDecodeError, ValueError) as exc:
         raise DzcError(f"instrument file: not JSON ({str(exc).splitlines()[0]})", path) from None
     if not isinstance(doc, dict) or doc.get("format") != FORMAT:
@@ -137,7 +135,7 @@ def read_instrument_doc(path) -> dict:
     v = doc.get("format_version")
     if not isinstance(v, int) or v > FORMAT_VERSION or v < 1:
         raise DzcError(f"instrument file format_version {v!r}: this dzc reads up to {FORMAT_VERSION}", path)
-    return doc
+    return doc, hashlib.sha256(raw).hexdigest()
 
 
 def _block(doc: dict, name: str) -> dict | None:
@@ -153,8 +151,8 @@ def load_instrument(path) -> Instrument:
     """Read ``instrument.json`` (docs/calibration.md); a determined block with bad values is
     refused in one line naming the file and the block."""
     path = Path(path)
-    doc = read_instrument_doc(path)
-    ins = Instrument(path=path, sha256=file_sha256(path), doc=doc)
+    doc, sha256 = _read_doc(path)
+    ins = Instrument(path=path, sha256=sha256, doc=doc)
     if (t := _block(doc, "tiltmeter")) is not None:
         C = np.asarray(t.get("matrix"), dtype=float) if t.get("matrix") is not None else None
         if C is None or C.shape != (2, 2) or not np.all(np.isfinite(C)) or abs(np.linalg.det(C)) < 0.25:

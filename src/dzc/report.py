@@ -58,6 +58,7 @@ import numpy as np
 from ._io import atomic_write_bytes
 from .errors import DzcError, ReportError
 from .geometry import east_arc_arcsec
+from .instrument import FORMAT as INSTRUMENT_FORMAT, FORMAT_VERSION as INSTRUMENT_FORMAT_VERSION
 
 __all__ = [
     "ReportError",
@@ -1168,10 +1169,6 @@ def build_figures(result: dict, *, study: Any = None) -> tuple[list[ReportFigure
 # ------------------------------------------------------------------------------------------
 # the instrument calibration (dzc calibrate, docs/calibration.md)
 # ------------------------------------------------------------------------------------------
-
-#: the "format" of an instrument.json, and the newest "format_version" this report reads
-INSTRUMENT_FORMAT = "dzc-instrument"
-INSTRUMENT_FORMAT_VERSION = 1
 
 #: the blocks of an instrument calibration, in the order of the report, with their titles
 _CALIB_BLOCKS = (("tiltmeter", "Tiltmeter"), ("camera", "Camera model"), ("encoder", "Rotation encoder"),
