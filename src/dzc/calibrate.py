@@ -546,7 +546,7 @@ def calibrate_sessions(sessions: list[SessionObs], *, reference_deflection: tupl
     encoder, enc_diag = fit_encoder(frames, pairs)
     axis, axis_diag = fit_axis_pixel(pairs)
     camera, cam_diag, undetermined = fit_camera(sessions, base_model)
-    undetermined = [{"what": n, "why": b["reason"]} for n, b in (("tiltmeter", tilt), ("camera", camera), ("encoder", encoder),
+    undetermined = [{"what": n, "why": b["reason"].removeprefix("not determined: ")} for n, b in (("tiltmeter", tilt), ("camera", camera), ("encoder", encoder),
                                                                   ("axis_pixel", axis)) if not b.get("determined")] + \
         [u for u in undetermined if u.get("what") != "camera"]
     ref = reference_block(reference_deflection, sessions, plumb) if reference_deflection is not None else None
