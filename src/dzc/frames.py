@@ -20,8 +20,6 @@ from pathlib import Path
 from typing import Sequence
 
 import numpy as np
-from astropy.io import fits
-from astropy.time import Time
 
 from ._io import list_frame_files
 from .geometry import pixel_angle_rad, wrap_deg
@@ -349,6 +347,8 @@ _ISO_FORM = "YYYY-MM-DDThh:mm:ss[.sss]"
 
 
 def _time(header, key, path) -> Time:
+    from astropy.time import Time
+
     val = header[key]
     if not isinstance(val, str) or not val.strip():
         raise FrameError(f"header keyword {key} = {val!r} is not an ISO 8601 date-time string ({_ISO_FORM})", path)
@@ -425,6 +425,8 @@ def normalize_lon_deg(lon_deg):
 def image_hdu_index(hdul, path) -> int:
     """Index of the HDU that holds the image: the primary HDU, else the first image extension
     with data; FrameError naming ``path`` when there is none."""
+    from astropy.io import fits
+
     # the primary HDU first, without touching the HDUs after it (a damaged tail must not stop a
     # frame whose image is in the primary HDU)
     if hdul[0].header.get("NAXIS", 0) > 0:
@@ -503,6 +505,8 @@ class _Opened:
         self._fh = self._hdul = None
 
     def __enter__(self):
+        from astropy.io import fits
+
         path = self.path
         if not path.exists():
             raise FrameError("file not found", path)
@@ -569,6 +573,8 @@ def _check_bitpix(bitpix, path) -> None:
 def _check_pixels(hdu, path, size: int | None) -> None:
     """Refuse an image HDU whose pixel type is not a FITS one or whose data the file does not
     hold in full (a truncated file; ``size`` None: a compressed file, not checked)."""
+    from astropy.io import fits
+
     hdr = hdu.header
     bitpix = hdr.get("BITPIX")
     _check_bitpix(bitpix, path)
@@ -694,6 +700,8 @@ def read_frame_data(path, info: FrameInfo | None = None) -> np.ndarray:
 
 
 def _pixels(hdul, info: FrameInfo | None, path, size: int | None) -> np.ndarray:
+    from astropy.io import fits
+
     idx = info.hdu_index if info is not None else image_hdu_index(hdul, path)
     hdu = hdul[idx]
     _check_pixels(hdu, path, size)
@@ -757,6 +765,9 @@ def make_header(
     extra: dict | None = None,
 ) -> fits.Header:
     """A header that follows the frame contract (NAXIS keywords are added by astropy)."""
+    from astropy.io import fits
+    from astropy.time import Time
+
     h = fits.Header()
     t = date_obs if isinstance(date_obs, Time) else Time(date_obs, scale="utc")
     h["DATE-OBS"] = (t.utc.isot, "UTC start of exposure")
@@ -788,6 +799,8 @@ def write_frame(path, data: np.ndarray, header: fits.Header, *, overwrite: bool 
     """Write a frame atomically (temporary file in the same folder, then rename).
 
     ``uint16`` data are stored as BITPIX 16 with BZERO 32768 (the FITS convention)."""
+    from astropy.io import fits
+
     from ._io import atomic_path
 
     path = Path(path)

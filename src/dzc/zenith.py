@@ -21,7 +21,6 @@ from dataclasses import dataclass, field
 from typing import Callable, Sequence
 
 import numpy as np
-from scipy import stats
 
 from .geometry import ARCSEC_PER_RAD, east_arc_arcsec, gnomonic, lonlat_deg, tangent_basis, unit, wrap_deg
 
@@ -150,7 +149,9 @@ def student_factor(dof: float) -> float:
     ``scatter_sigma`` and the joint adjustment's σ; the session's σ is :func:`honest_factor`'s)."""
     if dof <= 0:
         return float("inf")
-    return float(stats.t.ppf(1 - 0.0027 / 2, dof) / 3.0)
+    from scipy.special import stdtrit   # t quantile (scipy.stats costs 0.4 s to import)
+
+    return float(stdtrit(dof, 1 - 0.0027 / 2) / 3.0)
 
 
 #: the two-sided level at which the Student-t and the normal quantiles are matched in
@@ -167,7 +168,9 @@ def honest_factor(dof: float) -> float:
     if dof <= 0:
         return float("inf")
     q = 0.5 + HONEST_LEVEL / 2.0
-    return float(stats.t.ppf(q, dof) / stats.norm.ppf(q))
+    from scipy.special import ndtri, stdtrit
+
+    return float(stdtrit(dof, q) / ndtri(q))
 
 
 def session_mean(lat_deg: Sequence[float], lon_deg: Sequence[float], *, outlier_alpha: float = 0.01,
@@ -188,6 +191,8 @@ def session_mean(lat_deg: Sequence[float], lon_deg: Sequence[float], *, outlier_
 
     The mean of the kept pairs has σ = s/√k · t(2(k−1))/3, where s² is the pooled variance and
     the Student-t factor makes |error| > 3σ happen 0.27 % of the time (:func:`student_factor`)."""
+    from scipy.special import fdtrc
+
     lat = np.asarray(lat_deg, float)
     lon = np.asarray(lon_deg, float)
     n = lat.size
@@ -207,7 +212,7 @@ def session_mean(lat_deg: Sequence[float], lon_deg: Sequence[float], *, outlier_
             mx, my = x[o].mean(), y[o].mean()
             s2 = max((np.sum((x[o] - mx) ** 2) + np.sum((y[o] - my) ** 2)) / (2 * (k - 2)), floor_arcsec ** 2, 1e-12)
             F = ((x[i] - mx) ** 2 + (y[i] - my) ** 2) / (2 * s2 * (1 + 1 / (k - 1)))
-            p = float(stats.f.sf(F, 2, 2 * (k - 2)))
+            p = float(fdtrc(2, 2 * (k - 2), F))   # F(2, 2(k-2)) survival
             if p < best_p:
                 best_p, worst = p, i
         if best_p >= outlier_alpha / k:
@@ -443,6 +448,8 @@ def honest_sigma(between_arcsec: np.ndarray, within_arcsec: np.ndarray | None, f
     plate solutions' common error (``plate_common_factor`` × the pairs' rms formal σ), the model
     floor and the ``systematic_arcsec`` terms (e.g. an assumed level without tiltmeter
     readings)."""
+    from scipy.special import fdtr
+
     B = np.atleast_2d(np.asarray(between_arcsec, float))
     n = B.shape[0]
     F = np.atleast_2d(np.asarray(formal_arcsec, float))
@@ -463,7 +470,7 @@ def honest_sigma(between_arcsec: np.ndarray, within_arcsec: np.ndarray | None, f
     pooled = False
     if min(dof) >= POOL_MIN_DOF and min(ss) > 0:
         ratio = (ss[0] / dof[0]) / (ss[1] / dof[1])
-        cdf = float(stats.f.cdf(ratio, dof[0], dof[1]))
+        cdf = float(fdtr(dof[0], dof[1], ratio))   # F(dof0, dof1) cdf
         p_aniso = 2.0 * min(cdf, 1.0 - cdf)
         pooled = p_aniso >= anisotropy_alpha
     if pooled:
@@ -560,7 +567,9 @@ def check_tilt_readings(tilts_arcsec: Sequence[tuple[float, float]], gain: float
                          "instrument turns: the tiltmeter is stuck or not read")
     if gain is None or sigma_gain is None or sigma_gain > 0.5 or dof < 1:
         return TiltCheck(gain, sigma_gain, True, "the readings vary too little to check them against the astrometric axis")
-    crit = float(stats.t.ppf(1.0 - TILT_CHECK_ALPHA / 2.0, dof))
+    from scipy.special import stdtrit
+
+    crit = float(stdtrit(dof, 1.0 - TILT_CHECK_ALPHA / 2.0))
     if abs(gain - 1.0) > max(crit * sigma_gain, 0.35):
         varies = len(t) >= 2 and (np.ptp(t[:, 0]) > 1.0 or np.ptp(t[:, 1]) > 1.0)
         hint = " (reversed sign?)" if gain < 0 else (" (stuck or not read?)" if abs(gain) < 0.35 and not varies

@@ -6,7 +6,6 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 
 from ..errors import DzcError, FrameError
 
@@ -87,6 +86,8 @@ def _write_csv(stars, out, path_label, info: dict) -> None:
 
 
 def run(args) -> int:
+    import numpy as np
+
     from ..extract import FLAG_BLENDED, FLAG_EDGE, FLAG_SATURATED, FLAG_SUSPECT, extract
 
     from .._io import check_output

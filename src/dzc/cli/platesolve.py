@@ -9,14 +9,24 @@ from __future__ import annotations
 import logging
 
 from .._io import print_json
-from ..platesolve import (DEFAULT_EPOCH_JYEAR, PLATE_MODELS, check_wcs_output, frame_epoch_jyear,
-                          plate_scale_rad_per_px, platesolve, write_wcs_frame)
 
 #: the library's names stay importable from here (``from dzc.cli.platesolve import platesolve``)
 __all__ = ["register", "run", "summary_text", "platesolve", "frame_epoch_jyear", "plate_scale_rad_per_px",
            "write_wcs_frame", "DEFAULT_EPOCH_JYEAR", "PLATE_MODELS"]
 
 log = logging.getLogger("dzc.platesolve")
+
+#: the ``--plate-model`` choices (= dzc.platesolve.PLATE_MODELS; here so that ``dzc --help`` need not
+#: import the library; tests/test_startup.py checks that the two agree)
+PLATE_MODEL_CHOICES = ("auto", "similarity", "affine", "affine+radial")
+
+
+def __getattr__(name):   # the library's names, imported when first used (PEP 562)
+    if name in __all__ and name not in ("register", "run", "summary_text"):
+        from .. import platesolve as _lib
+
+        return getattr(_lib, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def register(sub) -> None:
@@ -35,7 +45,7 @@ def register(sub) -> None:
     p.add_argument("--max-offset-deg", type=float, metavar="D",
                    help="how far the true centre may be from --ra/--dec (default max(2, half the field))")
     p.add_argument("--catalog", metavar="PATH", help="catalogue store (default: the embedded dzc store)")
-    p.add_argument("--plate-model", choices=PLATE_MODELS, default="auto",
+    p.add_argument("--plate-model", choices=PLATE_MODEL_CHOICES, default="auto",
                    help="plate model (default auto: affine+radial with >= 20 stars, else affine)")
     p.add_argument("--epoch-jyear", type=float, metavar="YEAR",
                    help="epoch of the catalogue positions (Julian year); default from DATE-OBS (+EXPTIME/2)")
@@ -46,6 +56,8 @@ def register(sub) -> None:
 
 def run(args) -> int:
     """Solve the frame; print the result (a table, or JSON with ``--json``); write ``--write-wcs``."""
+    from ..platesolve import check_wcs_output, platesolve, write_wcs_frame
+
     if args.write_wcs:  # fail before the work, not after it
         check_wcs_output(args.write_wcs, args.frame, args.catalog)
     result, plate, header, data = platesolve(

@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import sys
 
-import numpy as np
 
 from .._io import print_json
 from ..errors import DzcError, SolveError
@@ -44,6 +43,8 @@ def register(subparsers) -> None:
 
 
 def run(args) -> int:
+    import numpy as np
+
     from ..fill import common_star_indices, default_center, read_star_csv
     from ..trajectory import fit_trajectory
 
