@@ -187,6 +187,25 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes, *, mkdir: bool = Fa
 # --------------------------------------------------------------------------------------------
 # strict JSON: the one way dzc writes JSON (result.json, truth.json, watch's status, exports)
 # --------------------------------------------------------------------------------------------
+_PLAIN_SCALARS = frozenset((str, int, bool, type(None)))
+
+
+def _plain_list(seq) -> list | None:
+    """``seq`` as a list when it holds only plain Python scalars (a column of numbers: no
+    recursion, ~20 times faster), non-finite floats → None; None when it holds anything else."""
+    finite = True
+    for v in seq:
+        t = type(v)
+        if t is float:
+            if finite and not math.isfinite(v):
+                finite = False
+        elif t not in _PLAIN_SCALARS:
+            return None
+    if finite:
+        return list(seq)
+    return [None if type(v) is float and not math.isfinite(v) else v for v in seq]
+
+
 def strict_json(obj: Any) -> Any:
     """``obj`` made strict JSON, recursively: NaN/±inf → None, numpy scalars and arrays → Python
     numbers and lists, tuples → lists, paths → strings, dictionary keys → strings."""
@@ -195,8 +214,15 @@ def strict_json(obj: Any) -> Any:
     if isinstance(obj, dict):
         return {str(k): strict_json(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
-        return [strict_json(v) for v in obj]
+        plain = _plain_list(obj)
+        return plain if plain is not None else [strict_json(v) for v in obj]
     if isinstance(obj, np.ndarray):
+        if obj.dtype.kind == "f" and obj.size:
+            finite = np.isfinite(obj)
+            if not finite.all():
+                o = obj.astype(object)
+                o[~finite] = None
+                return strict_json(o.tolist())
         return strict_json(obj.tolist())
     if isinstance(obj, (bool, np.bool_)):
         return bool(obj)
@@ -209,9 +235,39 @@ def strict_json(obj: Any) -> Any:
     return obj
 
 
+#: lists of scalars at least this long are written on one line by :func:`dumps_json` (columns of
+#: numbers; a line per value made result.json 6 MB and its writing 0.4 s slower)
+_ONE_LINE_MIN = 8
+
+
 def dumps_json(obj: Any, *, indent: int | None = 1) -> str:
-    """Strict JSON text of ``obj`` (:func:`strict_json`; UTF-8 kept as it is), ending in a newline."""
-    return json.dumps(strict_json(obj), indent=indent, ensure_ascii=False, allow_nan=False) + "\n"
+    """Strict JSON text of ``obj`` (:func:`strict_json`; UTF-8 kept as it is), ending in a newline.
+    With ``indent``, the structure is indented and each list of scalars with at least
+    ``_ONE_LINE_MIN`` values is one line."""
+    clean = strict_json(obj)
+    if indent is None:
+        return json.dumps(clean, ensure_ascii=False, allow_nan=False) + "\n"
+    import secrets
+
+    columns: list[str] = []
+    token = secrets.token_hex(8)   # placeholders no data string can match by chance
+
+    def mark(o):   # long scalar lists → placeholders "\0<token><k>\0"
+        if isinstance(o, dict):
+            return {k: mark(v) for k, v in o.items()}
+        if isinstance(o, list):
+            if len(o) >= _ONE_LINE_MIN and _plain_list(o) is not None:
+                columns.append(json.dumps(o, ensure_ascii=False, allow_nan=False))
+                return f"\0{token}{len(columns) - 1}\0"
+            return [mark(v) for v in o]
+        return o
+
+    text = json.dumps(mark(clean), indent=indent, ensure_ascii=False, allow_nan=False)
+    if columns:
+        import re
+
+        text = re.sub(r'"\\u0000' + token + r'(\d+)\\u0000"', lambda m: columns[int(m.group(1))], text)
+    return text + "\n"
 
 
 def print_json(obj: Any, file=None) -> None:
