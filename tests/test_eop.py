@@ -72,3 +72,28 @@ def test_bad_user_files(tmp_path):
         EarthOrientation(bad)
     with pytest.raises(EOPError, match="is a folder"):
         EarthOrientation(tmp_path)
+
+
+def test_a_parsed_table_is_cached_and_a_bad_cache_is_parsed_again(tmp_path, monkeypatch):
+    """The finals2000A text is parsed once (astropy.io.ascii, ~0.5-1 s) and its table kept in
+    $DZC_CACHE_DIR/eop; a later process loads the pickle, with the same values; a damaged cache
+    file is ignored."""
+    import dzc.eop as E
+    from astropy.utils import iers
+
+    monkeypatch.setenv("DZC_CACHE_DIR", str(tmp_path / "cache"))
+    monkeypatch.setattr(E, "_TABLES", {})
+    t = Time(["2021-06-01T00:00:00", "2024-03-01T12:00:00"], scale="utc")
+    first = EarthOrientation(iers.IERS_A_FILE).at(t)
+    cached = list((tmp_path / "cache" / "eop").glob("*.pickle"))
+    assert len(cached) == 1
+    monkeypatch.setattr(E, "_TABLES", {})
+    monkeypatch.setattr(iers.IERS_A, "open", classmethod(lambda cls, *a, **k: pytest.fail("parsed again")))
+    again = EarthOrientation(iers.IERS_A_FILE).at(t)
+    assert np.array_equal(first.dut1_s, again.dut1_s) and np.array_equal(first.xp_rad, again.xp_rad)
+    cached[0].write_bytes(b"not a pickle")
+    monkeypatch.undo()
+    monkeypatch.setenv("DZC_CACHE_DIR", str(tmp_path / "cache"))
+    monkeypatch.setattr(E, "_TABLES", {})
+    third = EarthOrientation(iers.IERS_A_FILE).at(t)
+    assert np.array_equal(first.yp_rad, third.yp_rad)

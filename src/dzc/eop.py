@@ -70,16 +70,70 @@ def _load(path: Path | None):
             if p.is_dir():
                 raise EOPError("is a folder, not an IERS finals2000A file", path=path)
             source = f"IERS finals2000A file {p.name}"
-        try:
-            table = iers.IERS_A.open(file)
-        except Exception as exc:  # astropy raises various errors for a malformed file
-            msg = " ".join(str(exc).split())[:160]
-            raise EOPError(f"not a readable IERS finals2000A file ({type(exc).__name__}: {msg})",
-                           path=file) from None
+        table = _cached_table(file)
+        if table is None:
+            try:
+                table = iers.IERS_A.open(file)
+            except Exception as exc:  # astropy raises various errors for a malformed file
+                msg = " ".join(str(exc).split())[:160]
+                raise EOPError(f"not a readable IERS finals2000A file ({type(exc).__name__}: {msg})",
+                               path=file) from None
+            _store_table(file, table)
         if len(table) == 0:
             raise EOPError("the IERS table has no rows with UT1-UTC", path=file)
         _TABLES[key] = (table, source)
         return table, source
+
+
+def _table_cache_file(file) -> Path | None:
+    """Where the parsed table of ``file`` is kept: ``$DZC_CACHE_DIR/eop/<name>-<hash>.pickle``,
+    the hash of the file's path, size and modification time and of astropy's version (parsing
+    the 3.4 MB finals2000A text with astropy.io.ascii costs ~0.5-1 s of every solve's start-up;
+    the pickle loads in ~10 ms)."""
+    import hashlib
+
+    import astropy
+
+    from .catalog import cache_dir
+
+    try:
+        st = Path(file).stat()
+    except OSError:
+        return None
+    key = f"{Path(file).resolve()}|{st.st_size}|{st.st_mtime_ns}|{astropy.__version__}"
+    return cache_dir() / "eop" / f"{Path(file).name}-{hashlib.sha1(key.encode()).hexdigest()[:16]}.pickle"
+
+
+def _cached_table(file):
+    """The cached parse of ``file`` (an astropy IERS_A table written by :func:`_store_table`), or
+    None when there is none or it cannot be read."""
+    import pickle
+
+    path = _table_cache_file(file)
+    if path is None or not path.is_file():
+        return None
+    try:
+        with open(path, "rb") as fh:
+            table = pickle.load(fh)   # dzc's own cache folder, written by _store_table
+    except Exception:   # a truncated or foreign file: parse the text again
+        return None
+    iers = _iers_quiet()
+    return table if isinstance(table, iers.IERS_A) and len(table) else None
+
+
+def _store_table(file, table) -> None:
+    import pickle
+
+    from ._io import atomic_open
+
+    path = _table_cache_file(file)
+    if path is None:
+        return
+    try:
+        with atomic_open(path, "wb", mkdir=True) as fh:
+            pickle.dump(table, fh, protocol=pickle.HIGHEST_PROTOCOL)
+    except (OSError, pickle.PicklingError):
+        pass   # no cache: the next process parses the file again
 
 
 class EarthOrientation:
