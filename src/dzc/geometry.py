@@ -83,10 +83,15 @@ def tangent_basis(center_dir) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     if not np.isfinite(n) or n == 0:
         raise SolveError(f"tangent direction {c.tolist()} is not a direction")
     c = c / n
-    e1 = np.cross([0.0, 0.0, 1.0], c)
-    ne = np.linalg.norm(e1)
-    e1 = np.array([0.0, 1.0, 0.0]) if ne < 1e-12 else e1 / ne
-    e2 = np.cross(c, e1)
+    # the cross products written out (np.cross costs ~30 µs a call; this is called ~1000 times a solve)
+    c0, c1, c2 = float(c[0]), float(c[1]), float(c[2])
+    ne = math.sqrt(c1 * c1 + c0 * c0)                      # |z × c|, z × c = (−c1, c0, 0)
+    if ne < 1e-12:
+        a0, a1, a2 = 0.0, 1.0, 0.0
+    else:
+        a0, a1, a2 = -c1 / ne, c0 / ne, 0.0
+    e1 = np.array([a0, a1, a2])
+    e2 = np.array([c1 * a2 - c2 * a1, c2 * a0 - c0 * a2, c0 * a1 - c1 * a0])   # c × e1
     return c, e1, e2
 
 
