@@ -369,13 +369,16 @@ def speed_section(args):
     print(f"\n== 3. speed: {W}x{H} uint16, {n} stars + 300 hot pixels + 100 cosmics, one core, array in memory")
     raw, t = make_frame(H, W, n, fwhm=3.0, kind="moffat", seed=3, n_hot=300, n_cosmic=100, fmin=300, fmax=3e6)
     extract(raw[:512, :512])  # JIT warm-up (cached)
-    times_d, times_s, times_s_conv = [], [], []
-    n_d = n_s = 0
+    times_d, times_s, times_s_conv, times_m = [], [], [], []
+    n_d = n_s = n_m = 0
     for _ in range(args.speed_repeats):
         t0 = time.perf_counter()
         s = extract(raw)
         times_d.append(time.perf_counter() - t0)
         n_d = s.size
+        t0 = time.perf_counter()
+        n_m = extract(raw, measure_max=600).size   # as a solve could call it (the brightest ~600 fitted)
+        times_m.append(time.perf_counter() - t0)
         if not args.no_sep:
             import sep
             t0 = time.perf_counter()
@@ -395,6 +398,7 @@ def speed_section(args):
     frame_f32 = raw.size * 4
     print(f"{'':<34}{'best s':>9}{'median s':>10}{'stars':>8}")
     print(f"{'dzc extract (uint16 in)':<34}{min(times_d):>9.3f}{np.median(times_d):>10.3f}{n_d:>8}")
+    print(f"{'dzc extract, measure_max=600':<34}{min(times_m):>9.3f}{np.median(times_m):>10.3f}{n_m:>8}")
     if times_s:
         print(f"{'SEP bkg+extract+winpos (f32 in)':<34}{min(times_s):>9.3f}{np.median(times_s):>10.3f}{n_s:>8}")
         print(f"{'SEP incl. uint16->f32':<34}{min(times_s_conv):>9.3f}{np.median(times_s_conv):>10.3f}")

@@ -10,7 +10,11 @@ Speed notes (measured on 4096 x 4096 frames): the steps are small ``@njit`` func
 per row, per cell or per candidate; a helper called per pixel gets whole arrays, never views made
 for the call (``S, row index`` rather than ``S[row]``), and the NamedTuples of arrays passed
 between the steps are unpacked into locals before the loops (a field read inside a hot loop
-costs as much as the loop).
+costs as much as the loop).  A loop over ``range(a, b)`` with a start of unknown sign does not
+vectorise (numba's negative-index wraparound on every access): the hot loops over parts of a row
+go through views indexed from 0 (``o = out[a:b]``, ``for i in range(b - a)``), and an int64 index
+converted to float64 per pixel does not vectorise either (no AVX2 instruction): such offsets are
+precomputed once per frame (:func:`_row_columns`).
 """
 from __future__ import annotations
 
@@ -344,9 +348,38 @@ def _grid_row(grid, j, t, out, o):
             out[o + i] = grid[j, i] * (1.0 - t) + grid[j + 1, i] * t
 
 
+class _RowColumns(NamedTuple):
+    """The column layout of :func:`_bkg_row` (the same for every row; :func:`_row_columns`)."""
+
+    dx: np.ndarray      # per column x: ``x - xcent[k]`` of its segment k (float64)
+    start: np.ndarray   # segment k covers the columns start[k] .. start[k + 1] - 1
+
+
 @njit(cache=True, nogil=True)
-def _bkg_row(grid, ycent, xcent, y, W, out):
-    """Bilinear interpolation (linear extrapolation beyond the outer centres) of one row."""
+def _row_columns(W, xcent):
+    """:class:`_RowColumns` of a row of W pixels between the cell-centre columns ``xcent``."""
+    nx = xcent.shape[0]
+    dx = np.zeros(W, np.float64)
+    start = np.zeros(max(nx, 2), np.int64)
+    start[start.shape[0] - 1] = W
+    for k in range(nx - 1):
+        xa = 0 if k == 0 else min(W, int(math.ceil(xcent[k])))
+        xb = W if k == nx - 2 else min(W, int(math.ceil(xcent[k + 1])))
+        start[k] = xa
+        for x in range(xa, xb):
+            dx[x] = np.float64(x) - xcent[k]
+    return _RowColumns(dx, start)
+
+
+@njit(cache=True, nogil=True)
+def _bkg_row(grid, ycent, xcent, y, W, out, rc):
+    """Bilinear interpolation (linear extrapolation beyond the outer centres) of one row into
+    ``out[:W]`` (``out[W:]``: the grid at the cell-centre columns); ``rc``: :func:`_row_columns`.
+
+    Piecewise linear between column centres, ``ga + slope * (x - xcent[k])`` with ``x - xcent[k]``
+    precomputed (an int64 -> float64 conversion per pixel does not vectorise); each segment is
+    filled through views indexed from 0 (a loop index of unknown sign does not vectorise either:
+    the negative-index wraparound)."""
     nx = grid.shape[1]
     j, t = _row_weights(y, ycent)
     _grid_row(grid, j, t, out, W)
@@ -354,15 +387,17 @@ def _bkg_row(grid, ycent, xcent, y, W, out):
         for x in range(W):
             out[x] = out[W]
         return
-    # piecewise linear between column centres
+    dxa = rc.dx
+    start = rc.start
     for k in range(nx - 1):
-        xa = 0 if k == 0 else min(W, int(math.ceil(xcent[k])))
-        xb = W if k == nx - 2 else min(W, int(math.ceil(xcent[k + 1])))
         ga = out[W + k]
         slope = (out[W + k + 1] - ga) / (xcent[k + 1] - xcent[k])
-        c0 = xcent[k]
-        for x in range(xa, xb):
-            out[x] = ga + slope * (x - c0)
+        xa = start[k]
+        xb = max(xa, start[k + 1])
+        o = out[xa:xb]
+        d = dxa[xa:xb]
+        for i in range(xb - xa):
+            o[i] = ga + slope * d[i]
 
 
 @njit(cache=True, nogil=True)
@@ -371,10 +406,12 @@ def background_map(shape, grid, ycent, xcent):
     H, W = shape
     out = np.empty((H, W), np.float32)
     row = np.empty(W + grid.shape[1], np.float64)
+    rc = _row_columns(W, xcent)
     for y in range(H):
-        _bkg_row(grid, ycent, xcent, y, W, row)
+        _bkg_row(grid, ycent, xcent, y, W, row, rc)
+        o = out[y]
         for x in range(W):
-            out[y, x] = row[x]
+            o[x] = row[x]
     return out
 
 
@@ -474,27 +511,64 @@ def _box_sums(col, r, s_lo, S, b):
         for x in range(1, W - 1):
             out[x] = col[x - 1] + col[x] + col[x + 1]
     else:
-        for x in range(r, W - r):
-            acc = col[x - r]
-            for q in range(1, n):
-                acc += col[x - r + q]
-            out[x] = acc
+        # column by column of the box, added in the same order as a sum per pixel (the same
+        # floats): through views indexed from 0, which vectorise
+        m = max(0, W - 2 * r)
+        o = out[r:r + m]
+        c0 = col[:m]
+        for i in range(m):
+            o[i] = c0[i]
+        for q in range(1, n):
+            c = col[q:q + m]
+            for i in range(m):
+                o[i] += c[i]
+
+
+class _CellColumns(NamedTuple):
+    """Per background cell of a row, where :func:`_row_at` reads its first and last column (the
+    same for every row): segments ``k0``, ``k1`` and weights ``t0``, ``t1``."""
+
+    k0: np.ndarray
+    t0: np.ndarray
+    k1: np.ndarray
+    t1: np.ndarray
 
 
 @njit(cache=True, nogil=True)
-def _cell_thresholds(gr, xcent, noise, cj, cell, W, r, k_sigma, out):
+def _cell_columns(xcent, cell, W, ncell):
+    """:class:`_CellColumns` of the ``ncell`` cells of a row of W pixels."""
+    k0 = np.zeros(ncell, np.int64)
+    k1 = np.zeros(ncell, np.int64)
+    t0 = np.zeros(ncell)
+    t1 = np.zeros(ncell)
+    if xcent.shape[0] > 1:
+        for ci in range(ncell):
+            x0 = ci * cell
+            x1 = min(W, x0 + cell) - 1
+            k0[ci], t0[ci] = _row_weights(np.float64(x0), xcent)
+            k1[ci], t1[ci] = _row_weights(np.float64(x1), xcent)
+    return _CellColumns(k0, t0, k1, t1)
+
+
+@njit(cache=True, nogil=True)
+def _cell_thresholds(gr, cc, noise, cj, r, k_sigma, out):
     """Per background cell of a row the lowest threshold of the box sum, ``n^2 b_min + k n rms``.
 
     The background is linear between cell centres, so its minimum over a cell is at the cell's
-    ends or centre.
+    ends or centre (the ends: :func:`_row_at` with the segments and weights ``cc`` of
+    :func:`_cell_columns`).
     """
     n = 2 * r + 1
     nn = float(n * n)
     ngx = gr.shape[0]
+    k0, t0, k1, t1 = cc
     for ci in range(out.shape[0]):
-        x0 = ci * cell
-        x1 = min(W, x0 + cell) - 1
-        bmin = min(_row_at(gr, xcent, x0), _row_at(gr, xcent, x1))
+        if ngx == 1:
+            bmin = gr[0]
+        else:
+            a = k0[ci]
+            b = k1[ci]
+            bmin = min(gr[a] + (gr[a + 1] - gr[a]) * t0[ci], gr[b] + (gr[b + 1] - gr[b]) * t1[ci])
         if ci < ngx:
             bmin = min(bmin, gr[ci])
         out[ci] = nn * bmin + k_sigma * n * noise[cj, min(ci, noise.shape[1] - 1)]
@@ -532,9 +606,10 @@ def _row_candidates(S, ym, gr, xcent, tl, noise, cj, cell, r, k_sigma, rowx, fou
         xb = min(W - 1, ci * cell + cell)
         if xb <= xa:
             continue
-        m = s1[xa]
-        for x in range(xa, xb):
-            m = max(m, s1[x])
+        seg = s1[xa:xb]   # (a view indexed from 0: the maximum vectorises)
+        m = seg[0]
+        for i in range(xb - xa):
+            m = max(m, seg[i])
         thr = tl[ci]
         if not (np.float64(m) > thr):
             continue
@@ -580,6 +655,7 @@ def detect(data, grid, ycent, xcent, noise, cell, r, k_sigma, cap, col, S, s_lo)
     S[:] = s_lo
     gr = np.empty(grid.shape[1], np.float64)
     tl = np.empty((W + cell - 1) // cell, np.float64)
+    cc = _cell_columns(xcent, cell, W, tl.shape[0])
     rowx = np.empty(cell + 1, np.int64)
     found = (np.empty(cap, np.int32), np.empty(cap, np.int32), np.empty(cap, np.float32), np.empty(cap, np.float32))
     nout = 0
@@ -599,7 +675,7 @@ def detect(data, grid, ycent, xcent, noise, cell, r, k_sigma, cap, col, S, s_lo)
             j, t = _row_weights(np.float64(ym), ycent)
             _grid_row(grid, j, t, gr, 0)
             cj = min(ym // cell, noise.shape[0] - 1)
-            _cell_thresholds(gr, xcent, noise, cj, cell, W, r, k_sigma, tl)
+            _cell_thresholds(gr, cc, noise, cj, r, k_sigma, tl)
             found, nout = _row_candidates(S, ym, gr, xcent, tl, noise, cj, cell, r, k_sigma, rowx, found, nout)
     outy, outx, outs, outz = found
     return outy[:nout], outx[:nout], outs[:nout], outz[:nout]
@@ -1475,39 +1551,124 @@ def gaussian_sharpness_diag(s):
 # defect map (dzc.defects): outlier pixels of one frame against its background
 # --------------------------------------------------------------------------------------------
 @njit(cache=True, nogil=True)
+def _outlier_flags(d, b, dh, dl, flag):
+    """``flag[x]`` = 1 where ``d[x] > b[x] + dh[x]`` or ``d[x] < b[x] - dl[x]`` or NaN (one row;
+    branch-free: vectorised)."""
+    for x in range(d.shape[0]):
+        v = np.float64(d[x])
+        bx = b[x]
+        flag[x] = (v > bx + dh[x]) | (v < bx - dl[x]) | (v != v)
+
+
+@njit(cache=True, nogil=True)
 def outlier_pixels(data, grid, ycent, xcent, noise, cell, k_hi, k_lo, cap):
     """Linear indices ``y * W + x`` of the pixels above ``background + k_hi * rms`` or below
     ``background - k_lo * rms`` (at most ``cap``; NaN pixels count as low).  Returns
-    ``(indices, n_found)``: when ``n_found > cap`` the list is cut."""
+    ``(indices, n_found)``: when ``n_found > cap`` the list is cut.
+
+    Per row: the background row, the threshold offsets ``k * rms`` per column (once per row of
+    cells), a vectorised pass flagging the outliers, then only the 8-pixel words holding a flag
+    are read pixel by pixel (outliers are rare).
+    """
     H, W = data.shape
     out = np.empty(cap, np.int64)
     n = 0
     row = np.empty(W + grid.shape[1], np.float64)
-    ncx = noise.shape[1]
+    rc = _row_columns(W, xcent)
+    dh = np.empty(W, np.float64)
+    dl = np.empty(W, np.float64)
+    nw = (W + 7) // 8
+    flag = np.zeros(8 * nw, np.uint8)      # (the padding after W stays 0)
+    words = flag.view(np.uint64)
+    ncy, ncx = noise.shape
+    cj_last = -1
     for y in range(H):
-        _bkg_row(grid, ycent, xcent, y, W, row)
-        cj = min(y // cell, noise.shape[0] - 1)
-        for x in range(W):
-            v = np.float64(data[y, x])
-            rms = noise[cj, min(x // cell, ncx - 1)]
-            b = row[x]
-            if v > b + k_hi * rms or v < b - k_lo * rms or v != v:
-                if n < cap:
-                    out[n] = y * W + x
-                n += 1
+        _bkg_row(grid, ycent, xcent, y, W, row, rc)
+        cj = min(y // cell, ncy - 1)
+        if cj != cj_last:
+            for x in range(W):
+                rms = noise[cj, min(x // cell, ncx - 1)]
+                dh[x] = k_hi * rms
+                dl[x] = k_lo * rms
+            cj_last = cj
+        _outlier_flags(data[y], row, dh, dl, flag)
+        for w in range(nw):
+            if words[w] != 0:
+                for x in range(8 * w, 8 * w + 8):
+                    if flag[x] != 0:
+                        if n < cap:
+                            out[n] = y * W + x
+                        n += 1
     return out[:min(n, cap)], n
 
 
 @njit(cache=True, nogil=True)
-def _finite_median(a, buf):
-    """Median of the values of a that are not NaN (NaN when none); ``buf`` is scratch space."""
+def _binned_order_stats(a, n, k1, k2, hist, work):
+    """The k1-th and k2-th smallest (k1 <= k2, ranks from 0) of a[:n] (a is not changed), or
+    ``(nan, nan)`` when the values do not span a finite range.
+
+    Exact, as a selection over all of a: the values are counted in ``len(hist)`` equal bins
+    between the smallest and the largest (the bin is a monotonic function of the value), and only
+    the bins holding ranks k1 .. k2 are selected from.  Faster than a quickselect over all (its
+    branches are unpredictable; the counting is not)."""
+    lo = a[0]
+    hi = a[0]
+    for i in range(n):
+        lo = min(lo, a[i])
+        hi = max(hi, a[i])
+    nb = hist.shape[0]
+    span = hi - lo
+    if not (span > 0.0 and span < np.inf):
+        return np.nan, np.nan
+    scale = (nb - 1) / span
+    for b in range(nb):
+        hist[b] = 0
+    for i in range(n):
+        hist[int((a[i] - lo) * scale)] += 1
+    # the bins b1, b2 holding the ranks k1, k2; c1: values below b1
+    c = 0
+    b1 = -1
+    c1 = 0
+    b2 = nb - 1
+    for b in range(nb):
+        if b1 < 0 and c + hist[b] > k1:
+            b1 = b
+            c1 = c
+        c += hist[b]
+        if c > k2:
+            b2 = b
+            break
+    m = 0
+    for i in range(n):
+        v = a[i]
+        bi = int((v - lo) * scale)
+        work[m] = v
+        m += 1 if (bi >= b1 and bi <= b2) else 0
+    v2 = _select(work, m, k2 - c1)
+    if k1 == k2:
+        return v2, v2
+    return _select(work, m, k1 - c1), v2
+
+
+@njit(cache=True, nogil=True)
+def _finite_median(a, buf, hist=None, work=None):
+    """Median of the values of a that are not NaN (NaN when none); ``buf`` is scratch space.
+
+    With ``hist`` and ``work`` (scratch of a's length), by :func:`_binned_order_stats` (the same
+    value as :func:`_median`: the same order statistics, ``0.5 * (lo + hi)`` for an even count)."""
     n = 0
     for i in range(a.shape[0]):
         v = a[i]
         if v == v:
             buf[n] = v
             n += 1
-    return _median(buf, n) if n > 0 else np.nan
+    if n == 0:
+        return np.nan
+    if hist is not None and work is not None and n >= 64:
+        lo, hi = _binned_order_stats(buf, n, (n - 1) // 2, n // 2, hist, work)
+        if hi == hi:
+            return hi if n % 2 == 1 else 0.5 * (lo + hi)
+    return _median(buf, n)
 
 
 @njit(cache=True, nogil=True)
@@ -1517,16 +1678,28 @@ def column_offsets(data, grid, ycent, xcent, row_step):
     nr = (H + row_step - 1) // row_step
     vals = np.empty((nr, W), np.float64)      # row-major: the rows are filled in order
     row = np.empty(W + grid.shape[1], np.float64)
+    rc = _row_columns(W, xcent)
     k = 0
     for y in range(0, H, row_step):
-        _bkg_row(grid, ycent, xcent, y, W, row)
+        _bkg_row(grid, ycent, xcent, y, W, row, rc)
         for x in range(W):
             vals[k, x] = np.float64(data[y, x]) - row[x]
         k += 1
     out = np.empty(W)
     buf = np.empty(nr, np.float64)
-    for x in range(W):
-        out[x] = _finite_median(vals[:, x], buf)
+    # the columns 8 at a time (one cache line of each row) into contiguous rows of ``blk``: a
+    # column read straight from ``vals`` touches a new cache line at every value
+    blk = np.empty((8, nr), np.float64)
+    hist = np.zeros(max(8, nr // 8), np.int64)
+    work = np.empty(nr, np.float64)
+    for x0 in range(0, W, 8):
+        m = min(8, W - x0)
+        for k in range(nr):
+            vr = vals[k]
+            for c in range(m):
+                blk[c, k] = vr[x0 + c]
+        for c in range(m):
+            out[x0 + c] = _finite_median(blk[c], buf, hist, work)
     return out
 
 
@@ -1538,6 +1711,8 @@ def row_offsets(data, grid, ycent, xcent, col_step):
     out = np.empty(H)
     vals = np.empty(nc, np.float64)
     buf = np.empty(nc, np.float64)
+    hist = np.zeros(max(8, nc // 8), np.int64)
+    work = np.empty(nc, np.float64)
     # the background at the sampled columns only: their cell index and weight once (= bkg_at)
     ii = np.zeros(nc, np.int64)
     uu = np.zeros(nc)
@@ -1547,7 +1722,7 @@ def row_offsets(data, grid, ycent, xcent, col_step):
         j, t = _row_weights(np.float64(y), ycent)
         for k in range(nc):
             vals[k] = np.float64(data[y, k * col_step]) - _bilinear(grid, j, t, ii[k], uu[k])
-        out[y] = _finite_median(vals, buf)
+        out[y] = _finite_median(vals, buf, hist, work)
     return out
 
 

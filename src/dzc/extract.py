@@ -106,6 +106,8 @@ class ExtractInfo(NamedTuple):
     gain_estimated: bool      # True if the gain was estimated from the sky (sky / rms^2)
     box_px: int               # side of the detection box
     lines: tuple = ()         # masked straight lines (trails, hot columns): (x0, y0, dx, dy, half_width_px)
+    n_candidates: int = 0     # detections after the line, defect and deblending steps (before ``measure_max``)
+    n_unmeasured: int = 0     # of those, not measured because of ``measure_max`` (0 without it)
 
 
 class BackgroundCells(NamedTuple):
@@ -1103,7 +1105,7 @@ def _on_lines(ys, xs, lines) -> np.ndarray:
 # ----------------------------------------------------------------------------------------------
 def extract(data, *, gain_e_per_adu=None, saturation_adu=None, threshold_sigma: float = 5.0,
             fwhm_px=None, max_stars=None, mask=None, keep_suspect: bool = False,
-            background_cell_px: int = _DEFAULT_CELL_PX, return_info: bool = False):
+            background_cell_px: int = _DEFAULT_CELL_PX, return_info: bool = False, measure_max: int | None = None):
     """Detect and measure the stars of a frame.
 
     Parameters
@@ -1121,13 +1123,23 @@ def extract(data, *, gain_e_per_adu=None, saturation_adu=None, threshold_sigma: 
         and list the defect pixels masked before measuring (one row per connected group).
     background_cell_px : background cell size.
     return_info : also return an :class:`ExtractInfo` (noise, FWHM, saturation, gain used).
+    measure_max : measure (fit) only the ``measure_max`` candidates with the largest detection
+        box sums (after the line, defect and deblending steps, which see all candidates) -- plus
+        every candidate with a saturated pixel in its 3 x 3 and every other member of the blended
+        groups of those, so that each measured star's numbers are exactly those of the extraction
+        without the limit.  The others are neither measured nor returned
+        (``ExtractInfo.n_unmeasured``).  Stars hidden by artefacts are searched for around the
+        measured suspects, and around the dropped defects whose box sum reaches the last one
+        ranked within the limit only.  For callers that use only the brightest stars (the solve
+        identifies a few hundred); a star of the full list that is a duplicate of an unmeasured
+        brighter one can then be returned.  Default None: all candidates are measured.
 
     Returns
     -------
     ``np.ndarray`` of :data:`STAR_DTYPE`, sorted by flux, brightest first; pixel origin 0.
     A frame without stars gives an empty array.  With ``return_info``: ``(stars, info)``.
     """
-    _check_options(threshold_sigma, fwhm_px, max_stars)
+    _check_options(threshold_sigma, fwhm_px, max_stars, measure_max)
     arr = prepare_frame(data, mask)
     g = background_cells(arr, background_cell_px)
     gain = _effective_gain(g, gain_e_per_adu)
@@ -1150,8 +1162,9 @@ def extract(data, *, gain_e_per_adu=None, saturation_adu=None, threshold_sigma: 
     thr_s = float(threshold_sigma) * (2 * r + 1) * g.noise
     keep, group = _deblend(det_arr, g, r, cand.y, cand.x, cand.box_sum, sigma, thr_s, gain)
     del det_arr   # (not needed any more: the memory is free for the measurement)
-    res, group, suspect = _measure_stars(arr, g, cand, keep, group, lone_cand, masks, r, sigma, gain, sat,
-                                         threshold_sigma)
+    res, group, suspect, n_unmeasured = _measure_stars(arr, g, cand, keep, group, lone_cand, masks, r, sigma, gain,
+                                                       sat, threshold_sigma, measure_max)
+    info = info._replace(n_candidates=int(keep.size), n_unmeasured=int(n_unmeasured))
     stars = _star_rows(res, group, suspect, sigma, threshold_sigma, arr.shape)
     if not keep_suspect:
         stars = stars[(stars["flags"] & FLAG_SUSPECT) == 0]
@@ -1165,8 +1178,10 @@ def extract(data, *, gain_e_per_adu=None, saturation_adu=None, threshold_sigma: 
     return (stars, info) if return_info else stars
 
 
-def _check_options(threshold_sigma, fwhm_px, max_stars) -> None:
+def _check_options(threshold_sigma, fwhm_px, max_stars, measure_max=None) -> None:
     """FrameError for an option of :func:`extract` out of its range."""
+    if measure_max is not None and int(measure_max) < 0:
+        raise FrameError(f"measure_max must be >= 0, got {measure_max!r}")
     if not (threshold_sigma > 0 and math.isfinite(threshold_sigma)):
         raise FrameError(f"threshold_sigma must be positive, got {threshold_sigma!r}")
     if fwhm_px is not None and not (0.5 <= float(fwhm_px) <= 50.0):
@@ -1271,12 +1286,46 @@ def _defect_masks(arr, g: BackgroundCells, cand: _Candidates, r: int, sigma: flo
     return masks, lone
 
 
+def _measured_subset(arr, cand: _Candidates, keep, group, sat: float, measure_max: int):
+    """The kept candidates to measure under ``measure_max`` (:func:`extract`): positions in
+    ``keep`` (ascending: the measuring order of the full extraction) and the box sum of the last
+    one ranked within the limit (the lone defects re-searched around must reach it).
+
+    The ``measure_max`` largest box sums; every candidate with a saturated pixel in its 3 x 3
+    (the saturated objects are settled together: :func:`_settle_saturated` must see the same
+    ones); and every other member of the blended groups of those (their fits share the pixels)."""
+    n = keep.size
+    S = cand.box_sum[keep]
+    order = np.argsort(-S, kind="stable")
+    sel = np.zeros(n, bool)
+    sel[order[:measure_max]] = True
+    s_cut = float(S[order[measure_max - 1]]) if measure_max > 0 else math.inf
+    if sat < math.inf and n:
+        w3 = _windows(arr, cand.y[keep], cand.x[keep], 1)
+        sel |= (np.nan_to_num(w3, nan=-np.inf) >= sat).reshape(n, -1).any(axis=1)
+    blended = group >= 0
+    sel |= blended & np.isin(group, np.unique(group[sel & blended]))
+    return np.flatnonzero(sel), s_cut
+
+
 def _measure_stars(arr, g: BackgroundCells, cand: _Candidates, keep, group, lone: _Candidates, masks, r: int,
-                   sigma: float, gain: float, sat: float, threshold_sigma: float):
+                   sigma: float, gain: float, sat: float, threshold_sigma: float, measure_max=None):
     """Measure the kept candidates (:func:`_measure`), flag the suspects, settle the saturated
     objects, and find the stars hidden by artefacts around the suspects and the dropped
-    defects ``lone``.  Returns ``(res, group, suspect)`` per measured object."""
+    defects ``lone``.  Returns ``(res, group, suspect, n_unmeasured)`` per measured object.
+
+    ``measure_max``: only the candidates of :func:`_measured_subset` are measured, and searched
+    around when suspect; of the ``lone`` defects only those whose box sum reaches the last one
+    ranked within the limit."""
     h = _window_half(sigma * FWHM_PER_SIGMA)
+    unmeasured = np.zeros(0, np.intp)
+    if measure_max is not None and keep.size > measure_max:
+        sub, s_cut = _measured_subset(arr, cand, keep, group, sat, int(measure_max))
+        rest = np.ones(keep.size, bool)
+        rest[sub] = False
+        unmeasured = keep[rest]
+        keep, group = keep[sub], group[sub]
+        lone = lone.select(lone.box_sum >= s_cut)
     ys, xs = cand.y[keep], cand.x[keep]
     res = _measure(arr, g, ys, xs, group, sat, gain, sigma, h, masks=_masks_near(ys, xs, masks, h))
     suspect = _suspect(res, g, ys, xs, sigma, gain, threshold_sigma)
@@ -1289,12 +1338,14 @@ def _measure_stars(arr, g: BackgroundCells, cand: _Candidates, keep, group, lone
     ys_r, xs_r = np.concatenate([cand.y, lone.y]), np.concatenate([cand.x, lone.x])
     sus_idx = np.concatenate([keep[suspect], np.arange(n_c, n_c + lone.y.size)])
     if sus_idx.size:
-        res2 = _redetect(arr, g, r, threshold_sigma, ys_r, xs_r, keep, suspect, sus_idx, sat, gain, sigma, h)
+        # (the candidates not measured count as stars there: a maximum found again next to one is that star)
+        others = np.concatenate([keep[~suspect], unmeasured])
+        res2 = _redetect(arr, g, r, threshold_sigma, ys_r, xs_r, others, sus_idx, sat, gain, sigma, h)
         if res2.shape[0]:
             res = np.vstack([res, res2])
             suspect = np.concatenate([suspect, np.zeros(res2.shape[0], bool)])
             group = np.concatenate([group, np.full(res2.shape[0], -1)])
-    return res, group, suspect
+    return res, group, suspect, unmeasured.size
 
 
 def _good_measurements(res, sigma: float, threshold_sigma: float) -> np.ndarray:
@@ -1370,8 +1421,10 @@ def _defect_rows(arr, g: BackgroundCells, my, mx) -> np.ndarray:
     return out
 
 
-def _redetect(arr, g: BackgroundCells, r, threshold_sigma, ys, xs, keep, suspect, sus_idx, sat, gain, sigma, h):
-    """Local detection and measurement around rejected artefacts, with their pixels masked.
+def _redetect(arr, g: BackgroundCells, r, threshold_sigma, ys, xs, others, sus_idx, sat, gain, sigma, h):
+    """Local detection and measurement around rejected artefacts (``sus_idx`` into ``ys``, ``xs``),
+    with their pixels masked; a maximum within 1.5 px of one of the stars ``others`` (indices into
+    ``ys``, ``xs``) is that star.
 
     Returns the measured rows (:func:`_measure`) of the star-like new objects.
     """
@@ -1385,7 +1438,6 @@ def _redetect(arr, g: BackgroundCells, r, threshold_sigma, ys, xs, keep, suspect
     if new_y.size == 0:
         return empty
     # not the maxima of stars measured already
-    others = keep[~suspect]
     if others.size:
         d, _ = cKDTree(np.column_stack([ys[others], xs[others]]).astype(float)).query(
             np.column_stack([new_y, new_x]).astype(float), distance_upper_bound=1.5)
