@@ -76,6 +76,7 @@ class SolveSettings:
     max_deflection_arcsec: float = MAX_HEADER_OFFSET_ARCSEC   # |ξ| or |η| beyond: the header position is wrong
     prior_pair_sigma_arcsec: float = 0.25         # a-priori σ of one pair per axis (docs/method.md, "Uncertainty")
     instrument: str | None = None                 # instrument calibration file (docs/calibration.md)
+    all_stars: bool = False                       # measure every detection, not only those the catalogue can match
 
     def to_dict(self) -> dict:
         return {k: getattr(self, k) for k in self.__dataclass_fields__}
@@ -264,24 +265,53 @@ def read_calibrated(info: FrameInfo, settings: SolveSettings, defects=None):
     return data, sat
 
 
+#: :func:`measure_limit`: detections measured beyond the catalogue stars expected in the field
+#: (stars of other catalogues, blends, the scatter of the star counts)
+MEASURE_MARGIN = 200
+
+
+def measure_limit(n_window: int, fov, latitude_deg: float) -> int:
+    """How many detections of a frame to measure (``extract(measure_max=…)``; issue 19): the
+    catalogue stars expected in the field plus :data:`MEASURE_MARGIN`.
+
+    The expected number is the window's count (paper 000 eq. 16) times the field's share of the
+    window's area (ψ0x·ψ0y over Δλ·cos φ·Δφ, about ½ for a square sensor; the whole window near the
+    pole).  Identified stars are the brightest detections (the faintest has a brightness rank about
+    the number identified: 161 of 3,134 detections on a realistic 4096² frame, 388 of 7,087 on one
+    with a denser catalogue), so the fainter remainder only costs time: fitting them was half
+    of the extraction."""
+    field = fov.psi0_x_deg * fov.psi0_y_deg
+    window = fov.window_lon_deg * math.cos(math.radians(latitude_deg)) * fov.window_lat_deg
+    share = 1.0 if fov.window_all_longitudes or not window > 0 else min(1.0, field / window)
+    return int(math.ceil(n_window * share)) + MEASURE_MARGIN
+
+
 def process_frame(info: FrameInfo, settings: SolveSettings, catalog=None, eop=None, defects=None) -> FrameWork:
     """Stage 1 for one frame: pixels → stars → identified catalogue stars (no plate yet).
-    ``defects``: the session's :class:`dzc.defects.DefectMap` (applied before extraction)."""
+    ``defects``: the session's :class:`dzc.defects.DefectMap` (applied before extraction).
+    Unless ``settings.all_stars``, only the detections the catalogue window can match are
+    measured (:func:`measure_limit`)."""
     from .extract import extract
 
     t0 = time.perf_counter()
+    window = catalog_window_dirs(info, settings, catalog, eop)
+    limit = None if settings.all_stars else measure_limit(len(window[0]), window[2], _approx_position(info, settings)[0])
+    t_cat = time.perf_counter() - t0
+    t0 = time.perf_counter()
     data, sat = read_calibrated(info, settings, defects)
     t1 = time.perf_counter()
-    stars, xinfo = extract(data, saturation_adu=sat, return_info=True)
+    stars, xinfo = extract(data, saturation_adu=sat, return_info=True, measure_max=limit)
     del data
     t2 = time.perf_counter()
     work = FrameWork(info=info, stars=stars)
     work.timing_s = {"read": t1 - t0, "extract": t2 - t1}
     work.extraction = {"saturation_adu": xinfo.saturation_adu if math.isfinite(xinfo.saturation_adu) else None,
                        "fwhm_px": xinfo.fwhm_px, "noise_adu": xinfo.noise_adu,
+                       "candidates": xinfo.n_candidates, "not_measured": xinfo.n_unmeasured,
                        "masked_lines": [{"x_px": ln[0], "y_px": ln[1], "dx": ln[2], "dy": ln[3], "half_width_px": ln[4]}
                                         for ln in xinfo.lines]}
-    identify_frame(work, settings, catalog, eop)
+    identify_frame(work, settings, catalog, eop, window=window)
+    work.timing_s["catalog"] = work.timing_s.get("catalog", 0.0) + t_cat
     if work.outcome.ok:   # the first plate here, in parallel; the main process refines it
         t3 = time.perf_counter()
         work.plate0 = _fit(work, work.approx_zenith, settings)
@@ -289,9 +319,10 @@ def process_frame(info: FrameInfo, settings: SolveSettings, catalog=None, eop=No
     return work
 
 
-def identify_frame(work: FrameWork, settings: SolveSettings, catalog=None, eop=None) -> FrameWork:
+def identify_frame(work: FrameWork, settings: SolveSettings, catalog=None, eop=None, window=None) -> FrameWork:
     """Local star identification (paper 000) of a frame's extracted stars around the approximate
-    zenith of ``settings`` (or the header's SITELAT/SITELONG); fills ``work`` in place."""
+    zenith of ``settings`` (or the header's SITELAT/SITELONG); fills ``work`` in place.
+    ``window``: the frame's :func:`catalog_window_dirs`, when the caller has it already."""
     from .catalog import sigma_pos_mas_at
     from .extract import FLAG_SUSPECT
     from .identify import identify
@@ -303,7 +334,7 @@ def identify_frame(work: FrameWork, settings: SolveSettings, catalog=None, eop=N
     if good.sum() < MIN_STARS:
         work.outcome = FrameOutcome.dropped(f"only {int(good.sum())} stars detected (clouds? need {MIN_STARS})")
         return work
-    cat, dirs, fov = catalog_window_dirs(info, settings, catalog, eop)
+    cat, dirs, fov = catalog_window_dirs(info, settings, catalog, eop) if window is None else window
     lat, lon = _approx_position(info, settings)
     zen = unit_from_lonlat_deg(lon, lat)
     work.approx_zenith = zen
@@ -650,6 +681,32 @@ def _stage1(session: Session, settings: SolveSettings, *, executor: Executor | N
         for k in todo:
             cache[_cache_key(session.frames[k], settings) + (dkey,)] = out[k]
     return out, defects  # type: ignore[return-value]
+
+
+def prepare_frames(frames, settings: SolveSettings | None = None, *, cache: dict, defect_map=None):
+    """The per-frame work of ``frames`` (paths or :class:`~dzc.frames.FrameInfo`; pixels →
+    stars → identified stars → first plate), done now and kept in ``cache`` for a later
+    :func:`solve_sessions` with the same ``cache``, settings and ``defect_map`` (``dzc watch``
+    does this as each frame arrives, so the solution after a new pair has only the last frame
+    to measure).  In this process, one frame after the other.
+
+    Returns the defect map used, to pass to the later solve (None with ``defects="off"``).  When
+    the settings' defect mode builds the map from the whole session (``auto``, ``session``) and
+    no ``defect_map`` is given, nothing is done (the map is not known yet) and None returned."""
+    from .frames import read_frame_info
+
+    settings = settings if settings is not None else SolveSettings()
+    infos = [f if isinstance(f, FrameInfo) else read_frame_info(f) for f in frames]
+    if not infos:
+        return defect_map
+    if defect_map is None:
+        if settings.defects not in ("cache", "off"):
+            return None
+        defect_map = _session_defects(Session(frames=infos, pairs=[]), settings, None, None)   # not the frames' pixels
+    session = _with_instrument(Session(frames=infos, pairs=[]), settings)
+    _session_resources(session, settings)
+    _stage1(session, settings, executor=None, workers=1, cache=cache, progress=None, defect_map=defect_map)
+    return defect_map
 
 
 def learn_defects(frames, settings: SolveSettings | None = None):
@@ -1487,7 +1544,8 @@ def _frame_dict(w: FrameWork, fp: FramePlate | None) -> dict:
     d = {
         "file": info.name, "t_mid_utc": info.t_mid.isot, "rotation_deg": info.rotation_deg,
         "naxis1": info.naxis1, "naxis2": info.naxis2,
-        "stars_detected": int(np.count_nonzero((w.stars["flags"] & FLAG_SUSPECT) == 0)) if len(w.stars) else 0,
+        "stars_detected": (int(np.count_nonzero((w.stars["flags"] & FLAG_SUSPECT) == 0)) if len(w.stars) else 0)
+                          + int((w.extraction or {}).get("not_measured") or 0),   # measured or not
         "stars_identified": int(len(w.img_idx)) if w.img_idx is not None else 0,
         "stars_filled": n_filled,
         "rms_arcsec": fp.plate.rms_arcsec if fp is not None and fp.plate is not None else None,

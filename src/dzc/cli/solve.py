@@ -23,6 +23,9 @@ def add_solve_options(p) -> None:
                    "turn and Earth rotation (default), or the paper's 4-parameter trajectory (eqs. 7-9), which "
                    "extrapolates badly when a cloud leaves only a strip of the frame")
     p.add_argument("--eop", metavar="FILE", help="IERS finals2000A file to use instead of the bundled tables")
+    p.add_argument("--all-stars", action="store_true",
+                   help="measure every detection, also those too faint for the catalogue to match (slower; default: "
+                   "the catalogue stars expected in the field + 200, docs/result.md)")
     p.add_argument("--allow-eop-extrapolation", action="store_true",
                    help="accept epochs beyond the Earth-orientation table (UT1-UTC held constant: longitude degrades)")
     p.add_argument("--no-blind", action="store_true",
@@ -52,7 +55,8 @@ def settings_from_args(args, *, defects: str = "auto"):
         approx_lat_deg=args.approx_lat, approx_lon_deg=args.approx_lon, blind=not args.no_blind,
         defects=args.defect_map or defects, **_calibration_files(args), instrument=_instrument_file(args),
         assume_level_arcsec=None if args.assume_level is None else float(args.assume_level),
-        max_gap_s=float(args.max_gap) * 60.0, max_deflection_arcsec=float(args.max_deflection))
+        max_gap_s=float(args.max_gap) * 60.0, max_deflection_arcsec=float(args.max_deflection),
+        all_stars=bool(args.all_stars))
 
 
 def add_session_options(p) -> None:
