@@ -299,3 +299,42 @@ def test_cli_watch_without_any_pair_exits_1(tmp_path, capsys):
     assert not (live / "result.json").exists()
     assert main(["watch", str(tmp_path / "nope"), "--idle", "0.2"]) == 2
     assert "not a folder" in capsys.readouterr().err
+
+
+def test_watch_default_solver_measures_each_frame_as_it_arrives(simulated_frames, tmp_path):
+    """With the default solver each frame's stars are measured and identified when it is taken
+    (dzc.solve.prepare_frames): every frame gets a latency, the solutions find every frame in the
+    cache, and the last one is the plain solve of all frames (same settings, same numbers)."""
+    from dzc.solve import SolveSettings, solve_sessions
+
+    src, _ = simulated_frames
+    live = tmp_path / "live"
+    live.mkdir()
+    processed, updates = [], []
+    cond = threading.Condition()
+
+    def on_processed(path, latency_s, solved):
+        with cond:
+            processed.append((path.name, latency_s, solved))
+            cond.notify_all()
+
+    def wait_after(k):
+        with cond:
+            cond.wait_for(lambda: len(processed) >= k, timeout=120)
+
+    copier = threading.Thread(target=_copy_one_by_one, args=(src, live, 0.05, wait_after))
+    copier.start()
+    try:
+        summary = watch(live, poll_s=0.05, idle_s=2.0, on_update=updates.append, on_processed=on_processed,
+                        solve_kwargs={"workers": 1}, learn_defects=False)
+    finally:
+        copier.join()
+    assert [p[0] for p in processed] == [p.name for p in src]
+    assert [p[2] for p in processed] == [False] * 4 + [True] * 4       # frames 5-8 complete the pairs
+    assert set(summary.latency_s) == {p.name for p in src} and all(v >= 0 for v in summary.latency_s.values())
+    assert len(updates) == 4 and all(u.latency_s >= u.solve_s * 0.5 for u in updates)
+    res = json.loads((live / "result.json").read_text())
+    plain = solve_sessions(sorted(live.glob("*.fits")), SolveSettings(defects="cache"), workers=1)[-1].to_dict()
+    assert res["astronomical_latitude_deg"] == plain["astronomical_latitude_deg"]
+    assert res["astronomical_longitude_deg"] == plain["astronomical_longitude_deg"]
+    assert res["sigma_latitude_arcsec"] == plain["sigma_latitude_arcsec"]

@@ -108,6 +108,7 @@ class WatchUpdate:
     first_converged: bool             #: and this is the first update for which it is
     elapsed_s: float                  #: since the watch started
     solve_s: float                    #: time taken by this solution
+    latency_s: float = math.nan       #: from the newest frame's taking (complete on disk) to this solution
 
 
 @dataclass
@@ -123,6 +124,9 @@ class WatchSummary:
     out: Path | None = None
     converged_after_pairs: int | None = None
     elapsed_s: float = 0.0
+    #: per frame taken: seconds from its taking (complete on disk, two polls alike) until its
+    #: stars were measured and identified and, when it completed a pair, the result rewritten
+    latency_s: dict[str, float] = field(default_factory=dict)
 
 
 class FrameWatcher:
@@ -223,6 +227,7 @@ def watch(directory: str | os.PathLike, settings=None, *, out: str | os.PathLike
           target_sigma_arcsec: float = 0.1, idle_s: float | None = None, poll_s: float = 1.0,
           stop: Any = None, on_update: Callable[[WatchUpdate], None] | None = None,
           on_frame: Callable[[Path, int, int], None] | None = None,
+          on_processed: Callable[[Path, float, bool], None] | None = None,
           solve: Callable[..., Any] | None = None, max_frames: int | None = None,
           solve_kwargs: dict | None = None, learn_defects: bool | None = None, **overrides) -> WatchSummary:
     """Watch ``directory`` for frames and keep the station's solution up to date.
@@ -256,6 +261,12 @@ def watch(directory: str | os.PathLike, settings=None, *, out: str | os.PathLike
         Called with a :class:`WatchUpdate` after each new solution.
     on_frame:
         Called as ``on_frame(path, n_frames, n_pairs)`` for each frame taken.
+    on_processed:
+        Called as ``on_processed(path, latency_s, solved)`` once a frame's work is done:
+        ``latency_s`` from its taking to then (its stars measured and identified, and when
+        ``solved`` the result rewritten with it); also in ``WatchSummary.latency_s``.  With
+        the default solver each frame is measured as it arrives (:func:`dzc.solve.prepare_frames`),
+        so the solution after a new pair has only that frame to measure.
     solve:
         The solver (default: :func:`dzc.solve.solve_sessions`, its last set-up); called as
         ``solve(paths, settings=settings, cache=cache, **solve_kwargs)`` (and ``defect_map=``
@@ -281,7 +292,7 @@ def watch(directory: str | os.PathLike, settings=None, *, out: str | os.PathLike
         raise ValueError("poll_s must be > 0")
     settings = (settings if settings is not None else SolveSettings(defects="cache")).replace(**overrides)
     live = _LiveSession(solve=solve or _latest_session, settings=settings, solve_kwargs=dict(solve_kwargs or {}),
-                        target=target_sigma_arcsec, on_update=on_update, on_frame=on_frame,
+                        target=target_sigma_arcsec, on_update=on_update, on_frame=on_frame, on_processed=on_processed,
                         summary=WatchSummary(reason="stopped", out=Path(out) if out is not None else directory / "result.json"))
     watcher = FrameWatcher(directory)
     try:
@@ -335,8 +346,10 @@ class _LiveSession:
     target: float
     on_update: Callable | None
     on_frame: Callable | None
+    on_processed: Callable | None
     summary: WatchSummary
     infos: list = field(default_factory=list)
+    taken_at: dict = field(default_factory=dict)   # path -> time.monotonic() when taken
     cache: dict = field(default_factory=dict)
     live_map: Any = None
     known_pairs: set = field(default_factory=set)
@@ -359,7 +372,7 @@ class _LiveSession:
                 log.warning("ignored %s", exc)
                 continue
             self.summary.frames.append(path)
-            self.last_new = time.monotonic()
+            self.last_new = self.taken_at[path] = time.monotonic()
         return paths
 
     def new_frames(self, new: list[Path]) -> None:
@@ -378,11 +391,36 @@ class _LiveSession:
             log.debug("frame %s taken (%d frames, %d pairs)", path.name, len(infos), len(pairs))
         self.known_pairs = names
         self.summary.n_pairs = len(pairs)
+        taken = [p for p in new if p in self.taken_at]
+        self.prepare(taken)
         if fresh:
-            self.solve_now(fresh[-1], len(pairs))
+            self.solve_now(fresh[-1], len(pairs), latest=taken[-1] if taken else None)
             self.last_new = time.monotonic()  # solving time is not idle time
+        now = time.monotonic()
+        for path in taken:
+            lat = now - self.taken_at.pop(path)
+            self.summary.latency_s[path.name] = lat
+            if self.on_processed is not None:
+                self.on_processed(path, lat, bool(fresh))
 
-    def solve_now(self, new_pair: tuple[str, str], n_pairs: int) -> None:
+    def prepare(self, paths: list[Path]) -> None:
+        """The new frames' per-frame work now, into the watch's cache (default solver only: a
+        custom one has its own)."""
+        if self.solve is not _latest_session or not paths:
+            return
+        from .solve import prepare_frames
+
+        by_path = {f.path: f for f in self.infos}
+        try:
+            dm = prepare_frames([by_path[p] for p in paths if p in by_path], self.settings, cache=self.cache,
+                                defect_map=self.live_map)
+        except DzcError as exc:   # a session problem (catalogue, EOP): the solution will say it
+            log.debug("per-frame work of %s not done ahead: %s", ", ".join(p.name for p in paths), exc)
+            return
+        if self.live_map is None:
+            self.live_map = dm
+
+    def solve_now(self, new_pair: tuple[str, str], n_pairs: int, latest: Path | None = None) -> None:
         """Solve the frames so far, rewrite the result file and tell ``on_update``."""
         from ._io import write_json_atomic
 
@@ -411,4 +449,5 @@ class _LiveSession:
             self.on_update(WatchUpdate(
                 n_frames=len(self.infos), n_pairs=n_pairs, new_pair=new_pair, result=res, sigma_arcsec=sig,
                 converged=now_conv, first_converged=first, elapsed_s=time.monotonic() - self.t0,
-                solve_s=time.monotonic() - t1))
+                solve_s=time.monotonic() - t1,
+                latency_s=time.monotonic() - self.taken_at[latest] if latest in self.taken_at else math.nan))

@@ -46,7 +46,18 @@ def _fmt_update(u) -> str:
             f"Φ {r['astronomical_latitude_deg']:.7f}° ±{r['sigma_latitude_arcsec']:.3f}″  "
             f"Λ {r['astronomical_longitude_deg']:.7f}° ±{r['sigma_longitude_arcsec']:.3f}″  "
             f"ξ {_num(r.get('xi_arcsec')):+.2f}″  η {_num(r.get('eta_arcsec')):+.2f}″  "
-            f"[{u.n_frames} frames, {u.solve_s:.1f} s]")
+            f"[{u.n_frames} frames, {_latency(u.latency_s)} after the frame]")
+
+
+def _latency(seconds: float) -> str:
+    return "?" if seconds != seconds else f"{seconds:.2f} s"
+
+
+def _on_processed(path, latency_s, solved):
+    """A frame that completed no new pair: say that it is measured (the others are in the update line)."""
+    if not solved:
+        print(f"{time.strftime('%H:%M:%S')}  {Path(path).name}: measured and identified, "
+              f"{_latency(latency_s)} after it was complete", flush=True)
 
 
 def _check_args(args) -> None:
@@ -117,7 +128,7 @@ def run(args) -> int:
              f", stop after {args.idle:g}s idle" if args.idle else "", out)
     try:
         summary = watch(args.directory, settings, out=out, target_sigma_arcsec=args.target_sigma, idle_s=args.idle,
-                        poll_s=args.poll, on_update=_updater(args), on_frame=_on_frame)
+                        poll_s=args.poll, on_update=_updater(args), on_frame=_on_frame, on_processed=_on_processed)
     except KeyboardInterrupt:   # before the watch loop had started
         print("dzc: interrupted: before the first frame was taken; nothing written", file=sys.stderr, flush=True)
         return EXIT_INTERRUPTED
