@@ -248,7 +248,17 @@ def read_calibrated(info: FrameInfo, settings: SolveSettings, defects=None):
     """A frame's pixels ready for extraction: the user's calibration (dark, flat, bad pixels)
     applied, then the defect map (defect pixels NaN, column/row offsets removed).  Returns
     ``(data, saturation_adu)``; pixels at the header's saturation level (``SATURATE``/``DATAMAX``)
-    become NaN when the calibration changes the raw values, so they cannot pass as star light."""
+    become NaN when the calibration changes the raw values, so they cannot pass as star light.
+    The calibrated pixels this process kept from the frame's defect pass are used once if the
+    file has not changed since (:func:`_keep_pixels`)."""
+    kept = _kept_pixels(info)
+    data, sat = kept if kept is not None else _calibrated_pixels(info, settings)
+    if defects:
+        data = defects.apply(data, path=info.path)
+    return data, sat
+
+
+def _calibrated_pixels(info: FrameInfo, settings: SolveSettings):
     data = read_frame_data(info.path, info)
     sat = info.saturation_adu
     calib = _calibration(settings)
@@ -260,9 +270,34 @@ def read_calibrated(info: FrameInfo, settings: SolveSettings, defects=None):
             sat = None
         if bad is not None and bad.any():
             data[bad] = np.nan
-    if defects:
-        data = defects.apply(data, path=info.path)
     return data, sat
+
+
+#: the calibrated pixels a process read for a frame's defect pass, kept for the same frame's
+#: extraction (path → (file stamp, data, saturation)): each frame is read once, not twice
+_PIXELS: dict = {}
+#: ... at most this many bytes of them per process (a 16-frame 4096² session: 8 x 32 MB a worker)
+PIXEL_KEEP_BYTES = 1 << 30
+
+
+def _file_stamp(path: Path) -> tuple[int, int]:
+    st = path.stat()
+    return st.st_mtime_ns, st.st_size
+
+
+def _keep_pixels(info: FrameInfo, data, sat) -> None:
+    if sum(v[1].nbytes for v in _PIXELS.values()) + data.nbytes <= PIXEL_KEEP_BYTES:
+        _PIXELS[str(info.path)] = (_file_stamp(info.path), data, sat)
+
+
+def _kept_pixels(info: FrameInfo):
+    hit = _PIXELS.pop(str(info.path), None)
+    if hit is None:
+        return None
+    try:
+        return (hit[1], hit[2]) if _file_stamp(info.path) == hit[0] else None
+    except OSError:
+        return None
 
 
 #: :func:`measure_limit`: detections measured beyond the catalogue stars expected in the field
@@ -437,15 +472,41 @@ def _process_frame_job(args):
 
 def _outliers_job(args):
     """A frame's defect candidates (dzc.defects.frame_outliers) after the user's calibration, or
-    None when the frame cannot be read (it is dropped later, with its reason)."""
+    None when the frame cannot be read (it is dropped later, with its reason).  With ``keep``
+    the pixels stay in this process for the frame's extraction (:func:`read_calibrated`)."""
     from .defects import frame_outliers
 
-    info, settings = args
+    info, settings, *keep = args
     try:
-        data, _ = read_calibrated(info, settings)
-        return frame_outliers(data)
+        data, sat = _calibrated_pixels(info, settings)
+        out = frame_outliers(data)
     except DzcError:
         return None
+    if keep and keep[0]:
+        _keep_pixels(info, data, sat)
+    return out
+
+
+class _Workers:
+    """The frame workers of a solve: ``n`` processes, frame k always to process k mod n, so that the
+    pixels a worker read for a frame's defect pass are still there for its extraction; or a
+    user's executor as it is (no pixels kept: the frame may go to another process)."""
+
+    def __init__(self, n: int = 0, executor: Executor | None = None):
+        self.executor = executor
+        self.pools = [] if executor is not None else [ProcessPoolExecutor(max_workers=1, mp_context=_mp_context())
+                                                     for _ in range(n)]
+
+    @property
+    def pinned(self) -> bool:
+        return bool(self.pools)
+
+    def submit(self, k: int, fn, arg):
+        return self.pools[k % len(self.pools)].submit(fn, arg) if self.pools else self.executor.submit(fn, arg)
+
+    def shutdown(self) -> None:
+        for p in self.pools:
+            p.shutdown()
 
 
 def _empty_stars():
@@ -639,11 +700,13 @@ def _stage1(session: Session, settings: SolveSettings, *, executor: Executor | N
     n = len(session.frames)
     if workers is None:
         workers = min(2, os.cpu_count() or 1)
-    own = None
-    if executor is None and workers > 1 and n >= 3:
-        own = executor = ProcessPoolExecutor(max_workers=workers, mp_context=_mp_context())
+    pool = None
+    if executor is not None:
+        pool = _Workers(executor=executor)
+    elif workers > 1 and n >= 3:
+        pool = _Workers(workers)
     try:
-        defects = defect_map if defect_map is not None else _session_defects(session, settings, executor, cache)
+        defects = defect_map if defect_map is not None else _session_defects(session, settings, pool, cache)
         dkey = defects.digest() if defects is not None else None
         out: list[FrameWork | None] = [None] * n
         todo = []
@@ -656,8 +719,8 @@ def _stage1(session: Session, settings: SolveSettings, *, executor: Executor | N
         done = n - len(todo)
         if progress:
             progress(done, n, "frames")
-        if executor is not None and len(todo) > 1:
-            futs = {executor.submit(_process_frame_job, (session.frames[k], settings, defects)): k for k in todo}
+        if pool is not None and len(todo) > 1:
+            futs = {pool.submit(k, _process_frame_job, (session.frames[k], settings, defects)): k for k in todo}
             from concurrent.futures import as_completed
 
             for fut in as_completed(futs):
@@ -675,8 +738,9 @@ def _stage1(session: Session, settings: SolveSettings, *, executor: Executor | N
                 if progress:
                     progress(done, n, session.frames[k].name)
     finally:
-        if own is not None:
-            own.shutdown()
+        _PIXELS.clear()   # pixels of frames whose extraction was cached or went elsewhere
+        if pool is not None and pool.pinned:
+            pool.shutdown()
     if cache is not None:
         for k in todo:
             cache[_cache_key(session.frames[k], settings) + (dkey,)] = out[k]
@@ -724,7 +788,7 @@ def learn_defects(frames, settings: SolveSettings | None = None):
     return dm
 
 
-def _session_defects(session: Session, settings: SolveSettings, executor: Executor | None, cache: dict | None):
+def _session_defects(session: Session, settings: SolveSettings, pool: "_Workers | None", cache: dict | None):
     """The defect map used for this session (docs/extract.md, "Defect map"), or None.
 
     ``auto``: built from the session's own frames when it has at least
@@ -751,8 +815,11 @@ def _session_defects(session: Session, settings: SolveSettings, executor: Execut
                 outs[k] = cache[key]
             else:
                 todo.append(k)
-        jobs = [(frames[k], settings) for k in todo]
-        got = list(executor.map(_outliers_job, jobs)) if executor is not None and len(jobs) > 1 else [_outliers_job(j) for j in jobs]
+        if pool is not None and len(todo) > 1:   # (keep: the worker's pixels for the frame's extraction)
+            futs = [pool.submit(k, _outliers_job, (frames[k], settings, pool.pinned)) for k in todo]
+            got = [f.result() for f in futs]
+        else:
+            got = [_outliers_job((frames[k], settings, True)) for k in todo]
         for k, o in zip(todo, got):
             outs[k] = o
             if cache is not None and o is not None:
