@@ -31,13 +31,12 @@ Stages (details and measured figures in docs/extract.md):
 """
 from __future__ import annotations
 
+import itertools
 import logging
 import math
 from typing import NamedTuple
 
 import numpy as np
-from scipy import ndimage
-from scipy.spatial import cKDTree
 
 from . import _extract_kernels as K
 from .errors import FrameError
@@ -194,6 +193,20 @@ def _cell_centres(n: int, cell: int) -> np.ndarray:
     return 0.5 * (starts + ends - 1).astype(np.float64)
 
 
+def _nanmedian_last(v: np.ndarray) -> np.ndarray:
+    """``np.nanmedian(v, axis=-1)`` for a short last axis, bit for bit (the mean of the two middle
+    values of the sorted non-NaN ones; NaN for none), without its slow masked-array path."""
+    m = v.shape[-1]
+    srt = np.sort(v, axis=-1)   # (NaN last)
+    c = m - np.count_nonzero(np.isnan(v), axis=-1)
+    h = c // 2
+    lo = np.take_along_axis(srt, np.maximum(np.where(c % 2 == 1, h, h - 1), 0)[..., None], -1)[..., 0]
+    hi = np.take_along_axis(srt, np.minimum(h, m - 1)[..., None], -1)[..., 0]
+    med = (lo + hi) / 2.0
+    med[c == 0] = np.nan
+    return med
+
+
 def _fill_and_smooth(grid: np.ndarray, stat_err=None) -> np.ndarray:
     """Fill NaN cells from the nearest valid cell; replace outlier cells by their neighbours' median.
 
@@ -205,6 +218,8 @@ def _fill_and_smooth(grid: np.ndarray, stat_err=None) -> np.ndarray:
     if bad.all():
         return np.zeros_like(grid)
     if bad.any():
+        from scipy import ndimage   # (rare: a cell without valid samples; the import is slow)
+
         idx = ndimage.distance_transform_edt(bad, return_distances=False, return_indices=True)
         grid = grid[tuple(idx)]
     if grid.size < 4:
@@ -212,8 +227,8 @@ def _fill_and_smooth(grid: np.ndarray, stat_err=None) -> np.ndarray:
     pad = np.pad(grid, 1, constant_values=np.nan)
     win = np.lib.stride_tricks.sliding_window_view(pad, (3, 3)).reshape(grid.shape + (9,)).copy()
     win[..., 4] = np.nan
-    med = np.nanmedian(win, axis=-1)
-    spread = 1.4826 * np.nanmedian(np.abs(win - med[..., None]), axis=-1)
+    med = _nanmedian_last(win)
+    spread = 1.4826 * _nanmedian_last(np.abs(win - med[..., None]))
     err = np.zeros_like(grid) if stat_err is None else stat_err
     out = np.abs(grid - med) > 3.0 * np.maximum(spread, err) + 1e-12
     return np.where(out, med, grid)
@@ -290,6 +305,13 @@ def _effective_gain(g: BackgroundCells, gain_e_per_adu) -> float:
     return 0.0
 
 
+def _kd_tree(pts):
+    """``scipy.spatial.cKDTree(pts)`` (imported on first use: ``import dzc.extract`` stays light)."""
+    from scipy.spatial import cKDTree
+
+    return cKDTree(pts)
+
+
 def _deblend(arr, g: BackgroundCells, r: int, ys, xs, S, sigma_px: float, thr_s: float, gain: float):
     """Merge maxima that are one star; group the close pairs that are kept.
 
@@ -302,21 +324,15 @@ def _deblend(arr, g: BackgroundCells, r: int, ys, xs, S, sigma_px: float, thr_s:
     ext = sigma_px * np.sqrt(2.0 * np.log(np.maximum(S / thr_s, 1.0)))
     radius = np.maximum(2.5 * sigma_px * FWHM_PER_SIGMA, 1.5 * ext + 1.0)
     pts = np.column_stack([ys, xs]).astype(float)
-    tree = cKDTree(pts)
+    tree = _kd_tree(pts)
     order = np.argsort(-S, kind="stable")
     rank = np.empty(n, int)
     rank[order] = np.arange(n)
-    lists = tree.query_ball_point(pts, radius)
-    ia, ib = [], []
-    for a, lst in enumerate(lists):  # pairs (brighter a, fainter b) within a's radius
-        for b in lst:
-            if rank[b] > rank[a]:
-                ia.append(a)
-                ib.append(b)
-    if not ia:
+    ia, ib = _ball_pairs(tree.query_ball_point(pts, radius))   # (a, b) with b within a's radius
+    fainter = rank[ib] > rank[ia]    # pairs (brighter a, fainter b)
+    if not fainter.any():
         return np.arange(n), np.full(n, -1)
-    ia = np.asarray(ia)
-    ib = np.asarray(ib)
+    ia, ib = ia[fainter], ib[fainter]
     dips = K.saddle_dips(arr, g.level, g.ycent, g.xcent, r, ys[ia].astype(np.int64), xs[ia].astype(np.int64),
                          ys[ib].astype(np.int64), xs[ib].astype(np.int64))
     adjacent = np.maximum(np.abs(ys[ia] - ys[ib]), np.abs(xs[ia] - xs[ib])) <= 1
@@ -325,12 +341,11 @@ def _deblend(arr, g: BackgroundCells, r: int, ys, xs, S, sigma_px: float, thr_s:
     n_box = (2 * r + 1) ** 2
     sig_s = np.sqrt(n_box * rms**2 + (np.maximum(dips, 0.0) / gain if gain > 0 else 0.0))
     separate = (S[ib] - dips) > np.maximum(3.0 * sig_s, 0.1 * S[ib])
+    # a fainter candidate that does not stand out from a brighter one is merged into it
     alive = np.ones(n, bool)
-    # process fainter candidates from the brightest pair down: a merged one is gone for good
-    for k in np.argsort(rank[ia], kind="stable"):
-        if not separate[k] and alive[ib[k]]:
-            alive[ib[k]] = False
-    # groups: close separate pairs among survivors (union-find)
+    alive[ib[~separate]] = False
+    # groups: close separate pairs among survivors (union-find, in the pairs' order: the roots
+    # number the groups)
     parent = np.arange(n)
 
     def find(i):
@@ -340,17 +355,34 @@ def _deblend(arr, g: BackgroundCells, r: int, ys, xs, S, sigma_px: float, thr_s:
         return i
 
     close = 2.5 * sigma_px * FWHM_PER_SIGMA
-    for a, b, sep in zip(ia, ib, separate):
-        if sep and alive[a] and alive[b] and math.hypot(ys[a] - ys[b], xs[a] - xs[b]) <= close:
+    dy, dx = (ys[ia] - ys[ib]).astype(np.float64), (xs[ia] - xs[ib]).astype(np.float64)
+    # (a superset of the close pairs; math.hypot decides, as it always did)
+    maybe = np.flatnonzero(separate & alive[ia] & alive[ib] & (dy * dy + dx * dx <= (close * (1.0 + 1e-9)) ** 2 + 1e-9))
+    for a, b in zip(ia[maybe].tolist(), ib[maybe].tolist()):
+        if math.hypot(ys[a] - ys[b], xs[a] - xs[b]) <= close:
             ra, rb = find(a), find(b)
             if ra != rb:
                 parent[rb] = ra
     keep = np.flatnonzero(alive)
-    roots = np.array([find(i) for i in keep])
+    while True:   # every node's root (what find() returns)
+        nxt = parent[parent]
+        if np.array_equal(nxt, parent):
+            break
+        parent = nxt
+    roots = parent[keep]
     uniq, counts = np.unique(roots, return_counts=True)
-    multi = dict((u, j) for j, u in enumerate(uniq[counts > 1]))
-    group = np.array([multi.get(rt, -1) for rt in roots], dtype=int)
-    return keep, group
+    label = np.full(n, -1)
+    multi = uniq[counts > 1]
+    label[multi] = np.arange(multi.size)
+    return keep, label[roots]
+
+
+def _ball_pairs(lists):
+    """``(i, j)`` int64 arrays of the pairs of a ``query_ball_point`` answer (``j`` in ``lists[i]``),
+    in its order."""
+    counts = np.fromiter(map(len, lists), np.int64, len(lists))
+    flat = np.fromiter(itertools.chain.from_iterable(lists), np.int64, int(counts.sum()))
+    return np.repeat(np.arange(len(lists), dtype=np.int64), counts), flat
 
 
 _NO_MASK = (np.zeros(0, np.int64), np.zeros(0, np.int64))
@@ -556,25 +588,72 @@ def _saturation_level(arr: np.ndarray, g: BackgroundCells, ys, xs, S, gain, thre
 
 
 def _saturated_area(arr, sat: float, yc: int, xc: int, r_max: int = 512):
-    """Rows and columns of the 8-connected saturated area through (yc, xc) (or its 3 x 3),
-    labelled on a cut-out that grows until it holds the whole area."""
+    """Rows and columns of the 8-connected saturated area through (yc, xc) (or its 3 x 3; the
+    first saturated pixel of the 3 x 3 in raster order), in raster order, found on a cut-out
+    that grows until it holds the whole area."""
     H, W = arr.shape
     R = 12
     while True:
         y0, x0 = max(0, yc - R), max(0, xc - R)
         y1, x1 = min(H, yc + R + 1), min(W, xc + R + 1)
-        lab, _ = ndimage.label(arr[y0:y1, x0:x1] >= sat, structure=np.ones((3, 3), bool))
-        ly, lx = yc - y0, xc - x0
-        sub = lab[max(0, ly - 1): ly + 2, max(0, lx - 1): lx + 2]
-        ids = sub[sub > 0]
-        if ids.size == 0:
+        found = _component_through(arr[y0:y1, x0:x1] >= sat, yc - y0, xc - x0)
+        if found is None:
             return np.array([yc]), np.array([xc])
-        py, px = np.nonzero(lab == ids[0])
+        py, px = found
         touches = ((py.min() == 0 and y0 > 0) or (px.min() == 0 and x0 > 0)
                    or (py.max() == y1 - y0 - 1 and y1 < H) or (px.max() == x1 - x0 - 1 and x1 < W))
         if not touches or R >= r_max:
             return py + y0, px + x0
         R *= 2
+
+
+def _component_through(mask: np.ndarray, ly: int, lx: int):
+    """The 8-connected component of the True pixels of ``mask`` holding the first True pixel (in
+    raster order) of the 3 x 3 around (ly, lx): its (rows, columns) in raster order, or None when
+    that 3 x 3 has none."""
+    h, w = mask.shape
+    ya, xa = max(0, ly - 1), max(0, lx - 1)
+    sub = mask[ya: ly + 2, xa: lx + 2]
+    first = int(np.argmax(sub.reshape(-1)))
+    if not sub.reshape(-1)[first]:
+        return None
+    seed = (ya + first // sub.shape[1]) * w + xa + first % sub.shape[1]
+    lin = np.flatnonzero(mask)
+    if lin.size == 1:
+        return np.divmod(lin, w)
+    a, b = _raster_neighbours(lin, h, w)
+    comp = _connected_labels(lin.size, a, b)
+    return np.divmod(lin[comp == comp[np.searchsorted(lin, seed)]], w)
+
+
+def _raster_neighbours(lin: np.ndarray, H: int, W: int):
+    """The pairs (i, j) of the pixels ``lin`` (sorted linear indices y * W + x) that are
+    8-neighbours (each pair once: j right of, or in the row below, i)."""
+    py, px = np.divmod(lin, W)
+    a_idx, b_idx = [], []
+    for dy, dx in ((0, 1), (1, -1), (1, 0), (1, 1)):
+        ny_, nx_ = py + dy, px + dx
+        ok = (nx_ >= 0) & (nx_ < W) & (ny_ < H)
+        tgt = ny_ * W + nx_
+        pos = np.searchsorted(lin, tgt)
+        hit = ok & (pos < lin.size) & (lin[np.minimum(pos, lin.size - 1)] == tgt)
+        a_idx.append(np.flatnonzero(hit))
+        b_idx.append(pos[hit])
+    return np.concatenate(a_idx), np.concatenate(b_idx)
+
+
+def _dilate3x3(m: np.ndarray) -> np.ndarray:
+    """Each 2-D slice ``m[k]`` of a boolean stack dilated by a 3 x 3 square, outside = False
+    (``ndimage.binary_dilation(m, structure=np.ones((1, 3, 3)))``)."""
+    n, a, b = m.shape
+    pad = np.zeros((n, a + 2, b + 2), bool)
+    pad[:, 1:-1, 1:-1] = m
+    out = m.copy()
+    for dj in range(3):
+        for di in range(3):
+            if dj != 1 or di != 1:
+                out |= pad[:, dj: dj + a, di: di + b]
+    return out
 
 
 def _connected_labels(n: int, a, b) -> np.ndarray:
@@ -614,16 +693,7 @@ def _saturated_pixels_near(arr, sat: float, cy, cx, h: int) -> _SaturatedPixels:
     kk, jj, ii = np.nonzero(np.nan_to_num(win, nan=-np.inf) >= sat)
     lin = np.unique((cy[kk] + jj - h) * W + (cx[kk] + ii - h))
     py_all, px_all = np.divmod(lin, W)
-    a_idx, b_idx = [], []
-    for dy, dx in ((0, 1), (1, -1), (1, 0), (1, 1)):
-        ny_, nx_ = py_all + dy, px_all + dx
-        ok = (nx_ >= 0) & (nx_ < W) & (ny_ < H)
-        tgt = ny_ * W + nx_
-        pos = np.searchsorted(lin, tgt)
-        hit = ok & (pos < lin.size) & (lin[np.minimum(pos, lin.size - 1)] == tgt)
-        a_idx.append(np.flatnonzero(hit))
-        b_idx.append(pos[hit])
-    comp = _connected_labels(lin.size, np.concatenate(a_idx), np.concatenate(b_idx))
+    comp = _connected_labels(lin.size, *_raster_neighbours(lin, H, W))
     return _SaturatedPixels(lin, py_all, px_all, comp)
 
 
@@ -777,7 +847,7 @@ def _saturated_defects(arr, g: BackgroundCells, ys, xs, sat: float, r: int):
     n_in = satw[:, inner].sum(axis=1)
     outer_sat = satw[:, ~inner].any(axis=1)
     bkg = _bkg_at(g, ys[on], xs[on])
-    ring = ndimage.binary_dilation(satw, structure=np.ones((1, 3, 3), bool)) & ~satw
+    ring = _dilate3x3(satw) & ~satw
     wing_min = bkg + _SATURATED_WING_FRACTION * (sat - bkg)
     n_wing = (ring & (np.nan_to_num(w, nan=-np.inf) >= wing_min[:, None, None])).reshape(on.size, -1).sum(axis=1)
     d = (n_in <= 9) & ~outer_sat & (n_wing < 3)
@@ -810,13 +880,13 @@ def _sharp_pixels(arr, g: BackgroundCells, ys, xs, r: int, sigma: float, gain: f
 _TREES: dict = {}
 
 
-def _mask_tree(masks) -> cKDTree:
+def _mask_tree(masks):
     """k-d tree of the masked pixels (the last one built is kept: two callers per frame)."""
     my, mx = masks
     key = (id(my), id(mx), my.size)
     hit = _TREES.get("last")
     if hit is None or hit[0] != key or hit[1] is not my:
-        _TREES["last"] = hit = (key, my, cKDTree(np.column_stack([my, mx]).astype(float)))
+        _TREES["last"] = hit = (key, my, _kd_tree(np.column_stack([my, mx]).astype(float)))
     return hit[2]
 
 
@@ -824,11 +894,11 @@ def _only_defect(arr, g: BackgroundCells, ys, xs, S, r: int, masks, threshold_si
     """Candidates whose box sum falls below the detection threshold without the masked pixels."""
     my, mx = masks
     lists = _mask_tree(masks).query_ball_point(np.column_stack([ys, xs]).astype(float), r=r * math.sqrt(2.0) + 0.01)
-    counts = np.fromiter((len(li) for li in lists), np.int64, len(lists))
+    counts = np.fromiter(map(len, lists), np.int64, len(lists))
     out = np.zeros(ys.size, bool)
     if counts.sum() == 0:
         return out
-    q = np.fromiter((i for li in lists for i in li), np.int64, int(counts.sum()))
+    q = np.fromiter(itertools.chain.from_iterable(lists), np.int64, int(counts.sum()))
     k = np.repeat(np.arange(ys.size), counts)
     inbox = (np.abs(my[q] - ys[k]) <= r) & (np.abs(mx[q] - xs[k]) <= r)
     q, k = q[inbox], k[inbox]
@@ -846,10 +916,10 @@ def _masks_near(ys, xs, masks, h: int):
     my, mx = masks
     lists = _mask_tree(masks).query_ball_point(np.column_stack([ys, xs]).astype(float),
                                                r=(h + 1) * math.sqrt(2.0) + 1.0)
-    counts = np.fromiter((len(li) for li in lists), np.int64, len(lists))
+    counts = np.fromiter(map(len, lists), np.int64, len(lists))
     if counts.sum() == 0:
         return None
-    flat = np.fromiter((q for li in lists for q in li), np.int64, int(counts.sum()))
+    flat = np.fromiter(itertools.chain.from_iterable(lists), np.int64, int(counts.sum()))
     mlast = np.cumsum(counts)
     return (mlast - counts, mlast, my[flat], mx[flat])
 
@@ -1012,7 +1082,7 @@ def _find_lines(ys, xs, fwhm: float, shape, saturated=None):
         return []
     pts = np.column_stack([xs, ys]).astype(np.float64)
     link = max(3.0, 2.5 * fwhm)
-    pairs = cKDTree(pts).query_pairs(link, output_type="ndarray")
+    pairs = _kd_tree(pts).query_pairs(link, output_type="ndarray")
     if pairs.shape[0] < 5:
         return []
     lab = _connected_labels(n, pairs[:, 0], pairs[:, 1])
@@ -1398,6 +1468,8 @@ def _defect_rows(arr, g: BackgroundCells, my, mx) -> np.ndarray:
     y0, x0 = int(my.min()), int(mx.min())
     box = np.zeros((int(my.max()) - y0 + 1, int(mx.max()) - x0 + 1), bool)
     box[my - y0, mx - x0] = True
+    from scipy import ndimage   # (keep_suspect only; the import is slow)
+
     lab, n = ndimage.label(box, structure=np.ones((3, 3), bool))
     ly, lx = np.nonzero(lab)
     ids = lab[ly, lx]
@@ -1439,7 +1511,7 @@ def _redetect(arr, g: BackgroundCells, r, threshold_sigma, ys, xs, others, sus_i
         return empty
     # not the maxima of stars measured already
     if others.size:
-        d, _ = cKDTree(np.column_stack([ys[others], xs[others]]).astype(float)).query(
+        d, _ = _kd_tree(np.column_stack([ys[others], xs[others]]).astype(float)).query(
             np.column_stack([new_y, new_x]).astype(float), distance_upper_bound=1.5)
         new = ~np.isfinite(d)
         new_y, new_x, par = new_y[new], new_x[new], par[new]
@@ -1459,7 +1531,7 @@ def _drop_duplicates(stars: np.ndarray, dist_px: float) -> np.ndarray:
     if stars.size < 2:
         return stars
     pts = np.column_stack([stars["x_px"], stars["y_px"]])
-    pairs = cKDTree(pts).query_pairs(max(dist_px, 0.5), output_type="ndarray")
+    pairs = _kd_tree(pts).query_pairs(max(dist_px, 0.5), output_type="ndarray")
     if pairs.size == 0:
         return stars
     drop = np.zeros(stars.size, bool)
