@@ -67,3 +67,14 @@ def test_solve_path_loads_no_plotting_batch_or_statistics_module(tmp_path, clean
     mods = loaded_after(code)
     assert (tmp_path / "r.json").exists()
     assert heavy(mods, NEVER_IN_SOLVE) == []
+
+
+def test_warmup_runs_every_common_kernel():
+    """`python -m dzc.warmup` (run by `make venv`) goes through outliers, defect map, extraction
+    of 16-bit and float frames and identification without error; in this process the kernels are
+    compiled or loaded already, so it is quick."""
+    from dzc.warmup import _synthetic_frames, compile_kernels
+
+    frames = _synthetic_frames(n=2, size=64)
+    assert frames[0].dtype.name == "uint16" and frames[0].max() == 65535   # a saturated star
+    assert compile_kernels() > 0

@@ -1,0 +1,74 @@
+"""Compile dzc's numba kernels into their cache, once, before the first solve.
+
+    python -m dzc.warmup        # `make venv` runs it after installing
+
+The hot loops of extraction and identification are numba functions compiled on first use and
+cached next to the package's sources (``dzc/__pycache__``, or ``$NUMBA_CACHE_DIR``).  Compiling
+them costs about a minute of CPU, which a fresh installation would otherwise spend inside its
+first ``dzc solve`` — twice over, in both worker processes at once (README, "Speed").  This
+module runs each kernel on small synthetic frames (16-bit and float, with stars, a saturated
+star, hot pixels and a defect map), so the first real solve only loads them from the cache.
+Kernels of rarer paths (blind identification, the simulator) still compile when first used.
+"""
+from __future__ import annotations
+
+import sys
+import time
+
+import numpy as np
+
+
+def _synthetic_frames(n: int = 5, size: int = 256, seed: int = 0):
+    """``n`` 16-bit frames with ~60 Gaussian stars (one saturated), hot pixels at fixed places."""
+    rng = np.random.default_rng(seed)
+    yy, xx = np.mgrid[0:size, 0:size]
+    hot = rng.integers(0, size, (2, 12))
+    frames = []
+    for k in range(n):
+        img = rng.normal(1000.0, 12.0, (size, size))
+        for _ in range(60):
+            y, x = rng.uniform(8, size - 8, 2)
+            img += rng.uniform(500, 20000) * np.exp(-((yy - y) ** 2 + (xx - x) ** 2) / (2 * 1.3 ** 2))
+        img += 400000.0 * np.exp(-((yy - 100.3) ** 2 + (xx - 120.6) ** 2) / (2 * 1.6 ** 2))   # saturated
+        img[hot[0], hot[1]] = 60000.0
+        frames.append(np.clip(img, 0, 65535).astype(np.uint16))
+    return frames
+
+
+def compile_kernels(verbose: bool = False) -> float:
+    """Run every common kernel once (compiling or loading it); returns the seconds it took."""
+    from .defects import build_defect_map, frame_outliers
+    from .extract import extract
+    from .geometry import gnomonic_inverse, unit_from_lonlat_deg
+    from .identify import identify
+
+    t0 = time.perf_counter()
+    frames = _synthetic_frames()
+    outs = [frame_outliers(f) for f in frames]
+    frame_outliers(frames[0].astype(np.float32))
+    dmap = build_defect_map(outs)
+    calibrated = dmap.apply(frames[0])                      # float32, defect pixels NaN (as in a solve)
+    for data in (calibrated, frames[0]):
+        extract(data, measure_max=40)
+        stars = extract(data)
+    # identification: the image stars themselves as the references (a similarity apart)
+    scale = 5e-5
+    xy = np.c_[stars["x_px"], stars["y_px"]]
+    centre = np.array([128.0, 128.0])
+    zen = unit_from_lonlat_deg(10.0, 50.0)
+    refs = gnomonic_inverse((xy - centre) * scale, zen)
+    identify(xy, stars["flux"], refs, -2.5 * np.log10(np.maximum(stars["flux"], 1.0)), center_dir=zen,
+             scale_rad_per_px=scale, center_px=centre, max_offset_rad=0.01, shape=(256, 256))
+    dt = time.perf_counter() - t0
+    if verbose:
+        print(f"dzc: numba kernels compiled or loaded from their cache in {dt:.1f} s")
+    return dt
+
+
+def main() -> int:
+    compile_kernels(verbose=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
