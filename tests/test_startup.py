@@ -75,6 +75,6 @@ def test_warmup_runs_every_common_kernel():
     compiled or loaded already, so it is quick."""
     from dzc.warmup import _synthetic_frames, compile_kernels
 
-    frames = _synthetic_frames(n=2, size=64)
+    frames = _synthetic_frames(n=1)
     assert frames[0].dtype.name == "uint16" and frames[0].max() == 65535   # a saturated star
     assert compile_kernels() > 0
