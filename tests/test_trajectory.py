@@ -299,7 +299,10 @@ def test_rigorous_predict_exact_and_axis_from_plates():
     xy = [c.dir_to_pixel(at(t)) for c, t in zip(cams, times)]
     # the axis and the turn from the two outer frames' plates
     ax, turn = axis_from_plates(cams[0], cams[2], (2048, 1536), up_hint=U)
-    assert np.degrees(np.arccos(np.clip(ax @ axis, -1, 1))) * 3600 < 1e-3
+    # (the angle by atan2 of |a x b| and a.b: arccos cannot tell angles below ~3 mas from 0)
+    from dzc.geometry import ARCSEC_PER_RAD, angle_between_rad
+
+    assert float(angle_between_rad(ax, axis)) * ARCSEC_PER_RAD < 1e-3
     assert turn == pytest.approx(90.0, abs=1e-9)
     for k in (0, 2):
         p = rigorous_predict(cams[k], xy[k], 45.0 * k, 45.0, times[k], times[1], ax)
