@@ -15,11 +15,17 @@ import json
 import math
 import os
 import tempfile
+import threading
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Iterable
 
 from .errors import DzcError, FrameError, SessionError
+
+#: ``warnings.catch_warnings`` swaps process-wide state (the filter list, ``showwarning``), and the
+#: frame workers of a solve are threads: the blocks on their path that use it hold this lock
+#: (Python before 3.14 has no per-thread warning context)
+WARNINGS_LOCK = threading.RLock()
 
 #: file name endings recognised as frames when a folder is given (any case),
 #: and refused as names of dzc's other outputs

@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ._io import WARNINGS_LOCK
 from .errors import DzcError
 from .geometry import local_frame
 
@@ -204,7 +205,7 @@ class ApparentPlaces:
         self.eop_values = ev = self.eop.at(self.t_utc)
         utc1, utc2 = self.t_utc.jd1, self.t_utc.jd2
         elong, phi, hm = np.radians(self.site.lon_deg), np.radians(self.site.lat_deg), float(self.site.height_m)
-        with warnings.catch_warnings():
+        with WARNINGS_LOCK, warnings.catch_warnings():
             warnings.simplefilter("ignore", erfa.ErfaWarning)  # "dubious year" past the leap-second table
             # per-epoch quantities, once (no refraction: phpa = 0)
             self.astrom, self.eo = erfa.apco13(utc1, utc2, ev.dut1_s, elong, phi, hm, ev.xp_rad, ev.yp_rad,

@@ -23,7 +23,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from ._io import atomic_open
+from ._io import WARNINGS_LOCK, atomic_open
 from .errors import CatalogError
 
 log = logging.getLogger(__name__)
@@ -520,7 +520,7 @@ def _pmsafe(ra, dec, pr, pd, px_arcsec, ep1, ep2):
 
     j1a, j1b = _jyear_to_jd(ep1)
     j2a, j2b = _jyear_to_jd(ep2)
-    with warnings.catch_warnings():
+    with WARNINGS_LOCK, warnings.catch_warnings():
         warnings.simplefilter("ignore", erfa.ErfaWarning)
         return erfa.pmsafe(ra, dec, pr, pd, px_arcsec, 0.0, j1a, j1b, j2a, j2b)
 

@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ._io import WARNINGS_LOCK
 from .errors import EOPError
 from .geometry import RAD_PER_ARCSEC
 
@@ -178,13 +179,13 @@ class EarthOrientation:
 
         iers = self._iers
         t = t_utc if isinstance(t_utc, Time) else Time(t_utc, scale="utc")
-        with warnings.catch_warnings():
+        with WARNINGS_LOCK, warnings.catch_warnings():
             warnings.simplefilter("ignore", erfa.ErfaWarning)  # "dubious year" past the leap-second table
             dut1, st1 = self.table.ut1_utc(t, return_status=True)
             xp, yp, st2 = self.table.pm_xy(t, return_status=True)
 
         def iso():
-            with warnings.catch_warnings():
+            with WARNINGS_LOCK, warnings.catch_warnings():
                 warnings.simplefilter("ignore", erfa.ErfaWarning)
                 return np.atleast_1d(t.utc.iso)
         st1, st2 = np.asarray(st1), np.asarray(st2)

@@ -21,7 +21,7 @@ from typing import Sequence
 
 import numpy as np
 
-from ._io import list_frame_files
+from ._io import WARNINGS_LOCK, list_frame_files
 from .geometry import pixel_angle_rad, wrap_deg
 from .errors import FrameError, SessionError
 
@@ -363,7 +363,7 @@ def _time(header, key, path) -> Time:
     y, mo, d, hh, mm, ss, frac, z, osign, oh, om = m.groups()
     iso = f"{y}-{mo}-{d}T{hh}:{mm}:{ss}{frac if frac and frac != '.' else ''}"
     try:
-        with warnings.catch_warnings():
+        with WARNINGS_LOCK, warnings.catch_warnings():
             warnings.simplefilter("ignore")   # ERFA's "dubious year" and the like
             t = Time(iso, format="isot", scale="utc")
     except Exception:   # noqa: BLE001 - ERFA's "bad day", "bad hour", ...
@@ -512,6 +512,7 @@ class _Opened:
             raise FrameError("file not found", path)
         if path.is_dir():
             raise FrameError("is a folder, not a FITS file", path)
+        WARNINGS_LOCK.acquire()   # released by _close (a frame is read by one thread at a time)
         self._warn = warnings.catch_warnings(record=True)
         self.caught = self._warn.__enter__()
         warnings.simplefilter("always")
@@ -547,6 +548,7 @@ class _Opened:
             self._fh.close()
         self._np.__exit__(None, None, None)
         self._warn.__exit__(None, None, None)
+        WARNINGS_LOCK.release()
 
     def __exit__(self, *exc):
         self._close()

@@ -18,7 +18,7 @@ import logging
 import math
 import os
 import time
-from concurrent.futures import Executor, ProcessPoolExecutor
+from concurrent.futures import Executor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -488,14 +488,22 @@ def _outliers_job(args):
 
 
 class _Workers:
-    """The frame workers of a solve: ``n`` processes, frame k always to process k mod n, so that the
-    pixels a worker read for a frame's defect pass are still there for its extraction; or a
-    user's executor as it is (no pixels kept: the frame may go to another process)."""
+    """The frame workers of a solve: ``n`` threads, frame k always to thread k mod n (so the
+    pixels read for a frame's defect pass are there for its extraction); or a user's executor as
+    it is (no pixels kept: the frame may go to another process).
+
+    Threads, not processes: the extraction's and identification's kernels release the GIL (numba
+    ``nogil``), and threads share what one process has loaded — the imports, the compiled
+    kernels, the catalogue, the EOP table — where each worker process had to load them again
+    (~1.5 s of every ``dzc solve`` on 2 cores).  Code on the workers' path that touches
+    process-wide warning state holds :data:`dzc._io.WARNINGS_LOCK`."""
 
     def __init__(self, n: int = 0, executor: Executor | None = None):
+        from concurrent.futures import ThreadPoolExecutor
+
         self.executor = executor
-        self.pools = [] if executor is not None else [ProcessPoolExecutor(max_workers=1, mp_context=_mp_context())
-                                                     for _ in range(n)]
+        self.pools = [] if executor is not None else [ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"dzc-frames-{k}")
+                                                     for k in range(n)]
 
     @property
     def pinned(self) -> bool:
@@ -837,18 +845,6 @@ def _session_defects(session: Session, settings: SolveSettings, pool: "_Workers 
     return D.DefectMap.empty(shape, "none", inst)
 
 
-def _mp_context():
-    """Start method of the frame workers: ``fork`` where the platform offers it safely (Linux), so
-    that scripts without an ``if __name__ == "__main__"`` guard, notebooks and ``python -`` work;
-    ``spawn`` elsewhere (macOS, Windows)."""
-    import multiprocessing as mp
-    import sys
-
-    if sys.platform.startswith("linux") and "fork" in mp.get_all_start_methods():
-        return mp.get_context("fork")
-    return mp.get_context("spawn")
-
-
 def _cache_key(info: FrameInfo, settings: SolveSettings):
     st = info.path.stat()
     return (str(info.path.resolve()), st.st_mtime_ns, st.st_size, settings.catalog, settings.approx_lat_deg,
@@ -937,7 +933,8 @@ _SOLVE_DOC = """
     are :class:`SolveSettings` fields that replace those of ``settings`` (``plate_model=``,
     ``eop_file=``, ``assume_level_arcsec=``, …; another name raises :class:`TypeError`).
     ``cache`` (a dict kept by the caller, e.g. ``dzc watch``) keeps the per-frame work between
-    calls; ``executor`` runs the per-frame work (default: a process pool over ``workers`` cores).
+    calls; ``executor`` runs the per-frame work (default: ``workers`` threads, 2 or the cores; a
+    ``concurrent.futures`` executor of processes works too).
     ``defect_map``: a :class:`dzc.defects.DefectMap` to use as it is (``dzc watch`` keeps the one
     of its first solution), instead of the settings' ``defects`` mode (``auto``: from the
     session's frames, else the instrument's cached one; ``session``, ``cache``, ``off``).

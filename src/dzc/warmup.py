@@ -29,21 +29,23 @@ def _synthetic_frames(n: int = 5, size: int = 256, seed: int = 0):
         for _ in range(60):
             y, x = rng.uniform(8, size - 8, 2)
             img += rng.uniform(500, 20000) * np.exp(-((yy - y) ** 2 + (xx - x) ** 2) / (2 * 1.3 ** 2))
-        img += 400000.0 * np.exp(-((yy - 100.3) ** 2 + (xx - 120.6) ** 2) / (2 * 1.6 ** 2))   # saturated
+        c = 0.4 * size + 0.3
+        img += 400000.0 * np.exp(-((yy - c) ** 2 + (xx - c - 20.3) ** 2) / (2 * 1.6 ** 2))   # saturated
         img[hot[0], hot[1]] = 60000.0
         frames.append(np.clip(img, 0, 65535).astype(np.uint16))
     return frames
 
 
-def compile_kernels(verbose: bool = False) -> float:
-    """Run every common kernel once (compiling or loading it); returns the seconds it took."""
+def compile_kernels(verbose: bool = False, size: int = 256) -> float:
+    """Run every common kernel once (compiling or loading it) on ``size``² frames; returns the
+    seconds it took."""
     from .defects import build_defect_map, frame_outliers
     from .extract import extract
     from .geometry import gnomonic_inverse, unit_from_lonlat_deg
     from .identify import identify
 
     t0 = time.perf_counter()
-    frames = _synthetic_frames()
+    frames = _synthetic_frames(size=size)
     outs = [frame_outliers(f) for f in frames]
     frame_outliers(frames[0].astype(np.float32))
     dmap = build_defect_map(outs)
@@ -54,11 +56,11 @@ def compile_kernels(verbose: bool = False) -> float:
     # identification: the image stars themselves as the references (a similarity apart)
     scale = 5e-5
     xy = np.c_[stars["x_px"], stars["y_px"]]
-    centre = np.array([128.0, 128.0])
+    centre = np.array([size / 2.0, size / 2.0])
     zen = unit_from_lonlat_deg(10.0, 50.0)
     refs = gnomonic_inverse((xy - centre) * scale, zen)
     identify(xy, stars["flux"], refs, -2.5 * np.log10(np.maximum(stars["flux"], 1.0)), center_dir=zen,
-             scale_rad_per_px=scale, center_px=centre, max_offset_rad=0.01, shape=(256, 256))
+             scale_rad_per_px=scale, center_px=centre, max_offset_rad=0.01, shape=(size, size))
     dt = time.perf_counter() - t0
     if verbose:
         print(f"dzc: numba kernels compiled or loaded from their cache in {dt:.1f} s")

@@ -134,7 +134,7 @@ def register(sub) -> None:
     add_solve_options(p)
     p.add_argument("--identified-csv", metavar="DIR", help="write each frame's identified stars as CSV into DIR")
     p.add_argument("--report", metavar="HTML", help="also write the HTML report")
-    p.add_argument("--workers", type=int, help="processes for the per-frame work (default: 2 or the cores)")
+    p.add_argument("--workers", type=int, help="threads for the per-frame work (default: 2 or the cores)")
     p.add_argument("--one-session", action="store_true",
                    help="refuse frames of more than one set-up (see --max-gap) instead of solving each")
     p.set_defaults(func=run)
