@@ -6,7 +6,10 @@ Simulates (once; reused when DIR already holds them) a clean session (noise-free
 motion, no wobble, no tilt noise: the software's own error) and a realistic one (photon and read
 noise, 0.25" image motion, 0.3" axis wobble, tilt and zero offsets, faint non-catalogue stars,
 hot pixels, cosmics, 0.3 px distortion), solves both, and times SEP's background + extract +
-winpos on the same frames (one core, frames already in memory) in the same run.
+winpos on the same frames (one core, frames already in memory) in the same run.  Two speed
+figures (issue 19), best of ``--repeat`` interleaved runs: ``solve_session`` inside this warm
+process against SEP on frames in memory, and the command ``dzc solve`` from start to exit
+(Python, imports, kernels, result.json) against SEP including its reading of the frames.
 """
 from __future__ import annotations
 
@@ -15,6 +18,7 @@ import json
 import math
 import os
 import resource
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -49,6 +53,8 @@ CLAIMS = {
     "dzc solve of the realistic session [s] (no target: ~2.5 × 4.3 s)": ("<=", 11.0, "timing"),
     "dzc solve / SEP extraction alone": ("<=", 1.0, "timing"),
     "identification per frame [ms]": ("<=", 10.0, "timing"),
+    # issue 19: the command a user runs, start to exit, against SEP including its reading
+    "command dzc solve, start to exit / SEP with reading": ("<=", 0.3, "timing"),
 }
 
 CLEAN = dict(noise_free=True, image_motion_arcsec=0.0, axis_wobble_arcsec=0.0, tilt_noise_arcsec=0.0,
@@ -70,13 +76,16 @@ def errors(r: dict, truth: dict) -> tuple[float, float]:
     return dlat, dlon * math.cos(math.radians(truth["astronomical_latitude_deg"]))
 
 
-def sep_time(paths) -> float:
+def sep_time(paths, reading: bool = False) -> float:
+    """SEP's background + extract + winpos of the frames, one core; with ``reading`` the time to
+    read each frame (astropy, as dzc does) and make it float32 is counted too."""
     import sep
 
     total = 0.0
     for p in paths:
+        t0 = time.perf_counter()
         data = read_frame_data(p).astype(np.float32)
-        t = time.perf_counter()
+        t = t0 if reading else time.perf_counter()
         bkg = sep.Background(data)
         sub = data - bkg
         objs = sep.extract(sub, 5.0, err=bkg.globalrms)
@@ -117,13 +126,27 @@ def main() -> int:
             joint_rows.append((name, jlat, jlon, j["sigma_latitude_arcsec"], j["sigma_longitude_arcsec"],
                                j["minus_pair_mean_latitude_arcsec"], j["minus_pair_mean_longitude_arcsec"]))
     paths = read_session(base / "realistic").paths
-    walls, seps = [rows[1][6]], []
-    for _ in range(args.repeat):
+    walls, seps, cmds, seps_read = [rows[1][6]], [], [], []
+    out = Path(args.dir) / "bench-result.json"
+    cmd = [str(Path(sys.executable).with_name("dzc")), "solve", str(base / "realistic"), "--out", str(out), "-q",
+           "--workers", str(args.workers), "--plate-model", args.plate_model]
+    for _ in range(args.repeat):   # interleaved: in-process solve, SEP in memory, the command, SEP with reading
         seps.append(sep_time(paths))
         t = time.perf_counter()
         solve_session(base / "realistic", workers=args.workers, plate_model=args.plate_model)
         walls.append(time.perf_counter() - t)
+        t = time.perf_counter()
+        subprocess.run(cmd, check=True)
+        cmds.append(time.perf_counter() - t)
+        seps_read.append(sep_time(paths, reading=True))
     t_sep = min(seps, default=math.nan)   # --repeat 0: no SEP timing
+    t_cmd, t_sep_read = min(cmds, default=math.nan), min(seps_read, default=math.nan)
+    if cmds:
+        same = json.loads(out.read_text())
+        ref = solve_session(base / "realistic", workers=args.workers, plate_model=args.plate_model).to_dict()
+        dcmd = max(abs(same[k] - ref[k]) * 3600 for k in ("astronomical_latitude_deg", "astronomical_longitude_deg"))
+    else:
+        dcmd = math.nan
     peak_mb = max(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss) / 1024
     print(f"\n## dzc solve, 16-frame {args.preset} sessions ({args.plate_model}, {args.workers} workers)\n")
     print("| session | dPhi [\"] | dLambda cos Phi [\"] | sigma Phi [\"] | sigma Lambda [\"] | pairs | |err|/sigma (max) | solve wall [s] | identify [ms/frame] | extract [ms/frame, CPU] |")
@@ -142,6 +165,12 @@ def main() -> int:
     print(f"SEP background + extract + winpos of the same 16 frames (1 core, in memory): {t_sep:.2f} s "
           f"(all: {', '.join(f'{w:.2f}' for w in seps)})")
     print(f"dzc solve (read + extract + identify + solve, {args.workers} workers) / SEP extraction alone: {wall_real / t_sep:.2f}")
+    print(f"\nthe command `dzc solve` from start to exit (Python start, imports, workers, result.json), best of "
+          f"{args.repeat}: {t_cmd:.2f} s (all: {', '.join(f'{w:.2f}' for w in cmds)})")
+    print(f"SEP reading + background + extract + winpos of the same 16 frames (1 core): {t_sep_read:.2f} s "
+          f"(all: {', '.join(f'{w:.2f}' for w in seps_read)})")
+    print(f"command dzc solve / SEP with reading: {t_cmd / t_sep_read:.2f}   "
+          f"(the command's Φ, Λ against the in-process solve: {dcmd:.1e}\")")
     print(f"peak resident memory of this process or one worker: {peak_mb:.0f} MB")
     figs = []
     for name, dlat, dlon, sl, so, npair, wall, idt, ext in rows:
@@ -152,7 +181,8 @@ def main() -> int:
     figs += [("peak resident memory [MB]", peak_mb),
              ("dzc solve of the realistic session [s] (no target: ~2.5 × 4.3 s)", wall_real)]
     if args.preset == "kaf16803":
-        figs += [("dzc solve / SEP extraction alone", wall_real / t_sep), ("identification per frame [ms]", rows[1][7])]
+        figs += [("dzc solve / SEP extraction alone", wall_real / t_sep), ("identification per frame [ms]", rows[1][7]),
+                 ("command dzc solve, start to exit / SEP with reading", t_cmd / t_sep_read)]
     return check(args, CLAIMS, figs)
 
 

@@ -49,7 +49,7 @@ def main() -> int:
     live = Path(tempfile.mkdtemp(prefix="dzc-bench-watch-"))
     from dzc.solve import SolveSettings, solve_sessions
 
-    solve_sessions(frames[:2] + frames[-2:], SolveSettings(defects="cache"))   # kernels loaded, as after a first frame
+    solve_sessions([frames[0], frames[4]], SolveSettings(defects="cache"))   # kernels loaded, as after a first pair
     rows = []
     done = threading.Event()
 
