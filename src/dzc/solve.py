@@ -1,9 +1,9 @@
 """The main job: a session of zenith frames → Φ, Λ, ξ, η with honest uncertainties.
 
-Stages (one way): for every frame (in parallel over processes) read the pixels, extract the
+Stages (one way): for every frame (in parallel over two threads) read the pixels, extract the
 stars, query the catalogue window of paper 000's eq. 16 around the approximate zenith, compute
 the stars' apparent directions in ITRS at the frame's epoch, identify.  Then, in the main
-process: refraction about the current plumb-line estimate, the plate solution of every frame,
+thread: refraction about the current plumb-line estimate, the plate solution of every frame,
 filling of cloud-covered frames from their neighbours (paper 001), the rotation-axis point of
 every opposite pair, the tilt correction, the session mean; the refraction is iterated about
 the new plumb line (each pass shrinks its error by ~60"/206265").
@@ -276,7 +276,7 @@ def _calibrated_pixels(info: FrameInfo, settings: SolveSettings):
 #: the calibrated pixels a process read for a frame's defect pass, kept for the same frame's
 #: extraction (path → (file stamp, data, saturation)): each frame is read once, not twice
 _PIXELS: dict = {}
-#: ... at most this many bytes of them per process (a 16-frame 4096² session: 8 x 32 MB a worker)
+#: ... at most this many bytes of them in the process (a 16-frame 4096² session: 16 x 32 MB)
 PIXEL_KEEP_BYTES = 1 << 30
 
 
@@ -347,7 +347,7 @@ def process_frame(info: FrameInfo, settings: SolveSettings, catalog=None, eop=No
                                         for ln in xinfo.lines]}
     identify_frame(work, settings, catalog, eop, window=window)
     work.timing_s["catalog"] = work.timing_s.get("catalog", 0.0) + t_cat
-    if work.outcome.ok:   # the first plate here, in parallel; the main process refines it
+    if work.outcome.ok:   # the first plate here, in parallel; the main thread refines it
         t3 = time.perf_counter()
         work.plate0 = _fit(work, work.approx_zenith, settings)
         work.timing_s["plate"] = time.perf_counter() - t3
