@@ -10,7 +10,7 @@ $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q -e '.[test,bench]'
-	$(PY) -m dzc.warmup   # the numba kernels into their cache now, not in the first solve (README, "Speed")
+	$(PY) -m dzc.warmup   # the numba kernels into their cache now, not in the first solve (README, "The whole solution")
 	rm -f $(VENV)/.installed-*; touch $(STAMP)
 
 venv: $(STAMP)
