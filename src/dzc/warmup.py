@@ -4,7 +4,7 @@
 
 The hot loops of extraction and identification are numba functions compiled on first use and
 cached next to the package's sources (``dzc/__pycache__``, or ``$NUMBA_CACHE_DIR``).  Compiling
-them costs about a minute of CPU, which a fresh installation would otherwise spend inside its
+them costs one to two minutes of CPU, which a fresh installation would otherwise spend inside its
 first ``dzc solve`` (README, "The whole solution").  This module runs each kernel on small synthetic frames (16-bit and float, with stars, a saturated
 star, hot pixels and a defect map), so the first real solve only loads them from the cache.
 Kernels of rarer paths (blind identification, the simulator) still compile when first used.
