@@ -7,7 +7,9 @@ cached next to the package's sources (``dzc/__pycache__``, or ``$NUMBA_CACHE_DIR
 them costs one to two minutes of CPU, which a fresh installation would otherwise spend inside its
 first ``dzc solve`` (README, "The whole solution").  This module runs each kernel on small synthetic frames (16-bit and float, with stars, a saturated
 star, hot pixels and a defect map), so the first real solve only loads them from the cache.
-Kernels of rarer paths (blind identification, the simulator) still compile when first used.
+The simulator's kernels (``dzc simulate``, ``make demo``, the test suite) are compiled too,
+by rendering one small frame with the typical detector defects; those of blind identification
+still compile when first used.
 """
 from __future__ import annotations
 
@@ -66,8 +68,21 @@ def compile_kernels(verbose: bool = False, size: int = 256) -> float:
     return dt
 
 
+def compile_simulator(verbose: bool = False) -> float:
+    """Render one small frame with the typical defects (the simulator's kernels); the seconds."""
+    from .simulate import SimConfig, render_frame
+
+    t0 = time.perf_counter()
+    render_frame(SimConfig.preset("small", n_frames=1, defects="typical", seed=1))
+    dt = time.perf_counter() - t0
+    if verbose:
+        print(f"dzc: the simulator's kernels compiled or loaded from their cache in {dt:.1f} s")
+    return dt
+
+
 def main() -> int:
     compile_kernels(verbose=True)
+    compile_simulator(verbose=True)
     return 0
 
 
