@@ -17,7 +17,6 @@ import argparse
 import json
 import math
 import os
-import resource
 import subprocess
 import sys
 import time
@@ -147,7 +146,14 @@ def main() -> int:
         dcmd = max(abs(same[k] - ref[k]) * 3600 for k in ("astronomical_latitude_deg", "astronomical_longitude_deg"))
     else:
         dcmd = math.nan
-    peak_mb = max(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss) / 1024
+    # the solve's own peak memory: the command in a child process of its own (os.wait4 gives that
+    # child's usage alone; this process also simulated the sessions and may have built the
+    # catalogue store, which need more)
+    child = subprocess.Popen(cmd)
+    _, status, usage = os.wait4(child.pid, 0)
+    if status != 0:
+        raise SystemExit(f"{' '.join(cmd)} failed (status {status})")
+    peak_mb = usage.ru_maxrss / 1024
     print(f"\n## dzc solve, 16-frame {args.preset} sessions ({args.plate_model}, {args.workers} workers)\n")
     print("| session | dPhi [\"] | dLambda cos Phi [\"] | sigma Phi [\"] | sigma Lambda [\"] | pairs | |err|/sigma (max) | solve wall [s] | identify [ms/frame] | extract [ms/frame, CPU] |")
     print("|---|---|---|---|---|---|---|---|---|---|")
@@ -171,7 +177,7 @@ def main() -> int:
           f"(all: {', '.join(f'{w:.2f}' for w in seps_read)})")
     print(f"command dzc solve / SEP with reading: {t_cmd / t_sep_read:.2f}   "
           f"(the command's Φ, Λ against the in-process solve: {dcmd:.1e}\")")
-    print(f"peak resident memory of this process or one worker: {peak_mb:.0f} MB")
+    print(f"peak resident memory of the command dzc solve (both worker threads): {peak_mb:.0f} MB")
     figs = []
     for name, dlat, dlon, sl, so, npair, wall, idt, ext in rows:
         sig = f"{name}: σ Φ, σ Λ [\"]" + (f" ({args.preset})" if name == "clean" else "")
