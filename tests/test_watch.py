@@ -11,8 +11,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import dzc.solve as S
 from dzc.errors import DzcError, SessionError
-from dzc.frames import make_header, write_frame
+from dzc.frames import make_header, read_frame_info, read_session, write_frame
+from dzc.solve import SolveSettings, prepare_frames, solve_sessions
 from dzc.watch import FrameWatcher, frame_is_complete, is_temporary_name, watch
 
 ROT = [45.0 * i for i in range(8)] + [45.0 * (7 - i) for i in range(8)]
@@ -262,10 +264,13 @@ def test_watch_real_solve_frames_copied_one_by_one(simulated_frames, tmp_path):
 
     new_work = []   # frames whose per-frame work each solution had to do (not in the cache)
 
+    def frame_work(cache):   # the cache's per-frame entries (not stage 2's memo)
+        return len([k for k in cache if k != ("stage2-memo",)])
+
     def counting_solve(paths, **kw):
-        before = len(kw["cache"])
+        before = frame_work(kw["cache"])
         r = solve_session(paths, **kw)
-        new_work.append(len(kw["cache"]) - before)
+        new_work.append(frame_work(kw["cache"]) - before)
         return r
 
     copier = threading.Thread(target=_copy_one_by_one, args=(src, live, 0.05, wait_after))
@@ -335,6 +340,77 @@ def test_watch_default_solver_measures_each_frame_as_it_arrives(simulated_frames
     assert len(updates) == 4 and all(u.latency_s >= u.solve_s * 0.5 for u in updates)
     res = json.loads((live / "result.json").read_text())
     plain = solve_sessions(sorted(live.glob("*.fits")), SolveSettings(defects="cache"), workers=1)[-1].to_dict()
-    assert res["astronomical_latitude_deg"] == plain["astronomical_latitude_deg"]
-    assert res["astronomical_longitude_deg"] == plain["astronomical_longitude_deg"]
-    assert res["sigma_latitude_arcsec"] == plain["sigma_latitude_arcsec"]
+    # the watch reuses plates fitted about a vertical within the refraction iteration's tolerance
+    # (dzc.solve._Stage2Memo): the same numbers to 0.1 mas
+    assert abs(res["astronomical_latitude_deg"] - plain["astronomical_latitude_deg"]) * 3600 < 2e-4
+    assert abs(res["astronomical_longitude_deg"] - plain["astronomical_longitude_deg"]) * 3600 < 2e-4
+    assert res["sigma_latitude_arcsec"] == pytest.approx(plain["sigma_latitude_arcsec"], rel=1e-3)
+    assert res["pairs_used"] == plain["pairs_used"] and res["frames_used"] == plain["frames_used"]
+
+
+# ------------------------------------------------- stage 2 again after each pair (dzc.solve._Stage2Memo)
+
+def _counting_fit(monkeypatch):
+    calls = []
+    real = S._fit
+
+    def fit(*a, **k):
+        calls.append(a[0].info.name)
+        return real(*a, **k)
+
+    monkeypatch.setattr(S, "_fit", fit)
+    return calls
+
+
+def test_incremental_solves_reuse_stage_2_and_match_the_plain_solve(simulated_frames, monkeypatch):
+    """Stage 2 solved again after each new pair (as dzc watch does): with a ``cache`` the plates,
+    pairs and filling decisions of the earlier solves are reused where their inputs are the same
+    (``dzc.solve._Stage2Memo``), and the result is the plain solve's to the refraction
+    iteration's tolerance (0.1 mas)."""
+    paths, _ = simulated_frames
+    infos = [read_frame_info(p) for p in paths]
+    st = SolveSettings(defects="cache")
+    cache: dict = {}
+    dm = prepare_frames(infos, st, cache=cache)
+    calls = _counting_fit(monkeypatch)
+    # frames arriving: a solve after each new opposite pair (frames 5, 6, …: the way back)
+    for n in range(5, len(infos) + 1):
+        calls.clear()
+        last = solve_sessions(infos[:n], st, cache=cache, defect_map=dm, workers=1)[-1].to_dict()
+    # the last solve added one frame (one new pair): only a few plates were fitted again
+    assert len(calls) <= 4, calls
+    calls.clear()
+    plain = solve_sessions(infos, st, defect_map=dm, workers=1)[-1].to_dict()
+    assert len(calls) >= len(infos)    # no cache: no memo, every plate fitted again
+    for k in ("astronomical_latitude_deg", "astronomical_longitude_deg"):
+        assert abs(last[k] - plain[k]) * 3600 < 2e-4, k
+    for k in ("sigma_latitude_arcsec", "sigma_longitude_arcsec"):
+        assert last[k] == pytest.approx(plain[k], rel=1e-3), k
+    assert last["pairs_used"] == plain["pairs_used"]
+    assert [p["frames"] for p in last["pairs"]] == [p["frames"] for p in plain["pairs"]]
+    assert last["warnings"] == plain["warnings"]
+
+
+def test_memo_refits_a_plate_when_the_vertical_moves(simulated_frames):
+    """A plate fitted about one vertical is not reused for another more than the tolerance away."""
+    from dzc.geometry import unit_from_lonlat_deg
+
+    paths, _ = simulated_frames
+    res = solve_sessions(paths, SolveSettings(defects="off"), workers=1)[-1]
+    w = next(w for w in res.works if w.outcome.ok)
+    memo = S._Stage2Memo()
+    lat, lon = res.data["astronomical_latitude_deg"], res.data["astronomical_longitude_deg"]
+    z = unit_from_lonlat_deg(lon, lat)
+    a = memo.fit(w, z, res_settings := SolveSettings(defects="off"))
+    assert memo.fit(w, unit_from_lonlat_deg(lon, lat + 0.1 / 3600), res_settings) is a       # 0.1″: the same
+    b = memo.fit(w, unit_from_lonlat_deg(lon, lat + 1.0 / 3600), res_settings)                 # 1″: refitted
+    assert b is not a and not np.allclose(b.dirs, a.dirs, rtol=0, atol=1e-12)
+    assert memo.fit(w, z, res_settings.replace(plate_model="similarity")) is not a                 # other settings
+
+
+def test_read_session_takes_headers_read_already(simulated_frames):
+    paths, _ = simulated_frames
+    a = read_session(paths)
+    b = read_session([read_frame_info(p) for p in reversed(paths)])
+    assert [f.name for f in a.frames] == [f.name for f in b.frames]
+    assert a.pairs == b.pairs and a.warnings == b.warnings

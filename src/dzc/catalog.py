@@ -13,6 +13,7 @@ of proper motion, uncertainties) and for the import formats.
 from __future__ import annotations
 
 import contextlib
+import copy
 import json
 import logging
 import os
@@ -216,6 +217,7 @@ class Catalog:
         self._zone_height = float(header["zone_height_deg"])
         self._offsets = np.asarray(header["zone_offsets"], dtype=np.int64)
         self._nzones = len(self._offsets) - 1
+        self._described: dict | None = None
 
     # -- opening ------------------------------------------------------------------------------
     @classmethod
@@ -275,7 +277,13 @@ class Catalog:
         return self._data
 
     def describe(self) -> dict:
-        """A summary (JSON-serialisable) of what the store holds."""
+        """A summary (JSON-serialisable) of what the store holds (worked out once per store: the
+        counts scan every star, ~50 ms for the default store; each call gets its own copy)."""
+        if self._described is None:
+            self._described = self._describe()
+        return copy.deepcopy(self._described)
+
+    def _describe(self) -> dict:
         d = self._data
         out = {
             "name": self.name,

@@ -962,7 +962,8 @@ def sessions_of(session: Session, *, max_gap_s: float = MAX_GAP_S, site_tol_m: f
 
 
 def read_session(source, *, require_pairs: bool = False, split: bool = False) -> Session:
-    """Read and check the headers of a session: a folder of frames, or a list of files.
+    """Read and check the headers of a session: a folder of frames, a list of files, or a list of
+    :class:`FrameInfo` (headers read already: they are checked, not read again).
 
     A frame that cannot be used (an empty, truncated or corrupt file, a pixel type that is not
     FITS's, a header that fails the frame contract) is skipped: it is listed with its reason in
@@ -974,12 +975,17 @@ def read_session(source, *, require_pairs: bool = False, split: bool = False) ->
     ``split``: the frames may be of several set-ups (split them with :func:`sessions_of`), so
     a site that moves is no error here.
     """
-    paths = list_frame_files(source)
+    given = [] if isinstance(source, (str, os.PathLike)) else list(source)
+    if given and all(isinstance(f, FrameInfo) for f in given):   # headers read already (dzc watch)
+        paths = [f.path for f in given]
+    else:
+        given = []
+        paths = list_frame_files(source)
     where = Path(source) if isinstance(source, (str, os.PathLike)) else paths[0].parent
-    frames: list[FrameInfo] = []
+    frames: list[FrameInfo] = list(given)
     skipped: list[tuple[Path, str]] = []
     errors: list[FrameError] = []
-    for p in paths:
+    for p in paths if not given else ():
         try:
             frames.append(read_frame_info(p))
         except FrameError as exc:

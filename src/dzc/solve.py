@@ -852,14 +852,65 @@ def _cache_key(info: FrameInfo, settings: SolveSettings):
             settings.dark, settings.flat, settings.bias, settings.bad_pixels, settings.defects, settings.blind)
 
 
+class _Stage2Memo:
+    """Stage 2's plates, pairs and filling decisions of earlier solves with the same ``cache``
+    (``dzc watch`` solves again after each new pair), reused where their inputs are the same.
+
+    A plate is reused when it was fitted to the same frame's work (the same cached
+    :class:`FrameWork` object) with the same filled stars and settings, about a vertical that
+    differs from the one asked for by less than the refraction iteration's own tolerance (the
+    stars then differ by R0·δ < 0.1 mas: :func:`_plates_and_pairs`).  A pair's solution is reused
+    when both its plates are; a frame's filling when it and its neighbours are the same objects.
+    Each entry keeps the objects it was made of, so an identity test cannot be fooled by a
+    recycled ``id``.  Without a ``cache`` there is no memo and every solve starts afresh."""
+
+    def __init__(self):
+        self.plates: dict[int, list] = {}
+        self.pairs: dict[tuple, tuple] = {}
+        self.fills: dict[int, tuple] = {}
+
+    def fit(self, work: FrameWork, zenith: np.ndarray, settings: SolveSettings, extra=None) -> FramePlate:
+        kept = self.plates.setdefault(id(work), [])
+        for hit in kept:
+            if (hit[0] is work and hit[1] is extra and hit[2] == settings
+                    and _moved_arcsec(hit[3], zenith) * REFRACTION_CONSTANT_MAX_RAD < 1e-4):
+                return hit[4]
+        fp = _fit(work, zenith, settings, extra)
+        kept[:] = [h for h in kept[-1:] if h[0] is work] + [(work, extra, settings, zenith, fp)]   # the last two
+        return fp
+
+    def pair(self, fi: FrameWork, fj: FrameWork, pi: FramePlate, pj: FramePlate, ij, use_tilt: bool) -> PairSolution:
+        key = (id(pi), id(pj), use_tilt)
+        hit = self.pairs.get(key)
+        if hit is not None and hit[0] is pi and hit[1] is pj and hit[2] is fi and hit[3] is fj:
+            return dataclasses.replace(hit[4], ij=tuple(ij), used=None)
+        sol = _pair_solution(fi, fj, pi, pj, ij, use_tilt)
+        if len(self.pairs) > 4096:   # a long occupation: keep the memo small
+            self.pairs.clear()
+        self.pairs[key] = (pi, pj, fi, fj, sol)
+        return dataclasses.replace(sol)
+
+
+def _moved_arcsec(a: np.ndarray, b: np.ndarray) -> float:
+    """The angle between two unit vectors (arcsec)."""
+    return float(np.linalg.norm(np.cross(a, b))) * ARCSEC_PER_RAD
+
+
+def _memo_of(cache: dict | None) -> _Stage2Memo | None:
+    if cache is None:
+        return None
+    memo = cache.get(("stage2-memo",))
+    if memo is None:
+        memo = cache[("stage2-memo",)] = _Stage2Memo()
+    return memo
+
+
 def _fill_extras(works: list[FrameWork], plates: list[FramePlate | None], session: Session, warnings: list[str],
-                 method: str = "rigorous", eop=None) -> dict[int, dict]:
+                 method: str = "rigorous", eop=None, memo: "_Stage2Memo | None" = None) -> dict[int, dict]:
     """Paper 001: for frames that need it, predict their missing stars from the two neighbours
     (the frames before and after in time), through the paper's 4-parameter trajectory or the
-    rigorous predictor (the neighbours' plates, encoder turn and Earth rotation)."""
-    from . import fill as fillmod
-    from .apparent import ApparentPlaces, Site
-
+    rigorous predictor (the neighbours' plates, encoder turn and Earth rotation).  ``memo``: the
+    decisions of an earlier solve, reused for frames whose inputs are the same objects."""
     extras: dict[int, dict] = {}
     ok = [k for k, p in enumerate(plates) if p is not None and p.plate is not None]
 
@@ -873,41 +924,60 @@ def _fill_extras(works: list[FrameWork], plates: list[FramePlate | None], sessio
         nbrs = [j for j in (k - 1, k + 1) if j in ok]
         if not nbrs:
             continue
-        tgt = frame_dict(k)
-        tgt.pop("plate")
-        nb = [frame_dict(j) for j in nbrs]
-        size = (w.info.naxis1, w.info.naxis2)
-        need, reason, _ = fillmod.needs_filling(tgt["ids"], tgt["xy"], nb, size)
-        if not need:
-            continue
-        use = method if (method == "paper" or len(nbrs) == 2) else "paper"
-        try:
-            fr = fillmod.fill_frame(tgt, nb, size=size, center=w.info.center_px, method=use)
-        except DzcError as exc:
-            warnings.append(f"{w.info.name}: {reason}; filling failed ({exc.message})")
-            continue
-        new = np.asarray(fr.filled, bool)
-        if not new.any():
-            continue
-        ids, xy, sig_px = np.asarray(fr.ids)[new], np.asarray(fr.xy)[new], np.asarray(fr.sigma_px, float)[new]
-        # the filled stars' catalogue rows, and their directions at this frame's epoch
-        rows = {}
-        for j in nbrs:
-            for r in works[j].cat:
-                rows[int(r["catalog_id"])] = r
-        keep = [i for i, cid in enumerate(ids) if int(cid) in rows]
-        if not keep:
-            continue
-        ids, xy, sig_px = ids[keep], xy[keep], sig_px[keep]
-        cat = np.array([rows[int(c)] for c in ids], dtype=works[nbrs[0]].cat.dtype)
-        info = w.info
-        site = Site(info.site_lat_deg, info.site_lon_deg, info.site_height_m) if w.approx_site_deg is None else \
-            Site(w.approx_site_deg[0], w.approx_site_deg[1], info.site_height_m)
-        dirs = ApparentPlaces(info.t_mid, site, eop=eop).directions_itrs(cat)
-        sig_arcsec = np.hypot(np.where(np.isfinite(sig_px), sig_px, 0.3), 0.05) * info.pixel_scale_x_arcsec
-        extras[k] = {"xy": xy, "dirs": dirs, "ids": ids.astype(np.int64), "weights": 1.0 / sig_arcsec ** 2}
-        warnings.append(f"{info.name}: {reason}; filled {len(ids)} stars from {' and '.join(works[j].info.name for j in nbrs)} ({use} predictor)")
+        made_of = (w, plates[k], method, eop) + tuple(x for j in nbrs for x in (works[j], plates[j]))
+        hit = memo.fills.get(id(w)) if memo is not None else None
+        if hit is not None and len(hit[0]) == len(made_of) and all(a is b for a, b in zip(hit[0], made_of)):
+            extra, notes = hit[1]
+        else:
+            extra, notes = _fill_one(k, nbrs, works, plates, frame_dict, method, eop)
+            if memo is not None:
+                memo.fills[id(w)] = (made_of, (extra, notes))
+        warnings += notes
+        if extra is not None:
+            extras[k] = extra
     return extras
+
+
+def _fill_one(k: int, nbrs: list[int], works, plates, frame_dict, method: str, eop):
+    """Frame ``k``'s filled stars from its neighbours ``nbrs`` (:func:`_fill_extras`): ``(extra or
+    None, warning lines)``."""
+    from . import fill as fillmod
+    from .apparent import ApparentPlaces, Site
+
+    w = works[k]
+    tgt = frame_dict(k)
+    tgt.pop("plate")
+    nb = [frame_dict(j) for j in nbrs]
+    size = (w.info.naxis1, w.info.naxis2)
+    need, reason, _ = fillmod.needs_filling(tgt["ids"], tgt["xy"], nb, size)
+    if not need:
+        return None, []
+    use = method if (method == "paper" or len(nbrs) == 2) else "paper"
+    try:
+        fr = fillmod.fill_frame(tgt, nb, size=size, center=w.info.center_px, method=use)
+    except DzcError as exc:
+        return None, [f"{w.info.name}: {reason}; filling failed ({exc.message})"]
+    new = np.asarray(fr.filled, bool)
+    if not new.any():
+        return None, []
+    ids, xy, sig_px = np.asarray(fr.ids)[new], np.asarray(fr.xy)[new], np.asarray(fr.sigma_px, float)[new]
+    # the filled stars' catalogue rows, and their directions at this frame's epoch
+    rows = {}
+    for j in nbrs:
+        for r in works[j].cat:
+            rows[int(r["catalog_id"])] = r
+    keep = [i for i, cid in enumerate(ids) if int(cid) in rows]
+    if not keep:
+        return None, []
+    ids, xy, sig_px = ids[keep], xy[keep], sig_px[keep]
+    cat = np.array([rows[int(c)] for c in ids], dtype=works[nbrs[0]].cat.dtype)
+    info = w.info
+    site = Site(info.site_lat_deg, info.site_lon_deg, info.site_height_m) if w.approx_site_deg is None else \
+        Site(w.approx_site_deg[0], w.approx_site_deg[1], info.site_height_m)
+    dirs = ApparentPlaces(info.t_mid, site, eop=eop).directions_itrs(cat)
+    sig_arcsec = np.hypot(np.where(np.isfinite(sig_px), sig_px, 0.3), 0.05) * info.pixel_scale_x_arcsec
+    extra = {"xy": xy, "dirs": dirs, "ids": ids.astype(np.int64), "weights": 1.0 / sig_arcsec ** 2}
+    return extra, [f"{info.name}: {reason}; filled {len(ids)} stars from {' and '.join(works[j].info.name for j in nbrs)} ({use} predictor)"]
 
 
 def _check_settings(settings: SolveSettings) -> None:
@@ -965,7 +1035,7 @@ def solve_sessions(source, settings: SolveSettings | None = None, *, progress: C
     works_all, dmap = _stage1(full, settings, executor=executor, workers=workers, cache=cache, progress=progress,
                               defect_map=defect_map)
     clock = (t_start, time.perf_counter())
-    done, strays = _solve_parts(source, full, works_all, settings, dmap, cat, eop, clock)
+    done, strays = _solve_parts(source, full, works_all, settings, dmap, cat, eop, clock, _memo_of(cache))
     return _part_results(source, full, done, strays)
 
 
@@ -1030,9 +1100,10 @@ class _Part:
     cat: object
     eop: object
     warnings: list = field(default_factory=list)
+    memo: "_Stage2Memo | None" = None   # stage 2 of earlier solves with the same cache (dzc watch)
 
 
-def _solve_parts(source, full: Session, works_all, settings, dmap, cat, eop, clock):
+def _solve_parts(source, full: Session, works_all, settings, dmap, cat, eop, clock, memo=None):
     """Solve every set-up of the frames, split further where the axis pixel or the tilt zero
     jumps.  Returns ``(done, strays)``: ``done`` the ``(session, why it begins, SessionResult or
     SolveError)`` in time order, ``strays`` the warnings about frames without a pair."""
@@ -1049,7 +1120,7 @@ def _solve_parts(source, full: Session, works_all, settings, dmap, cat, eop, clo
                           f"them{' (after ' + why + ')' if why else ''}")
             continue
         part = _Part(source, sess, [works_all[index[id(f)]] for f in sess.frames], settings, dmap, cat, eop,
-                     list(sess.warnings))
+                     list(sess.warnings), memo)
         try:
             res, jump = _solve_part(part, clock)
         except SolveError as exc:
@@ -1109,7 +1180,7 @@ def _solve_part(part: _Part, clock: tuple[float, float]):
     part.session = _pairs_with_tilt(part)
     works, settings = part.works, part.settings
     t_sol = time.perf_counter()
-    plates, pairs, mean = _plates_and_pairs(works, part.session, settings, part.warnings, part.eop)
+    plates, pairs, mean = _plates_and_pairs(works, part.session, settings, part.warnings, part.eop, memo=part.memo)
     if not pairs:
         raise _no_pair_error(works, plates, part.session)
     jump = _axis_jump(pairs, works)
@@ -1121,7 +1192,8 @@ def _solve_part(part: _Part, clock: tuple[float, float]):
             raise SolveError(f"{check.reason}: not used; give --assume-level ARCSEC to solve without the readings "
                              "(the axis' tilt counted in σ)", part.session.frames[0].path.parent)
         part.warnings.append(f"tilt readings not used: {check.reason}")
-        plates, pairs, mean = _plates_and_pairs(works, part.session, settings, [], part.eop, use_tilt=False)
+        plates, pairs, mean = _plates_and_pairs(works, part.session, settings, [], part.eop, use_tilt=False,
+                                                memo=part.memo)
     assert mean is not None
     for p, u in zip(pairs, mean.used):
         p.used = bool(u)
@@ -1153,10 +1225,13 @@ def _pairs_with_tilt(part: _Part) -> Session:
 
 
 def _plates_and_pairs(works: list[FrameWork], session: Session, settings: SolveSettings, warnings: list[str], eop,
-                      use_tilt: bool = True):
+                      use_tilt: bool = True, memo: _Stage2Memo | None = None):
     """Stage 2: plate solutions (refraction iterated about the plumb line), filling, the pairs and
     their robust mean.  ``use_tilt``: whether the pairs are tilt-corrected (where both frames have readings).
+    ``memo``: plates, pairs and filling of earlier solves, reused where their inputs are the same
+    (:class:`_Stage2Memo`: a plate fitted about a vertical within the iteration's tolerance).
     Returns ``(plates, pairs, mean)``; ``pairs`` empty (and ``mean`` None) when no pair could be solved."""
+    fit = memo.fit if memo is not None else _fit
     zenith = _start_zenith(works, session, settings)
     plates: list[FramePlate | None] = [None] * len(works)
     pairs: list[PairSolution] = []
@@ -1165,16 +1240,16 @@ def _plates_and_pairs(works: list[FrameWork], session: Session, settings: SolveS
     fill_notes: list[str] = []
     for it in range(max(1, settings.refraction_iterations) + 1):
         if it == 0:   # refraction about each frame's approximate zenith: the workers' first plates
-            plates = [(w.plate0 if w.plate0 is not None else _fit(w, w.approx_zenith, settings))
+            plates = [(w.plate0 if w.plate0 is not None else fit(w, w.approx_zenith, settings))
                       if w.outcome.ok else None for w in works]
         else:
-            plates = [(_fit(w, zenith, settings, extras.get(k)) if w.outcome.ok else None)
+            plates = [(fit(w, zenith, settings, extras.get(k)) if w.outcome.ok else None)
                       for k, w in enumerate(works)]
         if it == 0 and settings.fill:
-            extras = _fill_extras(works, plates, session, fill_notes, settings.fill_method, eop)
+            extras = _fill_extras(works, plates, session, fill_notes, settings.fill_method, eop, memo)
             for k in extras:   # refit the filled frames only
-                plates[k] = _fit(works[k], works[k].approx_zenith, settings, extras[k])
-        pairs = _solve_pairs(works, plates, session, use_tilt)
+                plates[k] = fit(works[k], works[k].approx_zenith, settings, extras[k])
+        pairs = _solve_pairs(works, plates, session, use_tilt, memo)
         if not pairs:
             break
         mean = _pairs_mean(pairs, settings)
@@ -1198,14 +1273,15 @@ def _start_zenith(works: list[FrameWork], session: Session, settings: SolveSetti
     return unit_from_lonlat_deg(lon0, lat0)
 
 
-def _solve_pairs(works, plates, session: Session, use_tilt: bool) -> list[PairSolution]:
+def _solve_pairs(works, plates, session: Session, use_tilt: bool, memo: _Stage2Memo | None = None) -> list[PairSolution]:
     """The opposite pairs whose two frames have a plate solution."""
+    solve = memo.pair if memo is not None else _pair_solution
     out = []
     for i, j in session.pairs:
         pi, pj = plates[i], plates[j]
         if pi is None or pj is None or pi.plate is None or pj.plate is None:
             continue
-        out.append(_pair_solution(works[i], works[j], pi, pj, (i, j), use_tilt))
+        out.append(solve(works[i], works[j], pi, pj, (i, j), use_tilt))
     return out
 
 

@@ -429,7 +429,9 @@ class _LiveSession:
         if self.live_map is not None:
             kw["defect_map"] = self.live_map   # one map all night: the per-frame work stays cached
         try:
-            out_ = self.solve([f.path for f in self.infos], settings=self.settings, cache=self.cache, **kw)
+            # the default solver takes the headers read when the frames were taken, not read again
+            frames = list(self.infos) if self.solve is _latest_session else [f.path for f in self.infos]
+            out_ = self.solve(frames, settings=self.settings, cache=self.cache, **kw)
             if self.live_map is None:
                 self.live_map = getattr(out_, "defect_map", None)
             res = _result_dict(out_)
