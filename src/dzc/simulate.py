@@ -846,6 +846,8 @@ class SessionSimulator:
         self.sky_plane = (a, bx, by)
         self._noise = None
         self._defect_noise = None
+        #: frame → (its stars, alt, az) computed ahead by prepare_apparent, used once by render
+        self._apparent_cache: dict[int, tuple] = {}
         self._setup_defects()
 
     # ------------------------------------------------------------------ set-up helpers
@@ -1048,15 +1050,66 @@ class SessionSimulator:
         u = self._u
         idx = np.arange(len(self.star_ra)) if idx is None else np.asarray(idx)
         tt = self.t_start[i] + (np.asarray(fractions, float) * self.cfg.exptime_s)[:, None] * u.s
+        return self._directions(*self._apparent_altaz(idx, tt))
+
+    def _apparent_altaz(self, idx, tt) -> tuple[np.ndarray, np.ndarray]:
+        """Apparent (alt, az) in rad of stars ``idx`` at the epochs ``tt`` (a Time broadcasting
+        against ``idx``, e.g. (k, 1)): astropy's apply_space_motion → AltAz, positions only.
+
+        The moved stars carry velocities, and astropy would then also compute the velocities in
+        AltAz by finite differences: four more full transforms (3/4 of the time), thrown away.
+        The transform is therefore made without the velocities; astropy's position is exactly
+        this (``FunctionTransformWithFiniteDifference`` transforms ``without_differentials()``
+        first) but handed back through a Cartesian representation, which is repeated here so
+        that alt, az are the same bits as with the velocities."""
         c = self.coords[idx]
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # erfa "dubious year" on leap-second-free futures
-            moved = c.apply_space_motion(new_obstime=tt)
-            aa = moved.transform_to(self._altaz(tt))
-        alt, az = aa.alt.rad, aa.az.rad
-        ca = np.cos(alt)
-        return (ca * np.sin(az))[..., None] * self.E + (ca * np.cos(az))[..., None] * self.N \
-            + np.sin(alt)[..., None] * self.U
+            moved = c.apply_space_motion(new_obstime=tt).frame
+            aa = moved.realize_frame(moved.data.without_differentials()).transform_to(self._altaz(tt))
+            aa = aa.realize_frame(aa.data.to_cartesian())
+            return aa.alt.rad, aa.az.rad
+
+    def _directions(self, alt_rad, az_rad) -> np.ndarray:
+        """ITRS unit vectors (..., 3) of apparent (alt, az): s = cos(alt)·(sin(az)·E + cos(az)·N) + sin(alt)·U."""
+        ca = np.cos(alt_rad)
+        return (ca * np.sin(az_rad))[..., None] * self.E + (ca * np.cos(az_rad))[..., None] * self.N \
+            + np.sin(alt_rad)[..., None] * self.U
+
+    def _frame_stars(self, i: int) -> np.ndarray:
+        """Indices of the session's stars that frame ``i`` renders (within the frame radius of its zenith)."""
+        return np.flatnonzero(self.star_vec @ self.zenith_vec[i] >= math.cos(math.radians(self.frame_radius_deg)))
+
+    def _sub_fractions(self) -> tuple[float, ...]:
+        """The sub-epochs (fractions of the exposure) at which the apparent places are computed."""
+        return (0.0, 0.5, 1.0) if self.cfg.exptime_s > 0 else (0.0,)
+
+    #: frames whose apparent places :meth:`run` computes in one astropy call (bounds the memory:
+    #: the union of their stars × all their sub-epochs)
+    APPARENT_BATCH_FRAMES = 16
+
+    def prepare_apparent(self, frames) -> None:
+        """Compute the apparent places of the stars of ``frames`` (frame indices) in one astropy
+        call and keep them for :meth:`render` (each frame's entry is used once, then dropped).
+
+        All sub-epochs of the frames (as a column) × the union of their stars (a row): astropy's
+        per-epoch astrometry (precession–nutation, Earth's position) is computed once per
+        epoch, its per-star work once per (epoch, star), and the per-call overhead once.  ERFA
+        and astropy are elementwise, so every frame's (alt, az) are the same bits as in a call
+        of its own.  (Epochs per element, i.e. only the pairs each frame needs, would repeat
+        the ~1 ms per-epoch astrometry for every star.)"""
+        frames = [int(i) for i in frames]
+        sels = [self._frame_stars(i) for i in frames]
+        uni = np.unique(np.concatenate(sels)) if sels else np.zeros(0, np.int64)
+        if uni.size == 0:
+            return
+        u, fr = self._u, self._sub_fractions()
+        k = len(fr)
+        tt = (self.t_start[frames][:, None] + (np.asarray(fr, float) * self.cfg.exptime_s)[None, :] * u.s).reshape(-1, 1)
+        alt, az = self._apparent_altaz(uni, tt)  # (len(frames) · k, len(uni))
+        for n, (i, sel) in enumerate(zip(frames, sels)):
+            cols = np.searchsorted(uni, sel)
+            self._apparent_cache[i] = (sel, alt[n * k:(n + 1) * k][:, cols], az[n * k:(n + 1) * k][:, cols])
 
     def frame_geometry(self, i: int) -> dict:
         """Pixels (origin 0) of the rotation axis, the plumb line and the principal point in
@@ -1096,9 +1149,14 @@ class SessionSimulator:
         pose = self.poses[i]
         tm = {"start": time.perf_counter()}
         # stars near this frame's zenith
-        sel = np.flatnonzero(self.star_vec @ self.zenith_vec[i] >= math.cos(math.radians(self.frame_radius_deg)))
-        fr = (0.0, 0.5, 1.0) if cfg.exptime_s > 0 else (0.0,)
-        s = self.star_directions(i, sel, fr)
+        fr = self._sub_fractions()
+        pre = self._apparent_cache.pop(i, None)  # from prepare_apparent
+        if pre is not None:
+            sel = pre[0]
+            s = self._directions(pre[1], pre[2])
+        else:
+            sel = self._frame_stars(i)
+            s = self.star_directions(i, sel, fr)
         tm["apparent"] = time.perf_counter()
         px, py = pose.project(s)  # (k, n)
         ok = (s @ pose.optical > 0).all(axis=0)
@@ -1576,6 +1634,8 @@ class SessionSimulator:
         written = []
         try:
             for i in range(self.n):
+                if i % self.APPARENT_BATCH_FRAMES == 0:
+                    self.prepare_apparent(range(i, min(i + self.APPARENT_BATCH_FRAMES, self.n)))
                 data, ft = self.render(i)
                 path = outdir / frame_name(i)
                 write_frame(path, data, self.header(i, ft), overwrite=True)
