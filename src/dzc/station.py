@@ -134,12 +134,16 @@ def tau2_reml(y: np.ndarray, v: np.ndarray, start: float | None = None) -> float
     if len(y) < 2:
         return 0.0
     t2 = t_dl
+    # plain floats: a station has a few to a few hundred sessions, and the iteration (tens of
+    # steps, for each leave-one-out fit of the outlier check) was numpy's per-call overhead
+    yl, vl = [float(a) for a in y], [float(a) for a in v]
     for _ in range(REML_MAX_ITER):
-        w = 1.0 / (v + t2)
-        sw = w.sum()
-        mu = w.dot(y) / sw
-        w2 = w * w
-        new = max(0.0, float(w2.dot((y - mu) ** 2 - v) / w2.sum() + 1.0 / sw))
+        w = [1.0 / (vi + t2) for vi in vl]
+        sw = math.fsum(w)
+        mu = math.fsum([wi * yi for wi, yi in zip(w, yl)]) / sw
+        w2 = [wi * wi for wi in w]
+        num = math.fsum([w2i * ((yi - mu) ** 2 - vi) for w2i, yi, vi in zip(w2, yl, vl)])
+        new = max(0.0, num / math.fsum(w2) + 1.0 / sw)
         if abs(new - t2) <= REML_TOL_ARCSEC2 * max(1.0, new):
             return new
         t2 = new
