@@ -196,18 +196,18 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes, *, mkdir: bool = Fa
 _PLAIN_SCALARS = frozenset((str, int, bool, type(None)))
 
 
+_PLAIN_OR_FLOAT = _PLAIN_SCALARS | {float}
+_NUMBERS = frozenset((int, float))
+
+
 def _plain_list(seq) -> list | None:
     """``seq`` as a list when it holds only plain Python scalars (a column of numbers: no
     recursion, ~20 times faster), non-finite floats → None; None when it holds anything else."""
-    finite = True
-    for v in seq:
-        t = type(v)
-        if t is float:
-            if finite and not math.isfinite(v):
-                finite = False
-        elif t not in _PLAIN_SCALARS:
-            return None
-    if finite:
+    types = set(map(type, seq))      # C loops: a column of 10⁴ floats in ~0.3 ms
+    if not types <= _PLAIN_OR_FLOAT:
+        return None
+    if float not in types or (all(map(math.isfinite, seq)) if types <= _NUMBERS else
+                              all(math.isfinite(v) for v in seq if type(v) is float)):
         return list(seq)
     return [None if type(v) is float and not math.isfinite(v) else v for v in seq]
 
@@ -262,7 +262,7 @@ def dumps_json(obj: Any, *, indent: int | None = 1) -> str:
         if isinstance(o, dict):
             return {k: mark(v) for k, v in o.items()}
         if isinstance(o, list):
-            if len(o) >= _ONE_LINE_MIN and _plain_list(o) is not None:
+            if len(o) >= _ONE_LINE_MIN and set(map(type, o)) <= _PLAIN_OR_FLOAT:   # strict already
                 columns.append(json.dumps(o, ensure_ascii=False, allow_nan=False))
                 return f"\0{token}{len(columns) - 1}\0"
             return [mark(v) for v in o]
