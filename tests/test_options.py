@@ -330,7 +330,10 @@ def test_filling_failure_is_a_warning(sim, base, monkeypatch):
         raise SolveError("the neighbours' trajectories disagree")
     monkeypatch.setattr(dzc.fill, "fill_frame", broken)
     d, _ = sim
-    r = solve_session(d, cache=CACHE, **REF).to_dict()
+    # the cache also keeps stage 2's filling of earlier solves (dzc.solve._Stage2Memo), which
+    # would not call the broken filling again: the per-frame work only
+    cache = {k: v for k, v in CACHE.items() if k != ("stage2-memo",)}
+    r = solve_session(d, cache=cache, **REF).to_dict()
     reason = base["warnings"][0].split("; filled ")[0]
     assert r["warnings"] == [f"{reason}; filling failed (the neighbours' trajectories disagree)"]
     assert r["frames"][CLOUDY]["stars_filled"] == 0 and r["frames"][CLOUDY]["status"] == "ok"

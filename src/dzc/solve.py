@@ -1003,7 +1003,9 @@ _SOLVE_DOC = """
     are :class:`SolveSettings` fields that replace those of ``settings`` (``plate_model=``,
     ``eop_file=``, ``assume_level_arcsec=``, …; another name raises :class:`TypeError`).
     ``cache`` (a dict kept by the caller, e.g. ``dzc watch``) keeps the per-frame work between
-    calls; ``executor`` runs the per-frame work (default: ``workers`` threads, 2 or the cores; a
+    calls, and stage 2's plates, pairs and filling where their inputs are unchanged (a plate
+    fitted about a plumb line within 0.1 mas of star shift of the new one: the result equals a
+    solve without the cache to that); ``executor`` runs the per-frame work (default: ``workers`` threads, 2 or the cores; a
     ``concurrent.futures`` executor of processes works too).
     ``defect_map``: a :class:`dzc.defects.DefectMap` to use as it is (``dzc watch`` keeps the one
     of its first solution), instead of the settings' ``defects`` mode (``auto``: from the
