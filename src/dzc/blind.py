@@ -51,8 +51,9 @@ from ._io import atomic_open
 from .catalog import Catalog, cache_dir as default_cache_dir, cache_lock, position_at_epoch
 from .errors import CatalogError, SolveError
 from .geometry import ARCSEC_PER_RAD, angle_between_rad, dir_to_radec, gnomonic, gnomonic_inverse, radec_to_dir
+from ._identify_kernels import doubled_rows   # the JIT dispatcher: blind's own kernels call it
 from .identify import (Identification, MatchFigures, RoughTransform, check_image_stars, check_scale_and_center,
-                       doubled_rows, identify, log10_binom_sf, similarity_from_points)
+                       identify, log10_binom_sf, similarity_from_points)
 
 log = logging.getLogger(__name__)
 

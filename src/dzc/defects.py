@@ -67,7 +67,7 @@ def frame_outliers(data, *, k_sigma: float = PIXEL_K_SIGMA) -> FrameOutliers:
     """The outlier pixels (beyond ``k_sigma`` times the local rms of the background) and the
     column and row offsets (medians of ``data - background`` over every 16th row / column) of
     one frame."""
-    from . import _extract_kernels as K
+    from . import _kernels as K
     from .extract import background_cells, prepare_frame
 
     arr = prepare_frame(data)

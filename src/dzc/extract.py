@@ -38,7 +38,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from . import _extract_kernels as K
+from . import _kernels as K
 from .errors import FrameError
 from .geometry import FWHM_PER_SIGMA
 

@@ -9,7 +9,8 @@ first ``dzc solve`` (README, "The whole solution").  This module runs each kerne
 star, hot pixels and a defect map), so the first real solve only loads them from the cache.
 The simulator's kernels (``dzc simulate``, ``make demo``, the test suite) are compiled too,
 by rendering one small frame with the typical detector defects; those of blind identification
-still compile when first used.
+still compile when first used.  Then the solve path's kernels are compiled ahead of time into an
+extension module (:mod:`dzc._aot`: a process then imports no numba; ``DZC_AOT=0`` skips it).
 """
 from __future__ import annotations
 
@@ -80,9 +81,33 @@ def compile_simulator(verbose: bool = False) -> float:
     return dt
 
 
+def build_ahead_of_time(verbose: bool = False) -> int:
+    """Compile the solve path's kernels ahead of time (:mod:`dzc._aot`), after :func:`compile_kernels`
+    ran them through the JIT; returns the signatures built, 0 when that failed (the JIT is then used)."""
+    from . import _aot
+
+    if not _aot.enabled():
+        return 0
+    try:
+        from ._aot_build import build
+
+        return build(verbose=verbose)
+    except Exception as exc:   # no compiler, no numba.pycc, a read-only installation: the JIT works as before
+        print(f"dzc: kernels not compiled ahead of time ({type(exc).__name__}: {exc}); the JIT kernels are used",
+              file=sys.stderr)
+        return 0
+
+
 def main() -> int:
+    import os
+
+    aot = os.environ.get("DZC_AOT", "1") != "0"
+    os.environ["DZC_AOT"] = "0"   # this run uses the JIT dispatchers: their signatures are what is built
     compile_kernels(verbose=True)
     compile_simulator(verbose=True)
+    if aot:
+        os.environ.pop("DZC_AOT")
+        build_ahead_of_time(verbose=True)
     return 0
 
 

@@ -1,0 +1,101 @@
+"""Build the ahead-of-time compiled kernels (:mod:`dzc._aot`): ``python -m dzc._aot_build``
+(``python -m dzc.warmup`` runs it after compiling the JIT kernels).
+
+Exports every signature the JIT dispatchers hold after the warm-up (the types the solve path
+uses), compiled from their Python source by numba.pycc for a generic x86-64 CPU.  pycc ignores
+the decorators' options, so ``nogil`` (the solve's worker threads run the kernels side by side)
+and ``error_model`` are passed on to its compiler here.  The module is built in a temporary folder
+and moved into the package; the manifest, written last, makes it current."""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import sys
+import tempfile
+import time
+import warnings
+from pathlib import Path
+
+
+def _spec(t) -> str:
+    from numba import types
+
+    if isinstance(t, types.Array):
+        return f"array:{t.dtype}:{t.ndim}:{t.layout}:{'rw' if t.mutable else 'ro'}"
+    return str(t)
+
+
+def build(verbose: bool = True) -> int:
+    """Build the module; returns the number of exported signatures (0: nothing to build)."""
+    t0 = time.perf_counter()
+    from . import _aot, _extract_kernels, _identify_kernels
+    from ._kernels import NAMES
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")          # pycc's pending-deprecation warning
+        import numba
+        import numba.pycc.compiler as pc
+        from numba.pycc import CC
+    options: dict = {}
+    original = pc.compile_extra
+
+    def compile_extra(typingctx, targetctx, func, args, return_type, flags, locals, **kw):
+        opts = options.get(func, {})
+        flags.release_gil = bool(opts.get("nogil", False))
+        if "error_model" in opts:
+            flags.error_model = opts["error_model"]
+        return original(typingctx, targetctx, func, args, return_type, flags, locals, **kw)
+
+    exports: dict[str, list] = {}
+    with tempfile.TemporaryDirectory(prefix="dzc-aot-") as tmp:
+        cc = CC(_aot.MODULE)
+        cc.output_dir = tmp
+        cc.verbose = False
+        for mod, names in ((_extract_kernels, NAMES), (_identify_kernels, ("_match_ref_triangles",))):
+            for name in names:
+                d = getattr(mod, name)
+                options[d.py_func] = dict(d.targetoptions)
+                entries = []
+                for k, cres in enumerate(d.overloads.values()):
+                    export = f"{name}__{k}"
+                    cc.export(export, cres.signature)(d.py_func)
+                    entries.append([export, [_spec(a) for a in cres.signature.args], str(cres.signature.return_type)])
+                if entries:
+                    exports[name] = entries
+        n = sum(map(len, exports.values()))
+        if not n:
+            return 0
+        pc.compile_extra = compile_extra
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                cc.compile()
+        finally:
+            pc.compile_extra = original
+        built = next(Path(tmp).glob(f"{_aot.MODULE}*"))
+        _aot.MANIFEST.unlink(missing_ok=True)        # not current while the module is replaced
+        dest = _aot._HERE / built.name
+        shutil.copyfile(built, dest.with_suffix(".tmp"))
+        os.replace(dest.with_suffix(".tmp"), dest)
+    man = {"stamp": _aot.source_stamp(), "numba": numba.__version__, "target_cpu": "generic", "exports": exports}
+    tmp_man = _aot.MANIFEST.with_suffix(".json.tmp")
+    tmp_man.write_text(json.dumps(man, indent=1))
+    os.replace(tmp_man, _aot.MANIFEST)
+    if verbose:
+        print(f"dzc: kernels compiled ahead of time in {time.perf_counter() - t0:.1f} s ({n} signatures, "
+              f"{dest.name})")
+    return n
+
+
+def main() -> int:
+    os.environ["DZC_AOT"] = "0"      # the JIT dispatchers: their signatures are what is exported
+    from .warmup import compile_kernels
+
+    compile_kernels()
+    build()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
