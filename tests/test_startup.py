@@ -67,6 +67,10 @@ def test_solve_path_loads_no_plotting_batch_or_statistics_module(tmp_path, clean
     mods = loaded_after(code)
     assert (tmp_path / "r.json").exists()
     assert heavy(mods, NEVER_IN_SOLVE) == []
+    from dzc import _aot
+
+    if _aot.enabled() and _aot.loaded()[0] is not None:   # the kernels compiled ahead of time (make venv)
+        assert heavy(mods, ("numba",)) == []
 
 
 def test_warmup_runs_every_common_kernel():
