@@ -975,12 +975,11 @@ def read_session(source, *, require_pairs: bool = False, split: bool = False) ->
     ``split``: the frames may be of several set-ups (split them with :func:`sessions_of`), so
     a site that moves is no error here.
     """
-    given = [] if isinstance(source, (str, os.PathLike)) else list(source)
-    if given and all(isinstance(f, FrameInfo) for f in given):   # headers read already (dzc watch)
-        paths = [f.path for f in given]
-    else:
-        given = []
-        paths = list_frame_files(source)
+    given: list = []
+    if not isinstance(source, (str, os.PathLike)):
+        source = list(source)                  # an iterator is read once
+        given = source if source and all(isinstance(f, FrameInfo) for f in source) else []
+    paths = [f.path for f in given] if given else list_frame_files(source)   # given: headers read already (dzc watch)
     where = Path(source) if isinstance(source, (str, os.PathLike)) else paths[0].parent
     frames: list[FrameInfo] = list(given)
     skipped: list[tuple[Path, str]] = []
