@@ -1,5 +1,5 @@
-"""Build the ahead-of-time compiled kernels (:mod:`dzc._aot`): ``python -m dzc._aot_build``
-(``python -m dzc.warmup`` runs it after compiling the JIT kernels).
+"""Build the ahead-of-time compiled kernels (:mod:`dzc._aot`): ``python -m dzc.warmup`` runs
+:func:`build` after compiling the JIT kernels.
 
 Exports every signature the JIT dispatchers hold after the warm-up (the types the solve path
 uses), compiled from their Python source by numba.pycc for a generic x86-64 CPU.  pycc ignores
@@ -8,14 +8,12 @@ and ``error_model`` are passed on to its compiler here.  The module is built in 
 and moved into the package; the manifest, written last, makes it current."""
 from __future__ import annotations
 
-import json
-import os
-import shutil
-import sys
 import tempfile
 import time
 import warnings
 from pathlib import Path
+
+from ._io import atomic_write_bytes, write_json_atomic
 
 
 def _spec(t) -> str:
@@ -75,27 +73,10 @@ def build(verbose: bool = True) -> int:
             pc.compile_extra = original
         built = next(Path(tmp).glob(f"{_aot.MODULE}*"))
         _aot.MANIFEST.unlink(missing_ok=True)        # not current while the module is replaced
-        dest = _aot._HERE / built.name
-        shutil.copyfile(built, dest.with_suffix(".tmp"))
-        os.replace(dest.with_suffix(".tmp"), dest)
+        dest = atomic_write_bytes(_aot._HERE / built.name, built.read_bytes())
     man = {"stamp": _aot.source_stamp(), "numba": numba.__version__, "target_cpu": "generic", "exports": exports}
-    tmp_man = _aot.MANIFEST.with_suffix(".json.tmp")
-    tmp_man.write_text(json.dumps(man, indent=1))
-    os.replace(tmp_man, _aot.MANIFEST)
+    write_json_atomic(_aot.MANIFEST, man)
     if verbose:
         print(f"dzc: kernels compiled ahead of time in {time.perf_counter() - t0:.1f} s ({n} signatures, "
               f"{dest.name})")
     return n
-
-
-def main() -> int:
-    os.environ["DZC_AOT"] = "0"      # the JIT dispatchers: their signatures are what is exported
-    from .warmup import compile_kernels
-
-    compile_kernels()
-    build()
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -46,8 +46,7 @@ from .plate import LinearOrientation
 from ._aot import kernels as _kernels
 
 # the compiled loops (dzc._identify_kernels): ahead-of-time compiled when built, else numba's JIT
-_K = _kernels("dzc._identify_kernels", ("doubled_rows", "_match_ref_triangles"))
-doubled_rows, _match_ref_triangles = _K["doubled_rows"], _K["_match_ref_triangles"]
+_match_ref_triangles = _kernels("dzc._identify_kernels", ("_match_ref_triangles",))["_match_ref_triangles"]
 
 #: a match is refused when a random position would find a reference star within the final match
 #: radius with more than this probability (the pairs would not be unambiguous)

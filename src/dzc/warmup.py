@@ -101,7 +101,9 @@ def build_ahead_of_time(verbose: bool = False) -> int:
 def main() -> int:
     import os
 
-    aot = os.environ.get("DZC_AOT", "1") != "0"
+    from . import _aot
+
+    aot = _aot.enabled()
     os.environ["DZC_AOT"] = "0"   # this run uses the JIT dispatchers: their signatures are what is built
     compile_kernels(verbose=True)
     compile_simulator(verbose=True)
