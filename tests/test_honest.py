@@ -52,11 +52,10 @@ def test_honest_sigma_covers_for_any_number_of_pairs(s_lat, s_lon):
             err.append(m)
         z, sig, err = np.array(z), np.array(sig), np.array(err)
         beyond3 = np.mean(np.abs(z) > 3, axis=0)
-        # ≤ 1 %, except the 0.7″ axis at 2-3 pairs: 1.1-1.3 % (measured), the price of the 0.25″
-        # prior (2.5 pairs' worth) when the data happen to be quiet; 0.36 % under the model from
-        # 4 pairs on (docs/method.md §8)
-        limit = 0.015 if (s_lon > 2 * PRIOR_PAIR_SIGMA_ARCSEC and n in (2, 3)) else 0.01
-        assert (beyond3 <= limit).all(), (n, beyond3)
+        # ≤ 1 % for every n, the 0.7″ axis too (2.8 × the 0.25″ prior): from 2 pairs on the data's
+        # own Student-t bound holds σ up when the pairs happen to agree (before it, 1.1–1.3 % at
+        # 2–3 pairs); 0.3–0.6 % under the model (docs/method.md §8)
+        assert (beyond3 <= 0.01).all(), (n, beyond3)
         if n >= 4:   # honest, not by being huge (issue 13: σ ≤ 1.5 × the RMS error from 4 pairs on)
             ratio = sig.mean(axis=0) / np.sqrt(np.mean(err ** 2, axis=0))
             assert (ratio <= 1.5).all(), (n, ratio)
@@ -65,7 +64,7 @@ def test_honest_sigma_covers_for_any_number_of_pairs(s_lat, s_lon):
 def test_honest_sigma_is_continuous_and_per_axis():
     # one pair: the prior with its dof, formal σ added
     u = honest_sigma(np.zeros((1, 2)), None, np.array([[0.01, 0.01]]))
-    exp = math.sqrt(PRIOR_PAIR_SIGMA_ARCSEC ** 2 + 0.01 ** 2) * honest_factor(PRIOR_DOF)
+    exp = math.sqrt(PRIOR_PAIR_SIGMA_ARCSEC ** 2 + 0.01 ** 2) * honest_factor(PRIOR_DOF)   # HONEST_LEVEL
     # plus the plate solutions' common error (PLATE_COMMON_FACTOR × the rms formal σ) and the floor
     plate = PLATE_COMMON_FACTOR * 0.01
     assert u.sigma_lat_arcsec == pytest.approx(math.sqrt(exp ** 2 + plate ** 2 + MODEL_FLOOR_ARCSEC ** 2), rel=1e-9)
@@ -80,8 +79,19 @@ def test_honest_sigma_is_continuous_and_per_axis():
     # equal axes: pooled, one σ for both
     e, w = _draw(rng, 8, 0.2, 0.2)
     u = honest_sigma(e - e.mean(0), w, np.full((8, 2), 0.01))
-    if u.pooled:
-        assert u.sigma_lat_arcsec == u.sigma_lon_arcsec == u.sigma_arcsec
+    if u.pooled:   # one dof for both; each axis keeps its own variance when that is the larger
+        assert u.dof_lat == u.dof_lon and u.sigma_arcsec == max(u.sigma_lat_arcsec, u.sigma_lon_arcsec)
+    # a pooled axis is never below its own estimate: the same data, not pooled, give no larger σ
+    # on the axis with the larger scatter
+    e = np.c_[np.linspace(-0.3, 0.3, 8), np.linspace(-0.25, 0.25, 8)[::-1]]
+    w = e[::-1] * 0.9
+    u = honest_sigma(e, w, np.full((8, 2), 0.01))
+    assert u.pooled
+    v = honest_sigma(e, w, np.full((8, 2), 0.01), anisotropy_alpha=1.01)     # never pooled
+    assert not v.pooled
+    assert u.pair_sigma_lat_arcsec == pytest.approx(v.pair_sigma_lat_arcsec)
+    assert u.pair_sigma_lon_arcsec > v.pair_sigma_lon_arcsec
+    assert u.sigma_lat_arcsec < v.sigma_lat_arcsec          # the pooled dof: a smaller t factor
     # noise-free pairs: never below the model floor; an assumed level is not averaged down
     u = honest_sigma(np.zeros((16, 2)), np.zeros((16, 2)), np.full((16, 2), 1e-5), systematic_arcsec=(2.0, 2.0))
     assert u.sigma_lat_arcsec >= 2.0 and u.sigma_lon_arcsec >= 2.0

@@ -1338,14 +1338,16 @@ def _uncertainty(pairs: list[PairSolution], mean, settings: SolveSettings, syste
     lon = np.array([p.astronomical_longitude_deg for p in pairs])
     between = np.c_[(lat - mean.lat_deg) * 3600.0, east_arc_arcsec(lon, mean.lon_deg, mean.lat_deg)]
     formal = np.array([[p.formal_sigma_latitude_arcsec, p.formal_sigma_longitude_arcsec] for p in pairs])
-    within = None
+    within = within_dof = None
     if len(pairs) > 1:
         _, _, M, P, V = _pair_arrays(pairs)
         used_t = np.array([p.tilt_available for p in pairs])
         V = V * used_t[:, None]
-        w_en = within_pair_residuals(M, P, list(V)) * ARCSEC_PER_RAD
-        within = w_en[:, ::-1]       # (north, east)
-    return honest_sigma(between, within, formal, prior_pair_sigma_arcsec=settings.prior_pair_sigma_arcsec,
+        w_en, dof_en = within_pair_residuals(M, P, list(V), return_dof=True)
+        within = w_en[:, ::-1] * ARCSEC_PER_RAD       # (north, east)
+        within_dof = dof_en[::-1]
+    return honest_sigma(between, within, formal, within_dof=within_dof,
+                        prior_pair_sigma_arcsec=settings.prior_pair_sigma_arcsec,
                         systematic_arcsec=(systematic_arcsec, systematic_arcsec))
 
 

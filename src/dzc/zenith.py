@@ -159,15 +159,16 @@ def student_factor(dof: float) -> float:
 HONEST_LEVEL = 0.995
 
 
-def honest_factor(dof: float) -> float:
+def honest_factor(dof: float, level: float | None = None) -> float:
     """Factor k(ν) on s/√n for a scatter s with ``dof`` degrees of freedom: Student's t quantile
     over the normal one, k = t_q(ν) / z_q at q = (1 + HONEST_LEVEL)/2 (few pairs make the scatter
     itself uncertain).  k → 1 for many dof, where σ is the standard error and |error| > 3σ happens
     0.27 % of the time; with few dof, |error| > 3σ happens at most 0.48 % of the time (ν → 0;
-    0.36 % at ν = 6), so ±3σ covers 99.5 % or more for any number of pairs."""
+    0.36 % at ν = 6), so ±3σ covers 99.5 % or more for any number of pairs.  ``level`` replaces
+    HONEST_LEVEL (:func:`honest_sigma` uses POSTERIOR_LEVEL with its data bound)."""
     if dof <= 0:
         return float("inf")
-    q = 0.5 + HONEST_LEVEL / 2.0
+    q = 0.5 + (HONEST_LEVEL if level is None else level) / 2.0
     from scipy.special import ndtri, stdtrit
 
     return float(stdtrit(dof, q) / ndtri(q))
@@ -309,9 +310,20 @@ PRIOR_DOF = 2.5
 MODEL_FLOOR_ARCSEC = 0.005
 #: the two axes are pooled only when an F-test does not find them different at this level
 ANISOTROPY_ALPHA = 0.30
-#: ... and when each axis has at least this many degrees of freedom from the data (6 pairs: with
-#: fewer, an F-test misses a 4:1 anisotropy often enough to under-cover the noisy axis)
-POOL_MIN_DOF = 10
+#: ... and when each axis has at least this many degrees of freedom from the data (4 pairs).  A
+#: pooled axis keeps its own variance when that is the larger (so an anisotropy the F-test misses
+#: does not shrink the noisy axis' σ), and gains only the pooled dof
+POOL_MIN_DOF = 6
+#: the data alone bound σ from below (n ≥ 2): 3σ is never less than the Student-t interval of the
+#: pairs' own scatter at this two-sided level, t_q(ν)·s/√n with q = (1 + level)/2, so that
+#: |error| > 3σ happens at most 1 − level of the time whatever the true per-pair σ (a prior that
+#: is too narrow for the night, e.g. 80 ms timing errors, cannot make σ confidently small)
+DATA_GUARD_LEVEL = 0.995
+#: the level of the posterior's t factor in :func:`honest_sigma` from 2 pairs on (k = t_q(ν)/z_q,
+#: q = (1 + level)/2): lower than HONEST_LEVEL because the data bound above already holds the
+#: coverage for any per-pair σ; with 0.995 here too, σ was 1.45–1.5 × the RMS error at 4 pairs
+#: (k(6) = 1.54 against 1.44).  One pair (no data bound) keeps HONEST_LEVEL
+POSTERIOR_LEVEL = 0.99
 #: the prior also yields to data smaller than it once they have this many dof (4 pairs)
 YIELD_MIN_DOF = 6
 #: reweighting passes of the common axis pixel in :func:`within_pair_residuals`
@@ -344,6 +356,8 @@ class Uncertainty:
     systematic_lon_arcsec: float = 0.0
     plate_common_lat_arcsec: float = 0.0   # the plate solutions' error common to the pairs (PLATE_COMMON_FACTOR)
     plate_common_lon_arcsec: float = 0.0
+    data_bound_lat_arcsec: float = 0.0     # the data's own Student-t bound on σ of the mean (DATA_GUARD_LEVEL)
+    data_bound_lon_arcsec: float = 0.0
     prior_pair_sigma_arcsec: float = PRIOR_PAIR_SIGMA_ARCSEC
     prior_dof: float = PRIOR_DOF
     floor_arcsec: float = MODEL_FLOOR_ARCSEC
@@ -351,7 +365,8 @@ class Uncertainty:
     def to_dict(self) -> dict:
         return {
             "model": "per-pair variance: prior (scaled inverse chi-square) updated with the pairs' scatter and the "
-                     "scatter of their axis pixels; sigma = s/sqrt(n) * t(0.9975, dof)/z(0.9975), plus the plate "
+                     "scatter of their axis pixels; sigma = s/sqrt(n) * t(0.995, dof)/z(0.995), never below the "
+                     "pairs' own Student-t bound t(0.9975, dof) * s/sqrt(n) / 3; plus the plate "
                      "solutions' common error, the floor and systematic terms",
             "pairs": self.n_pairs,
             "pooled": self.pooled, "anisotropy_p": self.anisotropy_p,
@@ -365,13 +380,16 @@ class Uncertainty:
             "systematic_longitude_arcsec": self.systematic_lon_arcsec,
             "plate_common_latitude_arcsec": self.plate_common_lat_arcsec,
             "plate_common_longitude_arcsec": self.plate_common_lon_arcsec,
+            "data_bound_latitude_arcsec": self.data_bound_lat_arcsec,
+            "data_bound_longitude_arcsec": self.data_bound_lon_arcsec,
             "prior_pair_sigma_arcsec": self.prior_pair_sigma_arcsec, "prior_dof": self.prior_dof,
             "floor_arcsec": self.floor_arcsec,
         }
 
 
 def within_pair_residuals(M: Sequence[np.ndarray], p_px: Sequence[np.ndarray],
-                          tilt_half_sum_rad: Sequence[np.ndarray] | None = None) -> np.ndarray:
+                          tilt_half_sum_rad: Sequence[np.ndarray] | None = None, *,
+                          return_dof: bool = False) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
     """The pairs' axis pixels as sky errors (east, north; radians), about their common value.
 
     For an opposite pair (maps d_i, d_j, Jacobians J_i, J_j at the axis pixel) the errors δd_i,
@@ -386,9 +404,16 @@ def within_pair_residuals(M: Sequence[np.ndarray], p_px: Sequence[np.ndarray],
     Returns the residuals r_k = M_k (p_k − p̄) + v_k (k, 2) after the least-squares p̄ (2 unknowns),
     weighted per sky axis by the residuals' own variance (iterated).  The weights matter when
     the axes' noise differs (timing errors: longitude only): the pairs' sensors are turned by
-    45° steps, so an unweighted p̄ carries the noisy axis' errors into the quiet axis'
-    residuals of the other pairs (at 4 pairs, 0.7″ east / 0.18″ north noise read as 0.64″ / 0.33″;
-    weighted, 0.74″ / 0.21″)."""
+    45° steps, so an unweighted p̄ carries the noisy axis' errors into the quiet axis' residuals
+    of the other pairs (at 4 pairs, 0.7″ east / 0.18″ north noise read as 0.64″ / 0.33″;
+    weighted, 0.74″ / 0.21″).
+
+    With ``return_dof`` also the residuals' degrees of freedom per sky axis (east, north): the
+    2n − 2 of the fit shared by leverage, Σ (1 − h_kk) over each axis' rows of the weighted hat
+    matrix.  They are n − 1 each when the axes are alike; with a noisy and a quiet axis p̄ is
+    fixed by the quiet one, whose residuals then hold fewer than n − 1 dof and the noisy one's
+    nearly n (counting n − 1 for both over-states the noisy axis' variance by n/(n − 1): at 4
+    pairs its scatter by 15 %)."""
     M = [np.asarray(m, float) for m in M]
     q = [m @ np.asarray(p, float) for m, p in zip(M, p_px)]
     if tilt_half_sum_rad is not None:
@@ -403,7 +428,14 @@ def within_pair_residuals(M: Sequence[np.ndarray], p_px: Sequence[np.ndarray],
         if len(M) < 3 or not np.all(var > 0):
             break
         w = var.max() / var          # 1/variance per axis, scaled (only the ratio matters)
-    return r
+    if not return_dof:
+        return r
+    A = np.concatenate(M)                                   # (2n, 2): rows east, north of each pair
+    wr = np.tile(w, len(M))
+    N = A.T @ (wr[:, None] * A)
+    h = wr * np.einsum("ij,jk,ik->i", A, np.linalg.pinv(N), A)   # leverages, Σ h = rank(N)
+    dof = np.array([np.sum(1.0 - h[0::2]), np.sum(1.0 - h[1::2])])
+    return r, dof
 
 
 def _posterior_variance(s0_sq: float, ss: float, dof: float, prior_dof: float) -> tuple[float, float]:
@@ -425,6 +457,7 @@ def _posterior_variance(s0_sq: float, ss: float, dof: float, prior_dof: float) -
 
 
 def honest_sigma(between_arcsec: np.ndarray, within_arcsec: np.ndarray | None, formal_arcsec: np.ndarray, *,
+                 within_dof: Sequence[float] | None = None,
                  prior_pair_sigma_arcsec: float = PRIOR_PAIR_SIGMA_ARCSEC, prior_dof: float = PRIOR_DOF,
                  floor_arcsec: float = MODEL_FLOOR_ARCSEC, systematic_arcsec: tuple[float, float] = (0.0, 0.0),
                  anisotropy_alpha: float = ANISOTROPY_ALPHA,
@@ -433,22 +466,25 @@ def honest_sigma(between_arcsec: np.ndarray, within_arcsec: np.ndarray | None, f
 
     ``between_arcsec`` (n, 2): the pairs' values (latitude, longitude as arc) minus their mean;
     ``within_arcsec`` (n, 2) or None: :func:`within_pair_residuals` as (north, east) arcsec, an
-    independent estimate of the same per-pair variance (n − 1 dof per axis); ``formal_arcsec``
-    (n, 2): the pairs' formal σ (latitude, longitude).
+    independent estimate of the same per-pair variance, with ``within_dof`` (latitude, longitude)
+    degrees of freedom (default n − 1 each; :func:`within_pair_residuals` ``return_dof`` gives them
+    as east, north); ``formal_arcsec`` (n, 2): the pairs' formal σ (latitude, longitude).
 
     Per axis the per-pair variance has the prior s0² = prior² + mean(formal²) worth ``prior_dof``
     pairs (a scaled inverse chi-square); the data add their sums of squares and dof:
     s² = (ν0·s0² + SS)/(ν0 + ν).  The prior yields to data that contradict it (its weight shrinks
     by s0²/ŝ² when the data's variance ŝ² is larger) and, once the data have YIELD_MIN_DOF dof, to
-    quieter data (by (ŝ²/s0²)²).  The mean's σ is s/√n · :func:`honest_factor` (ν0 + ν), so that
-    |error| > 3σ happens at most 0.5 % of the time under the model (0.27 % for many pairs),
-    continuous from one pair (prior only) to many (×1).  The axes are pooled (one s for both,
-    twice the dof) when each has ≥ POOL_MIN_DOF dof and an F-test does not find their variances
-    different; otherwise each has its own.  Added in quadrature and not averaged down: the
-    plate solutions' common error (``plate_common_factor`` × the pairs' rms formal σ), the model
-    floor and the ``systematic_arcsec`` terms (e.g. an assumed level without tiltmeter
-    readings)."""
-    from scipy.special import fdtr
+    quieter data (by (ŝ²/s0²)²).  The mean's σ is s/√n · :func:`honest_factor` (ν0 + ν) at
+    POSTERIOR_LEVEL, and never
+    less than the data's own Student-t bound t_q(ν)·ŝ/√n / 3 (q from DATA_GUARD_LEVEL), so that
+    |error| > 3σ happens at most 0.5 % of the time under the model whatever the true per-pair σ
+    (0.27 % for many pairs), continuous from one pair (prior only) to many (×1).  The axes are
+    pooled (one s for both, twice the dof) when each has ≥ POOL_MIN_DOF dof and an F-test does not
+    find their variances different; a pooled axis keeps its own variance when that is the larger.
+    Added in quadrature and not averaged down: the plate solutions' common error
+    (``plate_common_factor`` × the pairs' rms formal σ), the model floor and the
+    ``systematic_arcsec`` terms (e.g. an assumed level without tiltmeter readings)."""
+    from scipy.special import fdtr, stdtrit
 
     B = np.atleast_2d(np.asarray(between_arcsec, float))
     n = B.shape[0]
@@ -461,10 +497,12 @@ def honest_sigma(between_arcsec: np.ndarray, within_arcsec: np.ndarray | None, f
     if within_arcsec is not None and n > 1:
         W = np.atleast_2d(np.asarray(within_arcsec, float))
         ssw = np.sum(W ** 2, axis=0)
+        dw = np.full(2, float(n - 1)) if within_dof is None else np.asarray(within_dof, float)
         ss = ss + ssw
-        dof = dof + (n - 1)
-        within = {"s_latitude_arcsec": float(math.sqrt(ssw[0] / (n - 1))),
-                  "s_longitude_arcsec": float(math.sqrt(ssw[1] / (n - 1))), "dof": n - 1}
+        dof = dof + dw
+        within = {"s_latitude_arcsec": float(math.sqrt(ssw[0] / dw[0])),
+                  "s_longitude_arcsec": float(math.sqrt(ssw[1] / dw[1])),
+                  "dof": n - 1, "dof_latitude": float(dw[0]), "dof_longitude": float(dw[1])}
     s0_sq = prior_pair_sigma_arcsec ** 2 + np.mean(F ** 2, axis=0)
     p_aniso = None
     pooled = False
@@ -473,16 +511,26 @@ def honest_sigma(between_arcsec: np.ndarray, within_arcsec: np.ndarray | None, f
         cdf = float(fdtr(dof[0], dof[1], ratio))   # F(dof0, dof1) cdf
         p_aniso = 2.0 * min(cdf, 1.0 - cdf)
         pooled = p_aniso >= anisotropy_alpha
+    own = [_posterior_variance(float(s0_sq[a]), float(ss[a]), float(dof[a]), prior_dof) for a in range(2)]
     if pooled:
         s_sq, nu = _posterior_variance(float(s0_sq.mean()), float(ss.sum()), float(dof.sum()), prior_dof)
-        s_post = np.full(2, s_sq)
+        s_post = np.maximum(s_sq, [u[0] for u in own])     # pooling never lowers an axis' variance
         nu_post = np.full(2, nu)
+        v_data = np.maximum(ss.sum() / dof.sum(), ss / dof) if n > 1 else np.zeros(2)
+        nu_data = np.full(2, dof.sum())
     else:
-        upd = [_posterior_variance(float(s0_sq[a]), float(ss[a]), float(dof[a]), prior_dof) for a in range(2)]
-        s_post = np.array([u[0] for u in upd])
-        nu_post = np.array([u[1] for u in upd])
-    factor = np.array([honest_factor(v) for v in nu_post])
+        s_post = np.array([u[0] for u in own])
+        nu_post = np.array([u[1] for u in own])
+        v_data = ss / dof if n > 1 else np.zeros(2)
+        nu_data = dof
+    # one pair has no data bound: its σ is the prior's predictive at the full HONEST_LEVEL
+    factor = np.array([honest_factor(v, POSTERIOR_LEVEL if n > 1 else HONEST_LEVEL) for v in nu_post])
     sig_mean = np.sqrt(s_post / n) * factor
+    guard = np.zeros(2)
+    if n > 1:      # the data's own Student-t bound (DATA_GUARD_LEVEL)
+        q = 0.5 + DATA_GUARD_LEVEL / 2.0
+        guard = np.sqrt(v_data / n) * np.array([float(stdtrit(v, q)) for v in nu_data]) / 3.0
+        sig_mean = np.maximum(sig_mean, guard)
     sys_ = np.asarray(systematic_arcsec, float)
     plate_common = plate_common_factor * np.sqrt(np.mean(F ** 2, axis=0))
     sig = np.sqrt(sig_mean ** 2 + plate_common ** 2 + floor_arcsec ** 2 + sys_ ** 2)
@@ -495,6 +543,7 @@ def honest_sigma(between_arcsec: np.ndarray, within_arcsec: np.ndarray | None, f
         between=between, within=within, formal_lat_arcsec=float(formal[0]), formal_lon_arcsec=float(formal[1]),
         systematic_lat_arcsec=float(sys_[0]), systematic_lon_arcsec=float(sys_[1]),
         plate_common_lat_arcsec=float(plate_common[0]), plate_common_lon_arcsec=float(plate_common[1]),
+        data_bound_lat_arcsec=float(guard[0]), data_bound_lon_arcsec=float(guard[1]),
         prior_pair_sigma_arcsec=prior_pair_sigma_arcsec, prior_dof=prior_dof, floor_arcsec=floor_arcsec)
 
 
