@@ -16,6 +16,7 @@ every pair count; mean σ ≤ 1.5 × the RMS error for ≥ 4 pairs.
     python benchmarks/bench_coverage.py --sessions 3 --scenarios realistic timing
     python benchmarks/bench_coverage.py --json coverage.json
     python benchmarks/bench_coverage.py --check         # exit 1 when a target is missed
+    python benchmarks/bench_coverage.py --recompute coverage.json   # the same run, σ by today's model
 """
 from __future__ import annotations
 
@@ -39,7 +40,7 @@ from _claims import add_check_args, check
 CLAIMS = {
     "beyond 3σ (worse axis)": ("<=", 0.01),
     "mean σ / RMS error (worse axis), ≥ 4 pairs": ("<=", 1.5),
-    "sessions that could not be rendered or solved": ("==", 0),
+    "sessions that failed (a one-line refusal is not a failure)": ("==", 0),
 }
 
 SCENARIOS = {
@@ -80,12 +81,19 @@ def run_session(scenario: str, seed: int, workdir: str) -> list[dict]:
     def capture(between, within, formal, **kw):    # the σ model's inputs, for --json (offline studies)
         captured.append({"between": np.asarray(between).tolist(),
                          "within": None if within is None else np.asarray(within).tolist(),
-                         "formal": np.asarray(formal).tolist(), "systematic": list(kw.get("systematic_arcsec", (0, 0)))})
+                         "formal": np.asarray(formal).tolist(), "systematic": list(kw.get("systematic_arcsec", (0, 0))),
+                         "within_dof": None if kw.get("within_dof") is None else np.asarray(kw["within_dof"]).tolist()})
         return _honest(between, within, formal, **kw)
 
     _solve.honest_sigma = capture
     cache: dict = {}
-    full = solve_session(out, cache=cache, workers=1)
+    try:
+        full = solve_session(out, cache=cache, workers=1)
+    except DzcError as exc:   # refused in one line (e.g. too few catalogue stars to identify): honest
+        import shutil
+
+        shutil.rmtree(out, ignore_errors=True)
+        return [{"scenario": scenario, "seed": seed, "n": 0, "session_refused": exc.message}]
     dmap = full.defect_map
     sess = read_session(out)
     pairs = sorted(sess.pairs, key=lambda ij: sess.frames[ij[0]].t_mid.jd)
@@ -147,6 +155,36 @@ def table(recs: list[dict]) -> tuple[str, bool, list]:
     return "\n".join(lines), ok_all, figs
 
 
+def recompute(args) -> int:
+    """The table of a recorded run (``--json``) with each σ recomputed by the current model: the
+    errors are the run's, the σ model's inputs (the pairs' scatter, their axis pixels' scatter and
+    its dof, the formal σ, the systematic terms) are those it recorded, so the result is what the
+    current dzc would have reported for the same frames."""
+    from dzc.zenith import honest_sigma
+
+    recs = json.loads(Path(args.recompute).read_text())
+    n_redone = 0
+    for r in recs:
+        si = r.get("sigma_inputs")
+        if "err_lat" not in r or not si:
+            continue
+        u = honest_sigma(np.asarray(si["between"]), None if si["within"] is None else np.asarray(si["within"]),
+                         np.asarray(si["formal"]), within_dof=si.get("within_dof"),
+                         systematic_arcsec=tuple(si.get("systematic", (0.0, 0.0))))
+        r["sig_lat"], r["sig_lon"] = u.sigma_lat_arcsec, u.sigma_lon_arcsec
+        n_redone += 1
+    seeds = sorted({(r["scenario"], r["seed"]) for r in recs})
+    print(f"coverage of σ recomputed with the current model from {args.recompute}: {len(seeds)} sessions, "
+          f"{n_redone} subsets")
+    txt, ok, figs = table(recs)
+    print(txt)
+    print("targets: beyond 3σ <= 1 % for every pair count; mean σ <= 1.5 x RMS error for >= 4 pairs: "
+          + ("all met" if ok else "NOT all met"))
+    refused = [r for r in recs if "session_refused" in r]
+    print(f"sessions refused in one line (no result, nothing to cover): {len(refused)}")
+    return check(args, CLAIMS, figs)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--sessions", type=int, default=12, help="sessions per scenario (default 12)")
@@ -154,8 +192,13 @@ def main(argv=None) -> int:
     ap.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
     ap.add_argument("--seed", type=int, default=1000)
     ap.add_argument("--json", help="write every subset's record here")
+    ap.add_argument("--recompute", metavar="JSON",
+                    help="render nothing: recompute every subset's σ with the current model (dzc.zenith.honest_sigma) "
+                         "from the σ inputs a --json record holds, and print the same table")
     add_check_args(ap)
     args = ap.parse_args(argv)
+    if args.recompute:
+        return recompute(args)
     t0 = time.perf_counter()
     recs: list[dict] = []
     n_failed = 0
@@ -168,7 +211,7 @@ def main(argv=None) -> int:
                 sc, seed = futs[fut]
                 try:
                     recs += fut.result()
-                except Exception as exc:  # a session that cannot be rendered or solved at all
+                except Exception as exc:  # a session that cannot be rendered, or a crash (not a refusal)
                     n_failed += 1
                     print(f"session {sc} seed {seed}: {type(exc).__name__}: {exc}", file=sys.stderr)
                 print(f"[{k}/{len(jobs)}] {sc} seed {seed}  ({time.perf_counter() - t0:.0f} s)", file=sys.stderr, flush=True)
@@ -180,7 +223,12 @@ def main(argv=None) -> int:
           + ("all met" if ok else "NOT all met"))
     if args.json:
         Path(args.json).write_text(json.dumps(recs, indent=1))
-    return check(args, CLAIMS, figs + [("sessions that could not be rendered or solved", n_failed)])
+    refused = [r for r in recs if "session_refused" in r]
+    for r in refused:
+        print(f"refused: {r['scenario']} seed {r['seed']}: {r['session_refused']}")
+    print(f"sessions refused in one line (no result, nothing to cover): {len(refused)}; "
+          f"sessions that failed otherwise: {n_failed}")
+    return check(args, CLAIMS, figs + [("sessions that failed (a one-line refusal is not a failure)", n_failed)])
 
 
 if __name__ == "__main__":

@@ -24,6 +24,7 @@ FAST = {
     "extract": ["bench_extract.py", "--quick", "--no-sep", "--no-speed"],
     "solve": ["bench_solve.py", "--preset", "small", "--repeat", "0", "--dir", "{tmp}"],
     "clouds": ["bench_clouds.py", "--seeds", "1", "--dir", "{tmp}"],
+    "sigma_model": ["bench_sigma_model.py", "--trials", "400"],
 }
 
 

@@ -1,0 +1,97 @@
+"""The σ model alone (``dzc.zenith.honest_sigma``), by Monte Carlo: how often is the error of a
+session mean beyond 3σ, and how large is σ against the true RMS error, for 1 to 16 pairs?
+
+Each trial draws n pairs' errors (latitude, longitude) with a known per-pair σ per axis, their
+within-pair counterparts (the axis pixels' scatter: the same variance, independent, n − 1 dof
+after the common pixel), the plate solutions' formal σ and an error common to the session (not
+averaged down; few stars), and asks ``honest_sigma`` for the σ of the mean.  No frames are
+rendered: this isolates the statistics (the prior, the data bound, the pooling of the axes) from
+the measurement, which ``bench_coverage.py`` checks on rendered sessions.  Its samples are 20–60
+times larger, so a beyond-3σ rate of 0.3 % and one of 0.6 % can be told apart (±0.05 %).
+
+Scenarios (per-pair σ lat, lon in arcsec): equal axes as the realistic preset makes them (0.18),
+quiet (0.08) and noisy (0.5) nights, 80 ms and 120 ms of timing jitter (0.68, 1.0 in longitude),
+anisotropic image motion (0.10/0.35), mild anisotropies the F-test can miss (1.5:1, 2:1), few
+stars (formal σ 0.06″ and a common error 0.04″).
+
+    python benchmarks/bench_sigma_model.py                 # 10,000 trials per cell (~6 min on 2 cores)
+    python benchmarks/bench_sigma_model.py --trials 2000 --check
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+
+import numpy as np
+
+from _claims import add_check_args, check
+
+CLAIMS = {
+    "beyond 3σ (worse axis), the model alone": ("<=", 0.01),
+    "mean σ / RMS error (worse axis), ≥ 4 pairs, the model alone": ("<=", 1.5),
+}
+# name: (per-pair σ latitude, longitude; formal σ; error common to the session), arcsec
+SCENARIOS = {
+    "equal 0.18": (0.18, 0.19, 0.017, 0.0),
+    "quiet 0.08": (0.08, 0.08, 0.017, 0.0),
+    "noisy 0.5": (0.5, 0.5, 0.017, 0.0),
+    "timing 80 ms": (0.18, 0.68, 0.017, 0.0),
+    "timing 120 ms": (0.18, 1.0, 0.017, 0.0),
+    "anisotropic": (0.10, 0.35, 0.017, 0.02),
+    "mild 1.5:1": (0.15, 0.225, 0.017, 0.0),
+    "mild 2:1": (0.12, 0.24, 0.017, 0.0),
+    "few stars": (0.19, 0.20, 0.06, 0.04),
+}
+PAIRS = (1, 2, 3, 4, 5, 8, 16)
+
+
+def run_cell(args) -> tuple[str, int, np.ndarray, np.ndarray]:
+    name, n, trials, seed = args
+    from dzc.zenith import honest_sigma
+
+    s_lat, s_lon, formal, common = SCENARIOS[name]
+    sp = np.array([s_lat, s_lon])
+    rng = np.random.default_rng([seed, n, list(SCENARIOS).index(name)])
+    err = np.empty((trials, 2))
+    sig = np.empty((trials, 2))
+    F = np.full((n, 2), formal)
+    for t in range(trials):
+        e = rng.normal(0, 1, (n, 2)) * sp
+        w = rng.normal(0, 1, (n, 2)) * sp
+        w -= w.mean(axis=0)
+        err[t] = e.mean(axis=0) + rng.normal(0, common, 2) + rng.normal(0, formal / np.sqrt(n), 2)
+        u = honest_sigma(e - e.mean(axis=0), w if n > 1 else None, F)
+        sig[t] = (u.sigma_lat_arcsec, u.sigma_lon_arcsec)
+    beyond3 = np.mean(np.abs(err / sig) > 3, axis=0)
+    ratio = sig.mean(axis=0) / np.sqrt(np.mean(err ** 2, axis=0))
+    return name, n, beyond3, ratio
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--trials", type=int, default=10000, help="trials per scenario and pair count")
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--seed", type=int, default=1)
+    add_check_args(ap)
+    args = ap.parse_args(argv)
+    t0 = time.perf_counter()
+    cells = [(name, n, args.trials, args.seed) for name in SCENARIOS for n in PAIRS]
+    with ProcessPoolExecutor(max_workers=args.workers) as ex:
+        res = list(ex.map(run_cell, cells))
+    print(f"the σ model alone: {args.trials} trials per cell ({time.perf_counter() - t0:.0f} s)")
+    hdr = f"{'scenario':14s} {'pairs':>5s} {'>3σ lat':>8s} {'>3σ lon':>8s} {'σ/rms lat':>9s} {'σ/rms lon':>9s}"
+    print(hdr)
+    print("-" * len(hdr))
+    figs = []
+    for name, n, b3, q in res:
+        print(f"{name:14s} {n:5d} {b3[0] * 100:7.2f}% {b3[1] * 100:7.2f}% {q[0]:9.2f} {q[1]:9.2f}")
+        figs.append(("beyond 3σ (worse axis), the model alone", float(b3.max()), f"{name}, {n} pairs"))
+        if n >= 4:
+            figs.append(("mean σ / RMS error (worse axis), ≥ 4 pairs, the model alone", float(q.max()), f"{name}, {n} pairs"))
+    return check(args, CLAIMS, figs)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
