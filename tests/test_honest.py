@@ -134,6 +134,32 @@ def test_within_pair_residuals_keep_a_noisy_axis_out_of_the_quiet_one():
         assert rms == pytest.approx([0.7, 0.18], rel=tol), (n, rms)
 
 
+def test_within_pair_dof_by_leverage():
+    """A noisy and a quiet axis: the common pixel is fixed by the quiet one, so the noisy axis'
+    residuals keep nearly n dof (n − 1 for both read its scatter 15 % high at 4 pairs)."""
+    rng = np.random.default_rng(12)
+    n = 4
+    out, dofs = [], []
+    for _ in range(1500):
+        M = [np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]])
+             for a in np.radians(45.0 * (np.arange(n) % 4))]
+        e = np.c_[rng.normal(0, 0.7, n), rng.normal(0, 0.18, n)]      # (east, north)
+        r, dof = within_pair_residuals(M, [np.linalg.solve(m, ek) for m, ek in zip(M, e)], return_dof=True)
+        assert dof.sum() == pytest.approx(2 * n - 2)
+        out.append(np.sum(r ** 2, axis=0) / dof)
+        dofs.append(dof)
+    assert np.mean(dofs, axis=0)[0] > 3.5 and np.mean(dofs, axis=0)[1] < 2.5
+    rms = np.sqrt(np.mean(out, axis=0))
+    assert rms[0] == pytest.approx(0.7, rel=0.05)
+    # the quiet axis is over-estimated (0.21″ for 0.18″: the noisy axis' leakage through p̄ is
+    # still in its residuals; README, "Is σ honest?"), never under-estimated
+    assert 0.18 <= rms[1] <= 0.24
+    # equal axes: n − 1 each
+    M = [np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]]) for a in np.radians([0, 45, 90, 135])]
+    _, dof = within_pair_residuals(M, [np.zeros(2)] * 3 + [np.ones(2)], return_dof=True)
+    assert dof.sum() == pytest.approx(6)
+
+
 def test_tilt_check_sees_a_reversed_sign_and_a_stuck_meter():
     rng = np.random.default_rng(5)
     scale = 12.4 / 206264.8

@@ -497,7 +497,7 @@ def honest_sigma(between_arcsec: np.ndarray, within_arcsec: np.ndarray | None, f
     if within_arcsec is not None and n > 1:
         W = np.atleast_2d(np.asarray(within_arcsec, float))
         ssw = np.sum(W ** 2, axis=0)
-        dw = np.full(2, float(n - 1)) if within_dof is None else np.asarray(within_dof, float)
+        dw = np.full(2, float(n - 1)) if within_dof is None else np.clip(np.asarray(within_dof, float), 1e-6, None)
         ss = ss + ssw
         dof = dof + dw
         within = {"s_latitude_arcsec": float(math.sqrt(ssw[0] / dw[0])),
