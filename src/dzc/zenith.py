@@ -143,15 +143,16 @@ class SessionMean:
     n_used: int
 
 
-def student_factor(dof: float) -> float:
-    """Factor on s/√n so that |error| > 3σ happens 0.27 % of the time with ``dof`` degrees of
-    freedom: t_0.99865(ν)/3, the classical Student-t interval of a scatter (the session mean's
-    ``scatter_sigma`` and the joint adjustment's σ; the session's σ is :func:`honest_factor`'s)."""
+def student_factor(dof: float, level: float = 0.9973) -> float:
+    """Factor on s/√n so that |error| > 3σ happens 1 − ``level`` of the time (0.27 %) with ``dof``
+    degrees of freedom: t_q(ν)/3, q = (1 + level)/2, the classical Student-t interval of a scatter
+    (the session mean's ``scatter_sigma``, the joint adjustment's σ and, at DATA_GUARD_LEVEL, the
+    data bound of :func:`honest_sigma`; the session's σ is :func:`honest_factor`'s)."""
     if dof <= 0:
         return float("inf")
     from scipy.special import stdtrit   # t quantile (scipy.stats costs 0.4 s to import)
 
-    return float(stdtrit(dof, 1 - 0.0027 / 2) / 3.0)
+    return float(stdtrit(dof, 0.5 + level / 2.0) / 3.0)
 
 
 #: the two-sided level at which the Student-t and the normal quantiles are matched in
@@ -484,7 +485,7 @@ def honest_sigma(between_arcsec: np.ndarray, within_arcsec: np.ndarray | None, f
     Added in quadrature and not averaged down: the plate solutions' common error
     (``plate_common_factor`` × the pairs' rms formal σ), the model floor and the
     ``systematic_arcsec`` terms (e.g. an assumed level without tiltmeter readings)."""
-    from scipy.special import fdtr, stdtrit
+    from scipy.special import fdtr
 
     B = np.atleast_2d(np.asarray(between_arcsec, float))
     n = B.shape[0]
@@ -516,20 +517,18 @@ def honest_sigma(between_arcsec: np.ndarray, within_arcsec: np.ndarray | None, f
         s_sq, nu = _posterior_variance(float(s0_sq.mean()), float(ss.sum()), float(dof.sum()), prior_dof)
         s_post = np.maximum(s_sq, [u[0] for u in own])     # pooling never lowers an axis' variance
         nu_post = np.full(2, nu)
-        v_data = np.maximum(ss.sum() / dof.sum(), ss / dof) if n > 1 else np.zeros(2)
-        nu_data = np.full(2, dof.sum())
     else:
         s_post = np.array([u[0] for u in own])
         nu_post = np.array([u[1] for u in own])
-        v_data = ss / dof if n > 1 else np.zeros(2)
-        nu_data = dof
     # one pair has no data bound: its σ is the prior's predictive at the full HONEST_LEVEL
     factor = np.array([honest_factor(v, POSTERIOR_LEVEL if n > 1 else HONEST_LEVEL) for v in nu_post])
     sig_mean = np.sqrt(s_post / n) * factor
     guard = np.zeros(2)
-    if n > 1:      # the data's own Student-t bound (DATA_GUARD_LEVEL)
-        q = 0.5 + DATA_GUARD_LEVEL / 2.0
-        guard = np.sqrt(v_data / n) * np.array([float(stdtrit(v, q)) for v in nu_data]) / 3.0
+    if n > 1:      # the data's own Student-t bound (DATA_GUARD_LEVEL), with the pooled dof if pooled
+        v_data, nu_data = ss / dof, dof
+        if pooled:
+            v_data, nu_data = np.maximum(ss.sum() / dof.sum(), v_data), np.full(2, dof.sum())
+        guard = np.sqrt(v_data / n) * np.array([student_factor(v, DATA_GUARD_LEVEL) for v in nu_data])
         sig_mean = np.maximum(sig_mean, guard)
     sys_ = np.asarray(systematic_arcsec, float)
     plate_common = plate_common_factor * np.sqrt(np.mean(F ** 2, axis=0))
