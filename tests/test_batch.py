@@ -905,9 +905,9 @@ def check_against_truth(db, truth, tol_arcsec=1.0):
             assert abs(r["xi_arcsec"] - t["xi_arcsec"]) < tol_arcsec, name
             assert abs(r["eta_arcsec"] - t["eta_arcsec"]) < tol_arcsec, name
             assert r["geodetic_latitude_deg"] == pytest.approx(t["geodetic_latitude_deg"], abs=1e-6)
-            assert r["plate_model"] == "affine" and r["software_version"]
+            assert r["plate_model"] == "affine+radial" and r["software_version"]
             full = s.result(r["session_id"])
-            assert len(full["frames"]) == 4 and full["settings"]["plate_model"] == "affine"
+            assert len(full["frames"]) == 4 and full["settings"]["plate_model"] == "affine+radial"
         c = s.counts()
         assert c["frames"] == 4 * len(truth) and c["stations"] == len(truth)
 
@@ -1116,7 +1116,7 @@ def _solve_option_values(tmp_path):
         elif a.type is float:
             values[opt] = [[opt, "7.5"]]
         elif a.dest == "plate_model":
-            values[opt] = [[opt, "affine+radial"]]
+            values[opt] = [[opt, "affine"]]
         elif a.dest == "calib":
             values[opt] = [[opt, str(calib)]]
         elif a.dest == "instrument":

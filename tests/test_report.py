@@ -318,7 +318,7 @@ def test_residual_cells_show_a_simulated_sensor_distortion(tmp_path):
 
     truth = simulate_session(tmp_path / "s", SimConfig.preset("small", seed=4, parity=-1, noise_free=True,
                                                              distortion_corner_px=2.0))
-    res = solve_session(tmp_path / "s", workers=1, defects="off").to_dict()
+    res = solve_session(tmp_path / "s", workers=1, defects="off", plate_model="affine").to_dict()
     frames = rep._frames(res)
     cfg, k1 = truth["config"], truth["derived"]["k1"]
     scale = truth["derived"]["pixel_scale_x_arcsec"]

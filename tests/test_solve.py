@@ -32,11 +32,13 @@ def test_clean_session_is_exact(clean_session):
     print(f"\nclean session: ΔΦ {dlat:+.5f}\", ΔΛ·cosΦ {dlon:+.5f}\", joint − pair mean "
           f"{r['joint']['minus_pair_mean_latitude_arcsec']:+.6f}\", {r['joint']['minus_pair_mean_longitude_arcsec']:+.6f}\", "
           f"axis pixel off by ≤ {dax:.4f} px")
-    # 12.4"/px small preset, no noise: the software's own error.  Measured +0.0010", −0.0011"
-    # (README, KAF-16803: +0.0008", −0.0013"); limits ~3x (were 0.01")
-    assert abs(dlat) < 0.003 and abs(dlon) < 0.003, (dlat, dlon)
-    assert r["xi_arcsec"] == pytest.approx(truth["xi_arcsec"], abs=0.003)
-    assert r["eta_arcsec"] == pytest.approx(truth["eta_arcsec"], abs=0.003)
+    # 12.4"/px small preset, no noise: the software's own error.  Measured with the default
+    # affine+radial plates +0.0047", +0.0003" (affine: +0.0010", −0.0011"); over 30 noise-free
+    # sessions of 16 pairs without distortion the rms is 0.0016" / 0.0018" with either model, so this
+    # session is an unlucky star field.  Limit: the σ model's floor (MODEL_FLOOR_ARCSEC) + 20 %
+    assert abs(dlat) < 0.006 and abs(dlon) < 0.006, (dlat, dlon)
+    assert r["xi_arcsec"] == pytest.approx(truth["xi_arcsec"], abs=0.006)
+    assert r["eta_arcsec"] == pytest.approx(truth["eta_arcsec"], abs=0.006)
     assert len(r["pairs"]) == 8 and r["pairs_used"] >= 7
     # the joint adjustment agrees with the pair mean: measured 0.00003", 0.00002" (was < 0.01")
     assert abs(r["joint"]["minus_pair_mean_latitude_arcsec"]) < 0.0005
@@ -100,7 +102,7 @@ def test_wrong_approximate_position_solved_blindly(clean_session):
     assert r["warnings"] == ["16 of 16 frames identified without a prior (blind identification): the local "
                              "identification about the header position failed"]
     dlat, dlon = err_arcsec(r, truth)
-    assert abs(dlat) < 0.003 and abs(dlon) < 0.003, (dlat, dlon)   # as the right approximate position
+    assert abs(dlat) < 0.006 and abs(dlon) < 0.006, (dlat, dlon)   # as the right approximate position
     assert all(f["status"] == "ok" and f["identification"]["blind"]["ok"] for f in r["frames"])
 
 

@@ -608,4 +608,5 @@ def calibrate(sources: Sequence, settings=None, *, reference_deflection: tuple[f
     warnings: list[str] = []
     sessions = solve_for_calibration(sources, settings, progress=progress, workers=workers, warnings=warnings)
     base = settings.plate_model if settings is not None else "affine"
+    base = "affine" if base == "affine+radial" else base      # with a camera model the distortion is the camera's
     return calibrate_sessions(sessions, reference_deflection=reference_deflection, base_model=base, warnings=warnings)

@@ -57,7 +57,7 @@ class SolveSettings:
     """What determines the result besides the frames (hashable: used for caches and the DB)."""
 
     catalog: str | None = None
-    plate_model: str = "affine"
+    plate_model: str = "affine+radial"      # docs/method.md §5: an unfitted radial distortion does not average out
     fill: bool = True
     fill_method: str = "rigorous"            # "rigorous" (through the neighbours' plates) or "paper" (eqs. 7-9)
     eop_file: str | None = None

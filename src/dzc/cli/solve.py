@@ -15,8 +15,9 @@ def add_solve_options(p) -> None:
     """The solve settings (:class:`dzc.solve.SolveSettings`) as options, the same for solve, watch
     and batch; :func:`settings_from_args` reads them back."""
     p.add_argument("--catalog", help="catalogue store (default: the embedded Gaia DR3 + Hipparcos-2 store)")
-    p.add_argument("--plate-model", default="affine", metavar="{" + ",".join(PLATE_MODELS) + "}",
-                   help="plate model (default: affine)")
+    p.add_argument("--plate-model", default="affine+radial", metavar="{" + ",".join(PLATE_MODELS) + "}",
+                   help="plate model of each frame (default: affine+radial; an unfitted radial distortion biases "
+                   "every pair the same way)")
     p.add_argument("--no-fill", action="store_true", help="do not fill cloud-covered frames from their neighbours (paper 001)")
     p.add_argument("--fill-method", default="rigorous", choices=["paper", "rigorous"],
                    help="predictor for filled stars: the rigorous one through the neighbours' plate solutions, encoder "
