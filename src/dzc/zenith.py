@@ -311,9 +311,11 @@ PRIOR_DOF = 2.5
 MODEL_FLOOR_ARCSEC = 0.005
 #: the two axes are pooled only when an F-test does not find them different at this level
 ANISOTROPY_ALPHA = 0.30
-#: ... and when each axis has at least this many degrees of freedom from the data (4 pairs).  A
-#: pooled axis keeps its own variance when that is the larger (so an anisotropy the F-test misses
-#: does not shrink the noisy axis' σ), and gains only the pooled dof
+#: ... and when the axes have at least this many degrees of freedom from the data on average (4
+#: pairs with the within-pair residuals, 7 without; the within-pair dof are shared between the axes
+#: by leverage, so one axis may hold fewer).  A pooled axis keeps its own variance when that is the
+#: larger (so an anisotropy the F-test misses does not shrink the noisy axis' σ), and gains only
+#: the pooled dof
 POOL_MIN_DOF = 6
 #: the data alone bound σ from below (n ≥ 2): 3σ is never less than the Student-t interval of the
 #: pairs' own scatter at this two-sided level, t_q(ν)·s/√n with q = (1 + level)/2, so that
@@ -480,7 +482,7 @@ def honest_sigma(between_arcsec: np.ndarray, within_arcsec: np.ndarray | None, f
     less than the data's own Student-t bound t_q(ν)·ŝ/√n / 3 (q from DATA_GUARD_LEVEL), so that
     |error| > 3σ happens at most 0.5 % of the time under the model whatever the true per-pair σ
     (0.27 % for many pairs), continuous from one pair (prior only) to many (×1).  The axes are
-    pooled (one s for both, twice the dof) when each has ≥ POOL_MIN_DOF dof and an F-test does not
+    pooled (one s for both, twice the dof) when they have ≥ POOL_MIN_DOF dof on average and an F-test does not
     find their variances different; a pooled axis keeps its own variance when that is the larger.
     Added in quadrature and not averaged down: the plate solutions' common error
     (``plate_common_factor`` × the pairs' rms formal σ), the model floor and the
@@ -507,7 +509,8 @@ def honest_sigma(between_arcsec: np.ndarray, within_arcsec: np.ndarray | None, f
     s0_sq = prior_pair_sigma_arcsec ** 2 + np.mean(F ** 2, axis=0)
     p_aniso = None
     pooled = False
-    if min(dof) >= POOL_MIN_DOF and min(ss) > 0:
+    enough = dof.sum() / 2.0       # the axes' mean dof: leverage moves within-pair dof between them
+    if enough >= POOL_MIN_DOF and min(ss) > 0:
         ratio = (ss[0] / dof[0]) / (ss[1] / dof[1])
         cdf = float(fdtr(dof[0], dof[1], ratio))   # F(dof0, dof1) cdf
         p_aniso = 2.0 * min(cdf, 1.0 - cdf)
