@@ -152,7 +152,28 @@ def table(recs: list[dict]) -> tuple[str, bool, list]:
                 figs.append(("mean σ / RMS error (worse axis), ≥ 4 pairs", max(ql, qo), f"{sc}, {label} pairs"))
             lines.append(f"{sc:12s} {label:>5s} {len(rs):4d} {b2l:7.1f}% {b2o:7.1f}% {b3l:7.1f}% {b3o:7.1f}% "
                          f"{rl:11.2f} {ro:11.2f} {ql:9.2f} {qo:9.2f} {nref:7d}  {'met' if ok else 'MISSED'}")
+    lines.append(pooled_tail(recs, 8))
     return "\n".join(lines), ok_all, figs
+
+
+def binomial_tail(k: int, n: int, p: float) -> float:
+    """P(X ≥ k) for X ~ Binomial(n, p)."""
+    return 1.0 - sum(math.comb(n, i) * p ** i * (1.0 - p) ** (n - i) for i in range(k))
+
+
+def pooled_tail(recs: list[dict], min_pairs: int) -> str:
+    """One line: the values beyond 3σ from ``min_pairs`` pairs on, all scenarios and both axes
+    together, and how likely that many are for σ that is exactly a standard error (0.27 % each).
+    A cell of 80 sessions misses the 1 % target with a single value beyond 3σ, which a right σ
+    gives in 19 % of such cells; the pooled count says whether there are more than chance gives.
+    (The 8-15 and 16+ cells share sessions, so the values are not all independent.)"""
+    z = [abs(r[f"err_{a}"] / r[f"sig_{a}"]) for r in recs if "err_lat" in r and r["pairs_used"] >= min_pairs
+         for a in ("lat", "lon")]
+    if not z:
+        return ""
+    k = sum(1 for v in z if v > 3)
+    return (f"from {min_pairs} pairs on, all scenarios, both axes: {k} of {len(z)} values beyond 3σ "
+            f"({100 * k / len(z):.2f} %); P(≥ {k} | 0.27 % each) = {binomial_tail(k, len(z), 0.0027):.2f}")
 
 
 def recompute(args) -> int:
