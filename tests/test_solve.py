@@ -39,6 +39,10 @@ def test_clean_session_is_exact(clean_session):
     assert abs(dlat) < 0.006 and abs(dlon) < 0.006, (dlat, dlon)
     assert r["xi_arcsec"] == pytest.approx(truth["xi_arcsec"], abs=0.006)
     assert r["eta_arcsec"] == pytest.approx(truth["eta_arcsec"], abs=0.006)
+    # the model that matches these optics (no distortion) keeps the old, tighter limit (~3x)
+    a = solve_session(d, workers=1, plate_model="affine").to_dict()
+    alat, alon = err_arcsec(a, truth)
+    assert abs(alat) < 0.003 and abs(alon) < 0.003, (alat, alon)
     assert len(r["pairs"]) == 8 and r["pairs_used"] >= 7
     # the joint adjustment agrees with the pair mean: measured 0.00003", 0.00002" (was < 0.01")
     assert abs(r["joint"]["minus_pair_mean_latitude_arcsec"]) < 0.0005
