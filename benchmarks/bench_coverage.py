@@ -156,11 +156,6 @@ def table(recs: list[dict]) -> tuple[str, bool, list]:
     return "\n".join(lines), ok_all, figs
 
 
-def binomial_tail(k: int, n: int, p: float) -> float:
-    """P(X ≥ k) for X ~ Binomial(n, p)."""
-    return 1.0 - sum(math.comb(n, i) * p ** i * (1.0 - p) ** (n - i) for i in range(k))
-
-
 def pooled_tail(recs: list[dict], min_pairs: int) -> str:
     """One line: the values beyond 3σ from ``min_pairs`` pairs on, all scenarios and both axes
     together, and how likely that many are for σ that is exactly a standard error (0.27 % each).
@@ -171,9 +166,12 @@ def pooled_tail(recs: list[dict], min_pairs: int) -> str:
          for a in ("lat", "lon")]
     if not z:
         return ""
+    from scipy.special import bdtrc
+
     k = sum(1 for v in z if v > 3)
+    tail = float(bdtrc(k - 1, len(z), 0.0027)) if k > 0 else 1.0     # P(X ≥ k), X ~ Binomial(n, 0.27 %)
     return (f"from {min_pairs} pairs on, all scenarios, both axes: {k} of {len(z)} values beyond 3σ "
-            f"({100 * k / len(z):.2f} %); P(≥ {k} | 0.27 % each) = {binomial_tail(k, len(z), 0.0027):.2f}")
+            f"({100 * k / len(z):.2f} %); P(≥ {k} | 0.27 % each) = {tail:.2f}")
 
 
 def recompute(args) -> int:

@@ -509,8 +509,8 @@ def honest_sigma(between_arcsec: np.ndarray, within_arcsec: np.ndarray | None, f
     s0_sq = prior_pair_sigma_arcsec ** 2 + np.mean(F ** 2, axis=0)
     p_aniso = None
     pooled = False
-    enough = dof.sum() / 2.0       # the axes' mean dof: leverage moves within-pair dof between them
-    if enough >= POOL_MIN_DOF and min(ss) > 0:
+    mean_dof = dof.sum() / 2.0       # leverage moves within-pair dof between the axes
+    if mean_dof >= POOL_MIN_DOF and min(ss) > 0:
         ratio = (ss[0] / dof[0]) / (ss[1] / dof[1])
         cdf = float(fdtr(dof[0], dof[1], ratio))   # F(dof0, dof1) cdf
         p_aniso = 2.0 * min(cdf, 1.0 - cdf)
