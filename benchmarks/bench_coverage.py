@@ -16,7 +16,7 @@ every pair count; mean σ ≤ 1.5 × the RMS error for ≥ 4 pairs.
     python benchmarks/bench_coverage.py --sessions 3 --scenarios realistic timing
     python benchmarks/bench_coverage.py --json coverage.json
     python benchmarks/bench_coverage.py --check         # exit 1 when a target is missed
-    python benchmarks/bench_coverage.py --recompute coverage.json   # the same run, σ by today's model
+    python benchmarks/bench_coverage.py --recompute coverage.json   # the same run, mean and σ by today's model
 """
 from __future__ import annotations
 
@@ -175,11 +175,14 @@ def pooled_tail(recs: list[dict], min_pairs: int) -> str:
 
 
 def recompute(args) -> int:
-    """The table of a recorded run (``--json``) with each σ recomputed by the current model: the
-    errors are the run's, the σ model's inputs (the pairs' scatter, their axis pixels' scatter and
-    its dof, the formal σ, the systematic terms) are those it recorded, so the result is what the
-    current dzc would have reported for the same frames."""
-    from dzc.zenith import honest_sigma
+    """The table of a recorded run (``--json``) with each mean and σ recomputed by the current
+    model, from the σ model's inputs the run recorded (the used pairs' values about their mean,
+    their axis pixels' scatter and its dof, the formal σ, the systematic terms) and the mean's
+    error: each used pair's error is its value about the mean plus the mean's error, so the mean
+    of the same pairs under today's weights (dzc.zenith.pair_variance_scale) and its error follow.
+    The pairs the outlier test kept are the run's; the result is otherwise what the current dzc
+    would have reported for the same frames."""
+    from dzc.zenith import honest_sigma, pair_variance_scale
 
     recs = json.loads(Path(args.recompute).read_text())
     n_redone = 0
@@ -187,9 +190,14 @@ def recompute(args) -> int:
         si = r.get("sigma_inputs")
         if "err_lat" not in r or not si:
             continue
-        u = honest_sigma(np.asarray(si["between"]), None if si["within"] is None else np.asarray(si["within"]),
-                         np.asarray(si["formal"]), within_dof=si.get("within_dof"),
+        F = np.asarray(si["formal"], float)
+        e = np.asarray(si["between"], float) + [r["err_lat"], r["err_lon"]]   # each used pair's error
+        w = 1.0 / pair_variance_scale(F)
+        err = np.sum(w * e, axis=0) / np.sum(w, axis=0)
+        u = honest_sigma(e - err, None if si["within"] is None else np.asarray(si["within"]),
+                         F, within_dof=si.get("within_dof"),
                          systematic_arcsec=tuple(si.get("systematic", (0.0, 0.0))))
+        r["err_lat"], r["err_lon"] = float(err[0]), float(err[1])
         r["sig_lat"], r["sig_lon"] = u.sigma_lat_arcsec, u.sigma_lon_arcsec
         n_redone += 1
     seeds = sorted({(r["scenario"], r["seed"]) for r in recs})

@@ -17,6 +17,7 @@ from sphere import err_arcsec
 from dzc.solve import solve_session, solve_sessions
 from dzc.zenith import (
     MODEL_FLOOR_ARCSEC, PLATE_COMMON_FACTOR, PRIOR_DOF, PRIOR_PAIR_SIGMA_ARCSEC, check_tilt_readings, honest_factor, honest_sigma, tilt_gain,
+    pair_variance_scale,
     within_pair_residuals,
 )
 
@@ -59,6 +60,41 @@ def test_honest_sigma_covers_for_any_number_of_pairs(s_lat, s_lon):
         if n >= 4:   # honest, not by being huge (issue 13: σ ≤ 1.5 × the RMS error from 4 pairs on)
             ratio = sig.mean(axis=0) / np.sqrt(np.mean(err ** 2, axis=0))
             assert (ratio <= 1.5).all(), (n, ratio)
+
+
+def test_honest_sigma_unequal_pairs():
+    """Pairs of unequal quality (few stars: formal σ 0.01–1.1″ within a session): the mean weighted
+    by 1/g_k (dzc.zenith.pair_variance_scale) and σ from the scaled scatter.  Under that model
+    (pair k's error variance τ² + f_k², τ = 0.2″) the weighted mean is more accurate than the plain
+    one, and its σ still covers: ≤ 1 % beyond 3σ, σ ≤ 1.5 × the RMS error from 8 pairs (at 4
+    pairs 1.51–1.54 with this seed: the weights and the scale assume the prior's τ0 = 0.25″, and
+    the good pairs, which carry the mean, scatter with 0.2″)."""
+    rng = np.random.default_rng(11)
+    for n in (2, 4, 8):
+        err_w, err_p, sig = [], [], []
+        for _ in range(1500):
+            f = np.repeat(np.where(rng.random(n) < 0.3, rng.uniform(0.3, 1.1, n), rng.uniform(0.01, 0.03, n))[:, None], 2, 1)
+            v = 0.2 ** 2 + f ** 2
+            e = rng.normal(0, 1, (n, 2)) * np.sqrt(v)
+            w = rng.normal(0, 1, (n, 2)) * np.sqrt(v)
+            w -= w.mean(axis=0)
+            g = pair_variance_scale(f)
+            m = np.sum(e / g, axis=0) / np.sum(1 / g, axis=0)
+            u = honest_sigma(e - m, w, f)
+            err_w.append(m)
+            err_p.append(e.mean(axis=0))
+            sig.append([u.sigma_lat_arcsec, u.sigma_lon_arcsec])
+        err_w, err_p, sig = map(np.array, (err_w, err_p, sig))
+        rms_w, rms_p = np.sqrt(np.mean(err_w ** 2, axis=0)), np.sqrt(np.mean(err_p ** 2, axis=0))
+        assert (rms_w < 0.85 * rms_p).all(), (n, rms_w, rms_p)
+        assert (np.mean(np.abs(err_w / sig) > 3, axis=0) <= 0.01).all(), n
+        if n >= 4:
+            assert (sig.mean(axis=0) / rms_w <= (1.5 if n >= 8 else 1.6)).all(), (n, sig.mean(axis=0) / rms_w)
+    # alike pairs: the weighted model is the plain one
+    e = rng.normal(0, 0.2, (6, 2))
+    a = honest_sigma(e - e.mean(0), None, np.full((6, 2), 0.02))
+    b = honest_sigma(e - e.mean(0), None, np.full((6, 2), 0.02), weighted=False)
+    assert a.sigma_lat_arcsec == pytest.approx(b.sigma_lat_arcsec, rel=1e-12) and a.effective_pairs_lat == pytest.approx(6)
 
 
 def test_honest_sigma_is_continuous_and_per_axis():

@@ -12,7 +12,7 @@ from dzc.geometry import ARCSEC_PER_RAD, lonlat_deg
 from dzc.zenith import (
     axis_covariance, axis_point, deflection_arcsec, honest_factor, joint_adjustment, pair_tilt_vector, plumb_line,
     student_factor,
-    session_mean, sky_axes,
+    pair_variance_scale, session_mean, sky_axes,
 )
 
 
@@ -244,6 +244,31 @@ def test_session_mean_keeps_isotropic_scatter():
     lon = 109.0 + np.array([0.41, -0.08, 0.31, 0.19, -0.04, -0.01, 0.14, -0.04]) / 3600 / math.cos(math.radians(34))
     m = session_mean(lat, lon)
     assert m.used.all() and m.sigma_lat_arcsec == m.sigma_lon_arcsec
+
+
+def test_session_mean_weights_a_poor_pair_down():
+    """Pairs of unequal quality (few stars): a pair whose formal σ is 1″ counts 1/(0.25² + 1²)
+    against 1/(0.25² + 0.01²) for the others, so its 1″ error barely moves the mean (equal
+    weights: by 0.25″); equal formal σ give the plain mean, the same as no weights."""
+    lat = 34.0 + np.array([0.05, -0.05, 0.02, -1.0]) / 3600
+    lon = 109.0 + np.zeros(4) / 3600
+    formal = np.array([[0.01, 0.01]] * 3 + [[1.0, 1.0]])
+    g = pair_variance_scale(formal)
+    assert g.mean(axis=0) == pytest.approx([1.0, 1.0]) and g[3, 0] / g[0, 0] == pytest.approx((0.25 ** 2 + 1) / (0.25 ** 2 + 1e-4))
+    plain = session_mean(lat, lon, outlier_alpha=0.0)
+    weighted = session_mean(lat, lon, weights=1 / g, outlier_alpha=0.0)
+    assert (plain.lat_deg - 34.0) * 3600 == pytest.approx(-0.245, abs=1e-9)
+    w = 1 / g[:, 0]
+    assert (weighted.lat_deg - 34.0) * 3600 == pytest.approx(np.sum(w * [0.05, -0.05, 0.02, -1.0]) / w.sum(), abs=1e-9)
+    assert abs(weighted.lat_deg - 34.0) * 3600 < 0.07
+    same = session_mean(lat, lon, weights=np.full(4, 3.0), outlier_alpha=0.0)
+    assert same.lat_deg == pytest.approx(plain.lat_deg, abs=1e-12) and same.sigma_lat_arcsec == pytest.approx(plain.sigma_lat_arcsec)
+    # the outlier test, weighted: the poor pair's 1″ is within its own σ (no rejection) while the
+    # same 1″ in a good pair is rejected
+    assert session_mean(lat, lon, weights=1 / g).used.all()
+    assert not session_mean(lat, lon, weights=1 / pair_variance_scale(np.full((4, 2), 0.01))).used[3]
+    with pytest.raises(ValueError, match="weights"):
+        session_mean(lat, lon, weights=[1, 1, 0, 1])
 
 
 def test_joint_adjustment_recovers_plumb():

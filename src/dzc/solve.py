@@ -31,7 +31,7 @@ from .frames import FrameInfo, Session, read_frame_data, read_session
 from .geometry import ARCSEC_PER_RAD, east_arc_arcsec, gnomonic, lonlat_deg, pixel_angle_rad, tangent_basis, unit_from_lonlat_deg
 from .zenith import (
     axis_covariance, axis_point, check_tilt_readings, deflection_arcsec, honest_sigma, joint_adjustment,
-    pair_tilt_half_sum, pair_tilt_vector, plumb_line, session_mean, sky_axes, tilt_gain, within_pair_residuals,
+    pair_tilt_half_sum, pair_tilt_vector, pair_variance_scale, plumb_line, session_mean, sky_axes, tilt_gain, within_pair_residuals,
 )
 
 log = logging.getLogger("dzc.solve")
@@ -597,6 +597,8 @@ class PairSolution:
     rms_arcsec: list
     epoch_utc: str
     used: bool | None = None                 # in the session mean (None: not decided yet)
+    weight_latitude: float | None = None     # its weight in the mean, 1/g_k (dzc.zenith.pair_variance_scale; 1: a typical pair)
+    weight_longitude: float | None = None
     ij: tuple = field(default=(), repr=False)                          # the frames' indices in the part
     axis_dir: np.ndarray | None = field(default=None, repr=False)      # the axis point's direction
     axis_pixel: np.ndarray | None = field(default=None, repr=False)
@@ -608,7 +610,7 @@ class PairSolution:
         return {k: getattr(self, k) for k in _PAIR_KEYS}
 
 
-_PAIR_KEYS = tuple(f.name for f in dataclasses.fields(PairSolution))[:15]
+_PAIR_KEYS = tuple(f.name for f in dataclasses.fields(PairSolution))[:17]
 
 
 def _pair_solution(fi: FrameWork, fj: FrameWork, pi: FramePlate, pj: FramePlate, ij=(), use_tilt: bool = True) -> PairSolution:
@@ -883,7 +885,7 @@ class _Stage2Memo:
         key = (id(pi), id(pj), use_tilt)
         hit = self.pairs.get(key)
         if hit is not None and hit[0] is pi and hit[1] is pj and hit[2] is fi and hit[3] is fj:
-            return dataclasses.replace(hit[4], ij=tuple(ij), used=None)
+            return dataclasses.replace(hit[4], ij=tuple(ij), used=None, weight_latitude=None, weight_longitude=None)
         sol = _pair_solution(fi, fj, pi, pj, ij, use_tilt)
         if len(self.pairs) > 4096:   # a long occupation: keep the memo small
             self.pairs.clear()
@@ -1197,8 +1199,9 @@ def _solve_part(part: _Part, clock: tuple[float, float]):
         plates, pairs, mean = _plates_and_pairs(works, part.session, settings, [], part.eop, use_tilt=False,
                                                 memo=part.memo)
     assert mean is not None
-    for p, u in zip(pairs, mean.used):
+    for p, u, w in zip(pairs, mean.used, _pair_weights(pairs, settings)):
         p.used = bool(u)
+        p.weight_latitude, p.weight_longitude = float(w[0]), float(w[1])
     timing = (*clock, t_sol, time.perf_counter())
     return _session_result(part, plates, pairs, mean, check, timing), None
 
@@ -1287,10 +1290,19 @@ def _solve_pairs(works, plates, session: Session, use_tilt: bool, memo: _Stage2M
     return out
 
 
-def _pairs_mean(pairs: list[PairSolution], settings: SolveSettings):
-    """The pairs' robust mean (dzc.zenith.session_mean), its σ floor from their formal σ."""
+def _pair_weights(pairs: list[PairSolution], settings: SolveSettings) -> np.ndarray:
+    """Each pair's weight per axis (latitude, longitude) in the session mean: the inverse of its
+    expected variance relative to the typical pair's, 1/g_k (dzc.zenith.pair_variance_scale), the
+    same weights dzc.zenith.honest_sigma assumes."""
+    formal = np.array([[p.formal_sigma_latitude_arcsec, p.formal_sigma_longitude_arcsec] for p in pairs])
+    return 1.0 / pair_variance_scale(formal, settings.prior_pair_sigma_arcsec)
+
+
+def _pairs_mean(pairs: list[PairSolution], settings: SolveSettings, *, outlier_alpha: float = 0.01):
+    """The pairs' robust weighted mean (dzc.zenith.session_mean), its σ floor from their formal σ."""
     floor = float(np.median([math.hypot(p.formal_sigma_latitude_arcsec, p.formal_sigma_longitude_arcsec) for p in pairs]))
     return session_mean([p.astronomical_latitude_deg for p in pairs], [p.astronomical_longitude_deg for p in pairs],
+                        weights=_pair_weights(pairs, settings), outlier_alpha=outlier_alpha,
                         floor_arcsec=max(floor, 0.5 * settings.prior_pair_sigma_arcsec / math.sqrt(2)))
 
 
@@ -1413,8 +1425,7 @@ def _cycles(pairs: list[PairSolution], settings: SolveSettings, systematic: floa
         grp = [p for p in pairs[c0:c0 + CYCLE_PAIRS] if p.used]
         if not grp:
             continue
-        m = session_mean([p.astronomical_latitude_deg for p in grp], [p.astronomical_longitude_deg for p in grp],
-                         outlier_alpha=0.0)
+        m = _pairs_mean(grp, settings, outlier_alpha=0.0)
         unc = _uncertainty(grp, m, settings, systematic)
         ep = Time([p.epoch_utc for p in grp], scale="utc")
         out.append({"index": len(out) + 1, "epoch_utc": Time(np.mean(ep.jd), format="jd", scale="utc").isot,

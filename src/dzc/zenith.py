@@ -175,24 +175,57 @@ def honest_factor(dof: float, level: float | None = None) -> float:
     return float(stdtrit(dof, q) / ndtri(q))
 
 
+def pair_variance_scale(formal_arcsec: np.ndarray, prior_pair_sigma_arcsec: float | None = None) -> np.ndarray:
+    """Each pair's variance relative to the session's typical pair, per axis (latitude, longitude):
+    g_k = (τ0² + f_k²) / mean_j(τ0² + f_j²), with τ0 the a-priori per-pair σ of the image motion
+    (PRIOR_PAIR_SIGMA_ARCSEC) and f_k the pair's formal (plate) σ, ``formal_arcsec`` (n, 2).
+
+    The pairs of a session are not equally good where frames have few stars: one pair's plate
+    solutions may be 0.01″ and another's 1″.  The session mean weights pair k by 1/g_k (the
+    inverse of its expected variance) and :func:`honest_sigma` scales its scatter by the same g_k,
+    so the variance of the mean is s²/Σ(1/g_k) (s² a typical pair's).  When the formal σ are
+    alike, or all well below τ0 (the usual case: 0.01–0.03″ against 0.25″), g_k = 1: the plain
+    mean.  Non-finite formal σ count as the largest finite one."""
+    tau0 = PRIOR_PAIR_SIGMA_ARCSEC if prior_pair_sigma_arcsec is None else float(prior_pair_sigma_arcsec)
+    v = tau0 ** 2 + _finite_formal(formal_arcsec) ** 2
+    return v / v.mean(axis=0)
+
+
+def _finite_formal(formal_arcsec) -> np.ndarray:
+    """The pairs' formal σ (n, 2) with a non-finite value replaced by its axis' largest finite one."""
+    F = np.atleast_2d(np.asarray(formal_arcsec, float)).copy()
+    for a in range(F.shape[1]):
+        bad = ~np.isfinite(F[:, a])
+        if bad.any():
+            good = F[~bad, a]
+            F[bad, a] = good.max() if good.size else 0.0
+    return F
+
+
 def session_mean(lat_deg: Sequence[float], lon_deg: Sequence[float], *, outlier_alpha: float = 0.01,
-                 weights: Sequence[float] | None = None, floor_arcsec: float = 0.0) -> SessionMean:
-    """Robust mean of the pairs' (Φ, Λ) and an honest σ of it.
+                 weights: Sequence[float] | np.ndarray | None = None, floor_arcsec: float = 0.0) -> SessionMean:
+    """Robust weighted mean of the pairs' (Φ, Λ) and a Student-t σ of it.
+
+    ``weights``: each pair's inverse variance up to a common factor, one per pair (n,) or per axis
+    (n, 2: latitude, longitude), e.g. 1 / :func:`pair_variance_scale`; None: equal.  Write
+    g_k = mean(1/w)·w_k⁻¹ (a pair's variance relative to the typical pair's).
 
     The errors of a pair are isotropic on the sky (whole-frame image motion, centroid noise and
-    tiltmeter noise have no preferred direction), so the scale of the scatter is estimated from
-    both coordinates together: twice the degrees of freedom of one coordinate, which matters with
-    a handful of pairs.
+    tiltmeter noise have no preferred direction), so the outlier test estimates the scale of the
+    scatter from both coordinates together: twice the degrees of freedom of one coordinate,
+    which matters with a handful of pairs.
 
-    Outliers: the pair farthest from the mean of the others is tested against the others'
-    pooled scatter (never below ``floor_arcsec``, e.g. the pairs' formal σ): with k pairs,
-    F = d² / (2 s²_others (1 + 1/(k−1))) follows F(2, 2(k−2)); the pair is rejected when its
-    p-value is below ``outlier_alpha / k`` (a family-wise 1 % test), and the test repeats while
-    more than three pairs remain.  Unlike a median-absolute-deviation clip, this does not throw
-    away a 2σ pair when the others happen to agree closely (4–8 pairs).
+    Outliers: the pair farthest from the weighted mean of the others is tested against the
+    others' pooled scatter s² (per typical pair, never below ``floor_arcsec``², e.g. the pairs'
+    formal σ): with k pairs, F = Σ_axes d²/(g_i + 1/Σ_others 1/g) / (2 s²) follows F(2, 2(k−2))
+    (equal weights: d² / (2 s² (1 + 1/(k−1)))); the pair is rejected when its p-value is below
+    ``outlier_alpha / k`` (a family-wise 1 % test), and the test repeats while more than three
+    pairs remain.  Unlike a median-absolute-deviation clip, this does not throw away a 2σ pair
+    when the others happen to agree closely (4–8 pairs).
 
-    The mean of the kept pairs has σ = s/√k · t(2(k−1))/3, where s² is the pooled variance and
-    the Student-t factor makes |error| > 3σ happen 0.27 % of the time (:func:`student_factor`)."""
+    The mean of the kept pairs has σ = s/√Σ(1/g) · t(2(k−1))/3, where s² is the pooled variance and
+    the Student-t factor makes |error| > 3σ happen 0.27 % of the time (:func:`student_factor`);
+    the session's σ is :func:`honest_sigma`'s."""
     from scipy.special import fdtrc
 
     lat = np.asarray(lat_deg, float)
@@ -203,7 +236,15 @@ def session_mean(lat_deg: Sequence[float], lon_deg: Sequence[float], *, outlier_
     c = math.cos(math.radians(lat0))
     x = wrap_deg(lon - lon_ref) * 3600.0 * c         # east-west arc, arcsec, relative to the first pair
     y = (lat - lat0) * 3600.0
-    w = np.ones(n) if weights is None else np.asarray(weights, float)
+    if weights is None:
+        G = np.ones((n, 2))
+    else:
+        wv = np.asarray(weights, float)
+        wv = np.repeat(wv.reshape(n, 1), 2, axis=1) if wv.ndim == 1 else wv.reshape(n, 2)
+        if not np.all(np.isfinite(wv) & (wv > 0)):
+            raise ValueError("session_mean: weights must be finite and positive")
+        G = (1.0 / wv) / np.mean(1.0 / wv, axis=0)
+    gy, gx = G[:, 0], G[:, 1]
     used = np.ones(n, bool)
     while outlier_alpha > 0 and used.sum() > 3:
         idx = np.flatnonzero(used)
@@ -211,25 +252,27 @@ def session_mean(lat_deg: Sequence[float], lon_deg: Sequence[float], *, outlier_
         best_p, worst = 1.0, -1
         for i in idx:
             o = idx[idx != i]
-            mx, my = x[o].mean(), y[o].mean()
-            s2 = max((np.sum((x[o] - mx) ** 2) + np.sum((y[o] - my) ** 2)) / (2 * (k - 2)), floor_arcsec ** 2, 1e-12)
-            F = ((x[i] - mx) ** 2 + (y[i] - my) ** 2) / (2 * s2 * (1 + 1 / (k - 1)))
+            wx, wy = 1.0 / gx[o], 1.0 / gy[o]
+            mx, my = np.sum(wx * x[o]) / wx.sum(), np.sum(wy * y[o]) / wy.sum()
+            s2 = max((np.sum(wx * (x[o] - mx) ** 2) + np.sum(wy * (y[o] - my) ** 2)) / (2 * (k - 2)),
+                     floor_arcsec ** 2, 1e-12)
+            F = ((x[i] - mx) ** 2 / (gx[i] + 1.0 / wx.sum()) + (y[i] - my) ** 2 / (gy[i] + 1.0 / wy.sum())) / (2 * s2)
             p = float(fdtrc(2, 2 * (k - 2), F))   # F(2, 2(k-2)) survival
             if p < best_p:
                 best_p, worst = p, i
         if best_p >= outlier_alpha / k:
             break
         used[worst] = False
-    wu = w[used]
-    mx = float(np.sum(wu * x[used]) / wu.sum())
-    my = float(np.sum(wu * y[used]) / wu.sum())
+    wx, wy = 1.0 / gx[used], 1.0 / gy[used]
+    mx = float(np.sum(wx * x[used]) / wx.sum())
+    my = float(np.sum(wy * y[used]) / wy.sum())
     k = int(used.sum())
     if k >= 2:
-        sx = float(np.sqrt(np.sum((x[used] - mx) ** 2) / (k - 1)))
-        sy = float(np.sqrt(np.sum((y[used] - my) ** 2) / (k - 1)))
+        sx = float(np.sqrt(np.sum(wx * (x[used] - mx) ** 2) / (k - 1)))   # a typical pair's scatter
+        sy = float(np.sqrt(np.sum(wy * (y[used] - my) ** 2) / (k - 1)))
         pooled = math.sqrt((sx ** 2 + sy ** 2) / 2.0)
-        sig = pooled / math.sqrt(k) * student_factor(2 * (k - 1))
-        sig_x = sig_y = sig
+        t = student_factor(2 * (k - 1))
+        sig_x, sig_y = pooled / math.sqrt(wx.sum()) * t, pooled / math.sqrt(wy.sum()) * t
     else:
         sx = sy = sig_x = sig_y = float("nan")
     lat_m = lat0 + my / 3600.0
@@ -364,14 +407,18 @@ class Uncertainty:
     prior_pair_sigma_arcsec: float = PRIOR_PAIR_SIGMA_ARCSEC
     prior_dof: float = PRIOR_DOF
     floor_arcsec: float = MODEL_FLOOR_ARCSEC
+    effective_pairs_lat: float | None = None   # Σ 1/g_k (pair_variance_scale): n when the pairs are alike
+    effective_pairs_lon: float | None = None
 
     def to_dict(self) -> dict:
         return {
-            "model": "per-pair variance: prior (scaled inverse chi-square) updated with the pairs' scatter and the "
-                     "scatter of their axis pixels; sigma = s/sqrt(n) * t(0.995, dof)/z(0.995), never below the "
-                     "pairs' own Student-t bound t(0.9975, dof) * s/sqrt(n) / 3; plus the plate "
-                     "solutions' common error, the floor and systematic terms",
+            "model": "per-pair variance s^2 * g_k, g_k = (0.25^2 + formal_k^2) / mean: prior (scaled inverse "
+                     "chi-square) updated with the pairs' scatter and the scatter of their axis pixels, each scaled "
+                     "by 1/g_k; mean weighted by 1/g_k; sigma = s/sqrt(n_eff) * t(0.995, dof)/z(0.995), "
+                     "n_eff = sum 1/g_k, never below the pairs' own Student-t bound t(0.9975, dof) * s/sqrt(n_eff) "
+                     "/ 3; plus the plate solutions' common error, the floor and systematic terms",
             "pairs": self.n_pairs,
+            "effective_pairs_latitude": self.effective_pairs_lat, "effective_pairs_longitude": self.effective_pairs_lon,
             "pooled": self.pooled, "anisotropy_p": self.anisotropy_p,
             "pair_sigma_latitude_arcsec": self.pair_sigma_lat_arcsec,
             "pair_sigma_longitude_arcsec": self.pair_sigma_lon_arcsec,
@@ -464,10 +511,12 @@ def honest_sigma(between_arcsec: np.ndarray, within_arcsec: np.ndarray | None, f
                  prior_pair_sigma_arcsec: float = PRIOR_PAIR_SIGMA_ARCSEC, prior_dof: float = PRIOR_DOF,
                  floor_arcsec: float = MODEL_FLOOR_ARCSEC, systematic_arcsec: tuple[float, float] = (0.0, 0.0),
                  anisotropy_alpha: float = ANISOTROPY_ALPHA,
-                 plate_common_factor: float = PLATE_COMMON_FACTOR) -> Uncertainty:
+                 plate_common_factor: float = PLATE_COMMON_FACTOR, weighted: bool = True) -> Uncertainty:
     """σ of the mean of n pairs, per axis, for any n ≥ 1 (docs/method.md, "Uncertainty").
 
-    ``between_arcsec`` (n, 2): the pairs' values (latitude, longitude as arc) minus their mean;
+    ``between_arcsec`` (n, 2): the pairs' values (latitude, longitude as arc) minus their mean
+    (weighted by 1 / :func:`pair_variance_scale` as :func:`session_mean` does, or plain with
+    ``weighted=False``);
     ``within_arcsec`` (n, 2) or None: :func:`within_pair_residuals` as (north, east) arcsec, an
     independent estimate of the same per-pair variance, with ``within_dof`` (latitude, longitude)
     degrees of freedom (default n − 1 each; :func:`within_pair_residuals` ``return_dof`` gives them
@@ -486,27 +535,35 @@ def honest_sigma(between_arcsec: np.ndarray, within_arcsec: np.ndarray | None, f
     find their variances different; a pooled axis keeps its own variance when that is the larger.
     Added in quadrature and not averaged down: the plate solutions' common error
     (``plate_common_factor`` × the pairs' rms formal σ), the model floor and the
-    ``systematic_arcsec`` terms (e.g. an assumed level without tiltmeter readings)."""
+    ``systematic_arcsec`` terms (e.g. an assumed level without tiltmeter readings).
+
+    Pairs of unequal quality (``weighted``, the default): pair k's variance is taken as s²·g_k,
+    g_k from :func:`pair_variance_scale` (its formal σ against the prior's image motion), so every
+    sum of squares above is Σ r_k²/g_k, the mean's variance is s²/Σ(1/g_k) instead of s²/n, and
+    the plate solutions' common error is the weighted rms of their formal σ.  With alike formal σ
+    (g_k = 1) this is the unweighted model."""
     from scipy.special import fdtr
 
     B = np.atleast_2d(np.asarray(between_arcsec, float))
     n = B.shape[0]
-    F = np.atleast_2d(np.asarray(formal_arcsec, float))
-    ss = np.sum(B ** 2, axis=0)
+    F = _finite_formal(formal_arcsec)
+    G = pair_variance_scale(F, prior_pair_sigma_arcsec) if weighted else np.ones_like(B)
+    n_eff = np.sum(1.0 / G, axis=0)                  # Σ 1/g_k per axis (n when the pairs are alike)
+    ss = np.sum(B ** 2 / G, axis=0)
     dof = np.full(2, float(n - 1))
     between = {"s_latitude_arcsec": float(math.sqrt(ss[0] / dof[0])) if n > 1 else None,
                "s_longitude_arcsec": float(math.sqrt(ss[1] / dof[1])) if n > 1 else None, "dof": n - 1}
     within = {"s_latitude_arcsec": None, "s_longitude_arcsec": None, "dof": 0}
     if within_arcsec is not None and n > 1:
         W = np.atleast_2d(np.asarray(within_arcsec, float))
-        ssw = np.sum(W ** 2, axis=0)
+        ssw = np.sum(W ** 2 / G, axis=0)
         dw = np.full(2, float(n - 1)) if within_dof is None else np.clip(np.asarray(within_dof, float), 1e-6, None)
         ss = ss + ssw
         dof = dof + dw
         within = {"s_latitude_arcsec": float(math.sqrt(ssw[0] / dw[0])),
                   "s_longitude_arcsec": float(math.sqrt(ssw[1] / dw[1])),
                   "dof": n - 1, "dof_latitude": float(dw[0]), "dof_longitude": float(dw[1])}
-    s0_sq = prior_pair_sigma_arcsec ** 2 + np.mean(F ** 2, axis=0)
+    s0_sq = prior_pair_sigma_arcsec ** 2 + np.mean(F ** 2, axis=0)   # the typical pair's (mean of g = 1)
     p_aniso = None
     pooled = False
     mean_dof = dof.sum() / 2.0       # leverage moves within-pair dof between the axes
@@ -525,18 +582,20 @@ def honest_sigma(between_arcsec: np.ndarray, within_arcsec: np.ndarray | None, f
         nu_post = np.array([u[1] for u in own])
     # one pair has no data bound: its σ is the prior's predictive at the full HONEST_LEVEL
     factor = np.array([honest_factor(v, POSTERIOR_LEVEL if n > 1 else HONEST_LEVEL) for v in nu_post])
-    sig_mean = np.sqrt(s_post / n) * factor
+    sig_mean = np.sqrt(s_post / n_eff) * factor
     guard = np.zeros(2)
     if n > 1:      # the data's own Student-t bound (DATA_GUARD_LEVEL), with the pooled dof if pooled
         v_data, nu_data = ss / dof, dof
         if pooled:
             v_data, nu_data = np.maximum(ss.sum() / dof.sum(), v_data), np.full(2, dof.sum())
-        guard = np.sqrt(v_data / n) * np.array([student_factor(v, DATA_GUARD_LEVEL) for v in nu_data])
+        guard = np.sqrt(v_data / n_eff) * np.array([student_factor(v, DATA_GUARD_LEVEL) for v in nu_data])
         sig_mean = np.maximum(sig_mean, guard)
     sys_ = np.asarray(systematic_arcsec, float)
-    plate_common = plate_common_factor * np.sqrt(np.mean(F ** 2, axis=0))
+    # the part of the formal σ all pairs can share: the harmonic mean of their formal variances
+    # (the rms when they are alike; a poor pair's own plate error is not common to the good ones)
+    plate_common = plate_common_factor / np.sqrt(np.mean(1.0 / np.maximum(F, 1e-9) ** 2, axis=0))
     sig = np.sqrt(sig_mean ** 2 + plate_common ** 2 + floor_arcsec ** 2 + sys_ ** 2)
-    formal = np.sqrt(np.sum(F ** 2, axis=0)) / n
+    formal = np.sqrt(np.sum(F ** 2 / G ** 2, axis=0)) / n_eff        # of the weighted mean
     return Uncertainty(
         sigma_lat_arcsec=float(sig[0]), sigma_lon_arcsec=float(sig[1]),
         sigma_arcsec=float(sig.max()) if pooled and abs(sys_[0] - sys_[1]) < 1e-12 else None,
@@ -546,7 +605,8 @@ def honest_sigma(between_arcsec: np.ndarray, within_arcsec: np.ndarray | None, f
         systematic_lat_arcsec=float(sys_[0]), systematic_lon_arcsec=float(sys_[1]),
         plate_common_lat_arcsec=float(plate_common[0]), plate_common_lon_arcsec=float(plate_common[1]),
         data_bound_lat_arcsec=float(guard[0]), data_bound_lon_arcsec=float(guard[1]),
-        prior_pair_sigma_arcsec=prior_pair_sigma_arcsec, prior_dof=prior_dof, floor_arcsec=floor_arcsec)
+        prior_pair_sigma_arcsec=prior_pair_sigma_arcsec, prior_dof=prior_dof, floor_arcsec=floor_arcsec,
+        effective_pairs_lat=float(n_eff[0]), effective_pairs_lon=float(n_eff[1]))
 
 
 @dataclass
