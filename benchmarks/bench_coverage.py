@@ -17,6 +17,7 @@ every pair count; mean σ ≤ 1.5 × the RMS error for ≥ 4 pairs.
     python benchmarks/bench_coverage.py --json coverage.json
     python benchmarks/bench_coverage.py --check         # exit 1 when a target is missed
     python benchmarks/bench_coverage.py --recompute coverage.json   # the same run, mean and σ by today's model
+    python benchmarks/bench_coverage.py --recompute a.json b.json   # runs of other seeds as one table
 """
 from __future__ import annotations
 
@@ -184,7 +185,7 @@ def recompute(args) -> int:
     would have reported for the same frames."""
     from dzc.zenith import honest_sigma, pair_variance_scale
 
-    recs = json.loads(Path(args.recompute).read_text())
+    recs = [r for f in args.recompute for r in json.loads(Path(f).read_text())]   # several runs: one table
     n_redone = 0
     for r in recs:
         si = r.get("sigma_inputs")
@@ -201,7 +202,7 @@ def recompute(args) -> int:
         r["sig_lat"], r["sig_lon"] = u.sigma_lat_arcsec, u.sigma_lon_arcsec
         n_redone += 1
     seeds = sorted({(r["scenario"], r["seed"]) for r in recs})
-    print(f"coverage of σ recomputed with the current model from {args.recompute}: {len(seeds)} sessions, "
+    print(f"coverage of σ recomputed with the current model from {', '.join(args.recompute)}: {len(seeds)} sessions, "
           f"{n_redone} subsets")
     txt, ok, figs = table(recs)
     print(txt)
@@ -219,9 +220,10 @@ def main(argv=None) -> int:
     ap.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
     ap.add_argument("--seed", type=int, default=1000)
     ap.add_argument("--json", help="write every subset's record here")
-    ap.add_argument("--recompute", metavar="JSON",
-                    help="render nothing: recompute every subset's σ with the current model (dzc.zenith.honest_sigma) "
-                         "from the σ inputs a --json record holds, and print the same table")
+    ap.add_argument("--recompute", metavar="JSON", nargs="+",
+                    help="render nothing: recompute every subset's mean and σ with the current model "
+                         "(dzc.zenith.honest_sigma) from the σ inputs --json records hold (several: one table), "
+                         "and print the same table")
     add_check_args(ap)
     args = ap.parse_args(argv)
     if args.recompute:

@@ -12,7 +12,9 @@ times larger, so a beyond-3σ rate of 0.3 % and one of 0.6 % can be told apart (
 Scenarios (per-pair σ lat, lon in arcsec): equal axes as the realistic preset makes them (0.18),
 quiet (0.08) and noisy (0.5) nights, 80 ms and 120 ms of timing jitter (0.68, 1.0 in longitude),
 anisotropic image motion (0.10/0.35), mild anisotropies the F-test can miss (1.5:1, 2:1), few
-stars (formal σ 0.06″ and a common error 0.04″).
+stars (formal σ 0.06″ and a common error 0.04″), and pairs of unequal quality (few stars with
+failing frames: 30 % of the pairs with a formal σ of 0.3–1.1″, the others 0.01–0.03″; the mean
+weighted as dzc weights it, by 1 / dzc.zenith.pair_variance_scale).
 
     python benchmarks/bench_sigma_model.py                 # 10,000 trials per cell (~6 min on 2 cores)
     python benchmarks/bench_sigma_model.py --trials 2000 --check
@@ -43,26 +45,34 @@ SCENARIOS = {
     "mild 1.5:1": (0.15, 0.225, 0.017, 0.0),
     "mild 2:1": (0.12, 0.24, 0.017, 0.0),
     "few stars": (0.19, 0.20, 0.06, 0.04),
+    "unequal pairs": (0.19, 0.20, None, 0.0),      # formal σ drawn per pair (above)
 }
 PAIRS = (1, 2, 3, 4, 5, 8, 16)
 
 
 def run_cell(args) -> tuple[str, int, np.ndarray, np.ndarray]:
     name, n, trials, seed = args
-    from dzc.zenith import honest_sigma
+    from dzc.zenith import honest_sigma, pair_variance_scale
 
     s_lat, s_lon, formal, common = SCENARIOS[name]
     sp = np.array([s_lat, s_lon])
     rng = np.random.default_rng([seed, n, list(SCENARIOS).index(name)])
     err = np.empty((trials, 2))
     sig = np.empty((trials, 2))
-    F = np.full((n, 2), formal)
     for t in range(trials):
-        e = rng.normal(0, 1, (n, 2)) * sp
-        w = rng.normal(0, 1, (n, 2)) * sp
+        if formal is None:   # unequal pairs: a poor pair's formal σ 0.3–1.1″ (30 %), else 0.01–0.03″
+            f = np.where(rng.random(n) < 0.3, rng.uniform(0.3, 1.1, n), rng.uniform(0.01, 0.03, n))
+            F = np.repeat(f[:, None], 2, axis=1)
+        else:
+            F = np.full((n, 2), formal)
+        # a pair's error: image motion and its plate solutions' own error (the same in its axis pixel)
+        e = rng.normal(0, 1, (n, 2)) * np.sqrt(sp ** 2 + F ** 2)
+        w = rng.normal(0, 1, (n, 2)) * np.sqrt(sp ** 2 + F ** 2)
         w -= w.mean(axis=0)
-        err[t] = e.mean(axis=0) + rng.normal(0, common, 2) + rng.normal(0, formal / np.sqrt(n), 2)
-        u = honest_sigma(e - e.mean(axis=0), w if n > 1 else None, F)
+        g = pair_variance_scale(F)
+        m = np.sum(e / g, axis=0) / np.sum(1 / g, axis=0)        # the mean dzc takes
+        err[t] = m + rng.normal(0, common, 2)
+        u = honest_sigma(e - m, w if n > 1 else None, F)
         sig[t] = (u.sigma_lat_arcsec, u.sigma_lon_arcsec)
     beyond3 = np.mean(np.abs(err / sig) > 3, axis=0)
     ratio = sig.mean(axis=0) / np.sqrt(np.mean(err ** 2, axis=0))

@@ -170,6 +170,38 @@ def test_within_pair_residuals_keep_a_noisy_axis_out_of_the_quiet_one():
         assert rms == pytest.approx([0.7, 0.18], rel=tol), (n, rms)
 
 
+def test_within_pair_weights_do_not_collapse_an_axis():
+    """Weighted by their own variance alone, the residuals feed back on their weights: at 4 pairs
+    the axis that starts quieter is fitted closer and reads quieter still (8 % of isotropic draws
+    below 0.1 of the true variance; a χ² with 3 dof gives 1.7 %).  Damped by the pairs' scatter
+    between them and the prior (``other_ss_rad2``), as dzc.solve does, the low tail is near the
+    χ²'s and the quiet axis of an anisotropic night is not inflated (issue 13: an anisotropic
+    session's 4-pair σ was 3σ short in 1.8 % of 334 rendered subsets)."""
+    rng = np.random.default_rng(5)
+    n, rad = 4, 206264.8
+    M = [np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]]) / rad for a in np.radians(45.0 * np.arange(n))]
+    for se, sn in ((0.18, 0.18), (0.36, 0.085)):        # (east, north) per-pair σ, arcsec
+        own, damped = [], []
+        for _ in range(1500):
+            e = np.c_[rng.normal(0, se, n), rng.normal(0, sn, n)]
+            b = np.c_[rng.normal(0, se, n), rng.normal(0, sn, n)]     # the between-pair scatter: independent
+            b -= b.mean(axis=0)
+            P = [np.linalg.solve(m, ek / rad) for m, ek in zip(M, e)]
+            ss = (np.sum(b ** 2, axis=0) + PRIOR_PAIR_SIGMA_ARCSEC ** 2) / rad ** 2
+            for out, kw in ((own, {}), (damped, {"other_ss_rad2": (ss, n - 1 + 1.0)})):
+                r, d = within_pair_residuals(M, P, return_dof=True, **kw)
+                out.append(np.sum((r * rad) ** 2, axis=0) / d / np.array([se, sn]) ** 2)
+        own, damped = np.array(own), np.array(damped)
+        low_own, low_damped = np.mean(own < 0.1, axis=0), np.mean(damped < 0.1, axis=0)
+        if se == sn:      # isotropic: the own weights collapse an axis 8 % of the time, damped ~2.4 %
+            assert low_own.max() > 0.06 and low_damped.max() < 0.035, (low_own, low_damped)
+        else:             # the noisy east axis read far too quiet: 3.5 % → ~2.0 %
+            assert low_own[0] > 0.03 and low_damped[0] < 0.025, (low_own, low_damped)
+        # and no axis' variance biased by more than 20 % on average (the own weights: the quiet
+        # axis of the anisotropic night 1.5 ×)
+        assert np.mean(damped, axis=0) == pytest.approx([1.0, 1.0], abs=0.2), np.mean(damped, axis=0)
+
+
 def test_within_pair_dof_by_leverage():
     """A noisy and a quiet axis: the common pixel is fixed by the quiet one, so the noisy axis'
     residuals keep nearly n dof (n − 1 for both read its scatter 15 % high at 4 pairs)."""

@@ -374,6 +374,9 @@ POSTERIOR_LEVEL = 0.99
 YIELD_MIN_DOF = 6
 #: reweighting passes of the common axis pixel in :func:`within_pair_residuals`
 WITHIN_WEIGHT_ITERATIONS = 4
+#: pairs' worth of the prior (PRIOR_PAIR_SIGMA_ARCSEC) in the axis weights of those passes, with
+#: the pairs' scatter between them (:func:`within_pair_residuals` ``other_ss_rad2``)
+WITHIN_WEIGHT_PRIOR_DOF = 1.0
 #: the share of the pairs' formal (plate) σ that is common to all pairs of a session and so not
 #: averaged down: the pairs see the same stars at nearly the same sensor positions, so a misfit of
 #: the plate model (unmodelled distortion with few stars) repeats from pair to pair
@@ -412,7 +415,7 @@ class Uncertainty:
 
     def to_dict(self) -> dict:
         return {
-            "model": "per-pair variance s^2 * g_k, g_k = (0.25^2 + formal_k^2) / mean: prior (scaled inverse "
+            "model": "per-pair variance s^2 * g_k, g_k = (prior^2 + formal_k^2) / mean: prior (scaled inverse "
                      "chi-square) updated with the pairs' scatter and the scatter of their axis pixels, each scaled "
                      "by 1/g_k; mean weighted by 1/g_k; sigma = s/sqrt(n_eff) * t(0.995, dof)/z(0.995), "
                      "n_eff = sum 1/g_k, never below the pairs' own Student-t bound t(0.9975, dof) * s/sqrt(n_eff) "
@@ -439,7 +442,9 @@ class Uncertainty:
 
 def within_pair_residuals(M: Sequence[np.ndarray], p_px: Sequence[np.ndarray],
                           tilt_half_sum_rad: Sequence[np.ndarray] | None = None, *,
-                          return_dof: bool = False) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
+                          return_dof: bool = False, axis_weights: Sequence[float] | None = None,
+                          other_ss_rad2: tuple[Sequence[float], float] | None = None,
+                          ) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
     """The pairs' axis pixels as sky errors (east, north; radians), about their common value.
 
     For an opposite pair (maps d_i, d_j, Jacobians J_i, J_j at the axis pixel) the errors δd_i,
@@ -458,6 +463,16 @@ def within_pair_residuals(M: Sequence[np.ndarray], p_px: Sequence[np.ndarray],
     of the other pairs (at 4 pairs, 0.7″ east / 0.18″ north noise read as 0.64″ / 0.33″;
     weighted, 0.74″ / 0.21″).
 
+    Weighted by their own variance alone, the residuals feed back on their weights: with few
+    pairs the axis that starts a little quieter gets the larger weight, fits p̄ closer, and
+    comes out quieter still.  At 4 pairs 8 % of isotropic draws then read an axis' variance
+    below 0.1 of the truth (1.7 % for fixed true weights, a χ² with 3 dof) and a 0.36″ axis
+    of an anisotropic night 3.5 %.  ``other_ss_rad2`` = ((east, north) sums of squares, dof), from
+    data independent of these residuals (the pairs' scatter between them, a prior), damps
+    that: each axis' variance for the weights is (SS_other + Σ r²)/(dof_other + n − 1), which
+    reads 2.4 % and 2.0 % in those cases (``tests/test_honest.py``).  ``axis_weights`` (east,
+    north) fixes the weights instead (no iteration).
+
     With ``return_dof`` also the residuals' degrees of freedom per sky axis (east, north): the
     2n − 2 of the fit shared by leverage, Σ (1 − h_kk) over each axis' rows of the weighted hat
     matrix.  They are n − 1 each when the axes are alike; with a noisy and a quiet axis p̄ is
@@ -468,15 +483,19 @@ def within_pair_residuals(M: Sequence[np.ndarray], p_px: Sequence[np.ndarray],
     q = [m @ np.asarray(p, float) for m, p in zip(M, p_px)]
     if tilt_half_sum_rad is not None:
         q = [qi + np.asarray(v, float) for qi, v in zip(q, tilt_half_sum_rad)]
-    w = np.ones(2)
-    for _ in range(WITHIN_WEIGHT_ITERATIONS):
+    fixed = axis_weights is not None
+    w = np.asarray(axis_weights, float) / np.max(axis_weights) if fixed else np.ones(2)
+    passes = 1 if fixed else WITHIN_WEIGHT_ITERATIONS
+    for it in range(passes):
         N = sum(m.T @ (w[:, None] * m) for m in M)
         b = sum(m.T @ (w * qi) for m, qi in zip(M, q))
         pbar = np.linalg.lstsq(N, b, rcond=None)[0]
         r = np.array([qi - m @ pbar for m, qi in zip(M, q)])
         var = np.mean(r ** 2, axis=0)
-        if len(M) < 3 or not np.all(var > 0):
-            break
+        if other_ss_rad2 is not None:
+            var = (np.asarray(other_ss_rad2[0], float) + np.sum(r ** 2, axis=0)) / (other_ss_rad2[1] + len(M) - 1)
+        if it == passes - 1 or len(M) < 3 or not np.all(var > 0):
+            break                    # (the residuals and the dof below are of the same weights)
         w = var.max() / var          # 1/variance per axis, scaled (only the ratio matters)
     if not return_dof:
         return r
@@ -534,13 +553,14 @@ def honest_sigma(between_arcsec: np.ndarray, within_arcsec: np.ndarray | None, f
     pooled (one s for both, twice the dof) when they have ≥ POOL_MIN_DOF dof on average and an F-test does not
     find their variances different; a pooled axis keeps its own variance when that is the larger.
     Added in quadrature and not averaged down: the plate solutions' common error
-    (``plate_common_factor`` × the pairs' rms formal σ), the model floor and the
+    (``plate_common_factor`` × the harmonic mean of the pairs' formal variances, i.e. their rms
+    formal σ when they are alike), the model floor and the
     ``systematic_arcsec`` terms (e.g. an assumed level without tiltmeter readings).
 
     Pairs of unequal quality (``weighted``, the default): pair k's variance is taken as s²·g_k,
     g_k from :func:`pair_variance_scale` (its formal σ against the prior's image motion), so every
     sum of squares above is Σ r_k²/g_k, the mean's variance is s²/Σ(1/g_k) instead of s²/n, and
-    the plate solutions' common error is the weighted rms of their formal σ.  With alike formal σ
+    the plate solutions' common error is not raised by a poor pair (the harmonic mean above).  With alike formal σ
     (g_k = 1) this is the unweighted model."""
     from scipy.special import fdtr
 
