@@ -135,6 +135,27 @@ def test_honest_sigma_is_continuous_and_per_axis():
     assert u.sigma_lat_arcsec >= MODEL_FLOOR_ARCSEC
 
 
+def test_quiet_axis_of_an_anisotropic_session_is_not_held_by_the_prior():
+    """4 pairs, 0.1″ latitude and 0.5″ longitude scatter, the within-pair dof shared by leverage
+    as the frames share them (2.4 latitude, 3.6 longitude: 5.4 and 6.6 dof, 6 on average).  The
+    F-test finds the axes different; the quiet axis yields to its data on the axes' mean dof, so
+    its σ is the data's own Student-t bound, not the 0.25″ prior's (1.45 × that bound when it
+    yielded only at 6 dof of its own).  A pooled session is unchanged."""
+    s = np.array([1.0, -1.0, 1.0, -1.0])
+    B = np.c_[0.1 * math.sqrt(3 / 4) * s, 0.5 * math.sqrt(3 / 4) * s[::-1]]
+    W = np.c_[0.1 * math.sqrt(2.4 / 4) * s[[0, 0, 1, 1]], 0.5 * math.sqrt(3.6 / 4) * s[[0, 1, 1, 0]]]
+    F = np.full((4, 2), 0.005)
+    u = honest_sigma(B, W, F, within_dof=(2.4, 3.6))
+    assert not u.pooled
+    assert u.sigma_lat_arcsec <= 1.15 * u.data_bound_lat_arcsec, (u.sigma_lat_arcsec, u.data_bound_lat_arcsec)
+    assert u.sigma_lat_arcsec >= u.data_bound_lat_arcsec
+    # the same scatter on both axes: pooled, and the prior still counts for the axis with 5.4 dof
+    # (max(pooled, own)): σ unchanged by the rule above
+    Bi, Wi = np.c_[B[:, 0], B[:, 0][::-1]], np.c_[W[:, 0], W[:, 0][::-1]]
+    v = honest_sigma(Bi, Wi, F, within_dof=(2.4, 3.6))
+    assert v.pooled and v.sigma_lat_arcsec > 1.3 * v.data_bound_lat_arcsec
+
+
 def test_within_pair_residuals_measure_the_pair_variance():
     """The axis pixels' scatter, mapped to the sky, has the variance of the pairs' axis errors."""
     rng = np.random.default_rng(7)

@@ -507,7 +507,8 @@ def within_pair_residuals(M: Sequence[np.ndarray], p_px: Sequence[np.ndarray],
     return r, dof
 
 
-def _posterior_variance(s0_sq: float, ss: float, dof: float, prior_dof: float) -> tuple[float, float]:
+def _posterior_variance(s0_sq: float, ss: float, dof: float, prior_dof: float,
+                        yield_dof: float | None = None) -> tuple[float, float]:
     """Per-pair variance (arcsec²) and its dof from the prior s0² (``prior_dof`` pairs' worth) and
     the data's sum of squares ``ss`` with ``dof``: s² = (ν0·s0² + SS)/(ν0 + ν).
 
@@ -515,11 +516,13 @@ def _posterior_variance(s0_sq: float, ss: float, dof: float, prior_dof: float) -
     variance ŝ² exceeds it (only ever a larger σ), and, once the data have YIELD_MIN_DOF dof of
     their own (then the classical Student-t interval holds without it), by (ŝ²/s0²)² when it is
     smaller: a quiet axis is not held up by the prior (its share ν0·s0² of the sum of squares
-    shrinks with ŝ², not only its dof)."""
+    shrinks with ŝ², not only its dof).  ``yield_dof``: the dof that decide the latter (default
+    ``dof``; :func:`honest_sigma` gives the axes' mean to an axis of an anisotropic session)."""
     r = 1.0
     if dof > 0 and ss > 0:
         v = ss / dof
-        r = min(1.0, s0_sq / v) if dof < YIELD_MIN_DOF else min(s0_sq / v, (v / s0_sq) ** 2)
+        r = min(1.0, s0_sq / v) if (dof if yield_dof is None else yield_dof) < YIELD_MIN_DOF \
+            else min(s0_sq / v, (v / s0_sq) ** 2)
     nu0 = prior_dof * r
     nu = nu0 + dof
     return (nu0 * s0_sq + ss) / nu, nu
@@ -544,8 +547,9 @@ def honest_sigma(between_arcsec: np.ndarray, within_arcsec: np.ndarray | None, f
     Per axis the per-pair variance has the prior s0² = prior² + mean(formal²) worth ``prior_dof``
     pairs (a scaled inverse chi-square); the data add their sums of squares and dof:
     s² = (ν0·s0² + SS)/(ν0 + ν).  The prior yields to data that contradict it (its weight shrinks
-    by s0²/ŝ² when the data's variance ŝ² is larger) and, once the data have YIELD_MIN_DOF dof, to
-    quieter data (by (ŝ²/s0²)²).  The mean's σ is s/√n · :func:`honest_factor` (ν0 + ν) at
+    by s0²/ŝ² when the data's variance ŝ² is larger) and, once the data have YIELD_MIN_DOF dof
+    (the axes' mean when the axes are not pooled: leverage gives a quiet axis fewer), to quieter
+    data (by (ŝ²/s0²)²).  The mean's σ is s/√n · :func:`honest_factor` (ν0 + ν) at
     POSTERIOR_LEVEL, and never
     less than the data's own Student-t bound t_q(ν)·ŝ/√n / 3 (q from DATA_GUARD_LEVEL), so that
     |error| > 3σ happens at most 0.5 % of the time under the model whatever the true per-pair σ
@@ -592,7 +596,11 @@ def honest_sigma(between_arcsec: np.ndarray, within_arcsec: np.ndarray | None, f
         cdf = float(fdtr(dof[0], dof[1], ratio))   # F(dof0, dof1) cdf
         p_aniso = 2.0 * min(cdf, 1.0 - cdf)
         pooled = p_aniso >= anisotropy_alpha
-    own = [_posterior_variance(float(s0_sq[a]), float(ss[a]), float(dof[a]), prior_dof) for a in range(2)]
+    # the axes of a session the F-test finds anisotropic yield on their mean dof: leverage gives the
+    # quiet axis fewer (about 5.4 of 6 at 4 pairs), which held its σ at the prior's 0.25″ (σ/RMS
+    # 2.3 at 4–7 pairs with 0.12″/0.5″ image motion); pooled sessions keep each axis' own rule
+    yd = [None if pooled else max(float(dof[a]), mean_dof) for a in range(2)]
+    own = [_posterior_variance(float(s0_sq[a]), float(ss[a]), float(dof[a]), prior_dof, yd[a]) for a in range(2)]
     if pooled:
         s_sq, nu = _posterior_variance(float(s0_sq.mean()), float(ss.sum()), float(dof.sum()), prior_dof)
         s_post = np.maximum(s_sq, [u[0] for u in own])     # pooling never lowers an axis' variance
