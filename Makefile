@@ -26,7 +26,7 @@ bench: $(STAMP)
 
 # Every benchmark with its full arguments (the README's command lines) and --check: compares its
 # figures with the README's (each script's CLAIMS).  Runs them all, then lists those that missed a
-# figure and exits 1 (about 2 hours on 2 cores, 35 min of it the coverage benchmark; not in CI; `make check-claims CLAIMS_FLAGS=--no-timing`
+# figure and exits 1 (about 2 hours on 2 cores, 45 min of it the coverage benchmark; not in CI; `make check-claims CLAIMS_FLAGS=--no-timing`
 # leaves out the speed figures).  `make test` runs a fast subset (tests/test_claims.py).
 CLAIMS_FLAGS ?=
 check-claims: $(STAMP)

@@ -16,8 +16,12 @@ stars (formal σ 0.06″ and a common error 0.04″), and pairs of unequal quali
 failing frames: 30 % of the pairs with a formal σ of 0.3–1.1″, the others 0.01–0.03″; the mean
 weighted as dzc weights it, by 1 / dzc.zenith.pair_variance_scale).
 
-    python benchmarks/bench_sigma_model.py                 # 10,000 trials per cell (~6 min on 2 cores)
-    python benchmarks/bench_sigma_model.py --trials 2000 --check
+    python benchmarks/bench_sigma_model.py                 # 10,000 trials per cell (~80 s on 2 cores)
+    python benchmarks/bench_sigma_model.py --check         # compare with the README (CLAIMS)
+    python benchmarks/bench_sigma_model.py --scenarios "equal 0.18" "timing 80 ms"
+
+With fewer trials a cell's beyond-3σ rate is a noisy figure (±0.15 % at 2,000 for a rate of
+0.5 %), and a 1 % check then fails by chance: the README quotes 10,000.
 """
 from __future__ import annotations
 
@@ -84,10 +88,12 @@ def main(argv=None) -> int:
     ap.add_argument("--trials", type=int, default=10000, help="trials per scenario and pair count")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--scenarios", nargs="+", default=list(SCENARIOS), choices=list(SCENARIOS), metavar="NAME",
+                    help="the scenarios to run (default all): " + ", ".join(SCENARIOS))
     add_check_args(ap)
     args = ap.parse_args(argv)
     t0 = time.perf_counter()
-    cells = [(name, n, args.trials, args.seed) for name in SCENARIOS for n in PAIRS]
+    cells = [(name, n, args.trials, args.seed) for name in args.scenarios for n in PAIRS]
     with ProcessPoolExecutor(max_workers=args.workers) as ex:
         res = list(ex.map(run_cell, cells))
     print(f"the σ model alone: {args.trials} trials per cell ({time.perf_counter() - t0:.0f} s)")

@@ -24,7 +24,11 @@ FAST = {
     "extract": ["bench_extract.py", "--quick", "--no-sep", "--no-speed"],
     "solve": ["bench_solve.py", "--preset", "small", "--repeat", "0", "--dir", "{tmp}"],
     "clouds": ["bench_clouds.py", "--seeds", "1", "--dir", "{tmp}"],
-    "sigma_model": ["bench_sigma_model.py", "--trials", "400"],
+    # the README's 10,000 trials per cell (~80 s): with 400 a cell's beyond-3σ rate is ±0.35 %
+    # and a model at 0.5–0.7 % failed the 1 % check by chance; "unequal pairs" misses its 1.5 at 4
+    # pairs (the README says so; tests/test_honest.py::test_honest_sigma_unequal_pairs holds it)
+    "sigma_model": ["bench_sigma_model.py", "--scenarios", "equal 0.18", "quiet 0.08", "noisy 0.5", "timing 80 ms",
+                    "timing 120 ms", "anisotropic", "mild 1.5:1", "mild 2:1", "few stars"],
 }
 
 
