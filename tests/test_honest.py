@@ -18,7 +18,7 @@ from dzc.solve import solve_session, solve_sessions
 from dzc.zenith import (
     MODEL_FLOOR_ARCSEC, PLATE_COMMON_FACTOR, PRIOR_DOF, PRIOR_PAIR_SIGMA_ARCSEC, check_tilt_readings, honest_factor, honest_sigma, tilt_gain,
     pair_variance_scale,
-    within_pair_residuals,
+    within_pair_residuals, within_weight_damping,
 )
 
 
@@ -208,8 +208,8 @@ def test_within_pair_weights_do_not_collapse_an_axis():
             b = np.c_[rng.normal(0, se, n), rng.normal(0, sn, n)]     # the between-pair scatter: independent
             b -= b.mean(axis=0)
             P = [np.linalg.solve(m, ek / rad) for m, ek in zip(M, e)]
-            ss = (np.sum(b ** 2, axis=0) + PRIOR_PAIR_SIGMA_ARCSEC ** 2) / rad ** 2
-            for out, kw in ((own, {}), (damped, {"other_ss_rad2": (ss, n - 1 + 1.0)})):
+            damping = within_weight_damping(b[:, ::-1], np.zeros((n, 2)))   # (lat, lon) in, as dzc.solve
+            for out, kw in ((own, {}), (damped, {"other_ss_rad2": damping})):
                 r, d = within_pair_residuals(M, P, return_dof=True, **kw)
                 out.append(np.sum((r * rad) ** 2, axis=0) / d / np.array([se, sn]) ** 2)
         own, damped = np.array(own), np.array(damped)

@@ -31,7 +31,8 @@ from .frames import FrameInfo, Session, read_frame_data, read_session
 from .geometry import ARCSEC_PER_RAD, east_arc_arcsec, gnomonic, lonlat_deg, pixel_angle_rad, tangent_basis, unit_from_lonlat_deg
 from .zenith import (
     axis_covariance, axis_point, check_tilt_readings, deflection_arcsec, honest_sigma, joint_adjustment,
-    WITHIN_WEIGHT_PRIOR_DOF, pair_tilt_half_sum, pair_tilt_vector, pair_variance_scale, plumb_line, session_mean, sky_axes, tilt_gain, within_pair_residuals,
+    pair_tilt_half_sum, pair_tilt_vector, pair_variance_scale, plumb_line, session_mean, sky_axes, tilt_gain,
+    within_pair_residuals, within_weight_damping,
 )
 
 log = logging.getLogger("dzc.solve")
@@ -1356,12 +1357,9 @@ def _uncertainty(pairs: list[PairSolution], mean, settings: SolveSettings, syste
         used_t = np.array([p.tilt_available for p in pairs])
         V = V * used_t[:, None]
         # the axis weights of the common pixel damped by data independent of its residuals: the
-        # pairs' scatter between them and the prior (dzc.zenith.WITHIN_WEIGHT_PRIOR_DOF)
-        g = pair_variance_scale(formal, settings.prior_pair_sigma_arcsec)
-        s0_sq = settings.prior_pair_sigma_arcsec ** 2 + np.mean(formal ** 2, axis=0)
-        ss = (np.sum(between ** 2 / g, axis=0) + WITHIN_WEIGHT_PRIOR_DOF * s0_sq)[::-1] / ARCSEC_PER_RAD ** 2
-        w_en, dof_en = within_pair_residuals(M, P, list(V), return_dof=True,
-                                             other_ss_rad2=(ss, len(pairs) - 1 + WITHIN_WEIGHT_PRIOR_DOF))
+        # pairs' scatter between them and the prior
+        damping = within_weight_damping(between, formal, settings.prior_pair_sigma_arcsec)
+        w_en, dof_en = within_pair_residuals(M, P, list(V), return_dof=True, other_ss_rad2=damping)
         within = w_en[:, ::-1] * ARCSEC_PER_RAD       # (north, east)
         within_dof = dof_en[::-1]
     return honest_sigma(between, within, formal, within_dof=within_dof,

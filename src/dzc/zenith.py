@@ -187,8 +187,28 @@ def pair_variance_scale(formal_arcsec: np.ndarray, prior_pair_sigma_arcsec: floa
     alike, or all well below τ0 (the usual case: 0.01–0.03″ against 0.25″), g_k = 1: the plain
     mean.  Non-finite formal σ count as the largest finite one."""
     tau0 = PRIOR_PAIR_SIGMA_ARCSEC if prior_pair_sigma_arcsec is None else float(prior_pair_sigma_arcsec)
-    v = tau0 ** 2 + _finite_formal(formal_arcsec) ** 2
-    return v / v.mean(axis=0)
+    return (tau0 ** 2 + _finite_formal(formal_arcsec) ** 2) / prior_pair_variance(formal_arcsec, tau0)
+
+
+def prior_pair_variance(formal_arcsec: np.ndarray, prior_pair_sigma_arcsec: float | None = None) -> np.ndarray:
+    """The a-priori variance of the session's typical pair per axis (latitude, longitude; arcsec²):
+    s0² = τ0² + mean_k(f_k²), the mean of the pairs' expected variances, by which
+    :func:`pair_variance_scale` divides (so the mean of g_k is 1).  :func:`honest_sigma`'s prior."""
+    tau0 = PRIOR_PAIR_SIGMA_ARCSEC if prior_pair_sigma_arcsec is None else float(prior_pair_sigma_arcsec)
+    return tau0 ** 2 + np.mean(_finite_formal(formal_arcsec) ** 2, axis=0)
+
+
+def within_weight_damping(between_arcsec: np.ndarray, formal_arcsec: np.ndarray,
+                          prior_pair_sigma_arcsec: float | None = None) -> tuple[np.ndarray, float]:
+    """``other_ss_rad2`` for :func:`within_pair_residuals`: data independent of the axis pixels'
+    residuals that damp their axis weights, the pairs' scatter between them (Σ r_k²/g_k with
+    n − 1 dof; ``between_arcsec`` (n, 2) latitude, longitude as arc about their weighted mean)
+    and WITHIN_WEIGHT_PRIOR_DOF pairs' worth of the prior (:func:`prior_pair_variance`), as
+    (east, north) sums of squares in rad² and their dof."""
+    B = np.atleast_2d(np.asarray(between_arcsec, float))
+    g = pair_variance_scale(formal_arcsec, prior_pair_sigma_arcsec)
+    ss = np.sum(B ** 2 / g, axis=0) + WITHIN_WEIGHT_PRIOR_DOF * prior_pair_variance(formal_arcsec, prior_pair_sigma_arcsec)
+    return ss[::-1] / ARCSEC_PER_RAD ** 2, B.shape[0] - 1 + WITHIN_WEIGHT_PRIOR_DOF
 
 
 def _finite_formal(formal_arcsec) -> np.ndarray:
@@ -587,7 +607,7 @@ def honest_sigma(between_arcsec: np.ndarray, within_arcsec: np.ndarray | None, f
         within = {"s_latitude_arcsec": float(math.sqrt(ssw[0] / dw[0])),
                   "s_longitude_arcsec": float(math.sqrt(ssw[1] / dw[1])),
                   "dof": n - 1, "dof_latitude": float(dw[0]), "dof_longitude": float(dw[1])}
-    s0_sq = prior_pair_sigma_arcsec ** 2 + np.mean(F ** 2, axis=0)   # the typical pair's (mean of g = 1)
+    s0_sq = prior_pair_variance(F, prior_pair_sigma_arcsec)   # the typical pair's (mean of g = 1)
     p_aniso = None
     pooled = False
     mean_dof = dof.sum() / 2.0       # leverage moves within-pair dof between the axes
