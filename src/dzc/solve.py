@@ -249,11 +249,8 @@ def read_calibrated(info: FrameInfo, settings: SolveSettings, defects=None):
     """A frame's pixels ready for extraction: the user's calibration (dark, flat, bad pixels)
     applied, then the defect map (defect pixels NaN, column/row offsets removed).  Returns
     ``(data, saturation_adu)``; pixels at the header's saturation level (``SATURATE``/``DATAMAX``)
-    become NaN when the calibration changes the raw values, so they cannot pass as star light.
-    The calibrated pixels this process kept from the frame's defect pass are used once if the
-    file has not changed since (:func:`_keep_pixels`)."""
-    kept = _kept_pixels(info)
-    data, sat = kept if kept is not None else _calibrated_pixels(info, settings)
+    become NaN when the calibration changes the raw values, so they cannot pass as star light."""
+    data, sat = _calibrated_pixels(info, settings)
     if defects:
         data = defects.apply(data, path=info.path)
     return data, sat
@@ -272,33 +269,6 @@ def _calibrated_pixels(info: FrameInfo, settings: SolveSettings):
         if bad is not None and bad.any():
             data[bad] = np.nan
     return data, sat
-
-
-#: the calibrated pixels a process read for a frame's defect pass, kept for the same frame's
-#: extraction (path → (file stamp, data, saturation)): each frame is read once, not twice
-_PIXELS: dict = {}
-#: ... at most this many bytes of them in the process (a 16-frame 4096² session: 16 x 32 MB)
-PIXEL_KEEP_BYTES = 1 << 30
-
-
-def _file_stamp(path: Path) -> tuple[int, int]:
-    st = path.stat()
-    return st.st_mtime_ns, st.st_size
-
-
-def _keep_pixels(info: FrameInfo, data, sat) -> None:
-    if sum(v[1].nbytes for v in _PIXELS.values()) + data.nbytes <= PIXEL_KEEP_BYTES:
-        _PIXELS[str(info.path)] = (_file_stamp(info.path), data, sat)
-
-
-def _kept_pixels(info: FrameInfo):
-    hit = _PIXELS.pop(str(info.path), None)
-    if hit is None:
-        return None
-    try:
-        return (hit[1], hit[2]) if _file_stamp(info.path) == hit[0] else None
-    except OSError:
-        return None
 
 
 #: :func:`measure_limit`: detections measured beyond the catalogue stars expected in the field
@@ -473,25 +443,24 @@ def _process_frame_job(args):
 
 def _outliers_job(args):
     """A frame's defect candidates (dzc.defects.frame_outliers) after the user's calibration, or
-    None when the frame cannot be read (it is dropped later, with its reason).  With ``keep``
-    the pixels stay in this process for the frame's extraction (:func:`read_calibrated`)."""
+    None when the frame cannot be read (it is dropped later, with its reason).
+
+    The pixels are not kept for the frame's extraction: reading the frame again from the page
+    cache (~15 ms for 4096² px) costs less than holding every frame's pixels between the two
+    passes, whose fresh memory (0.5 GB for 16 frames) cost ~0.3 s of page faults per solve on the
+    project's machine (issue 19)."""
     from .defects import frame_outliers
 
-    info, settings, *keep = args
+    info, settings = args
     try:
-        data, sat = _calibrated_pixels(info, settings)
-        out = frame_outliers(data)
+        data, _ = _calibrated_pixels(info, settings)
+        return frame_outliers(data)
     except DzcError:
         return None
-    if keep and keep[0]:
-        _keep_pixels(info, data, sat)
-    return out
 
 
 class _Workers:
-    """The frame workers of a solve: ``n`` threads, frame k always to thread k mod n (so the
-    pixels read for a frame's defect pass are there for its extraction); or a user's executor as
-    it is (no pixels kept: the frame may go to another process).
+    """The frame workers of a solve: ``n`` threads, or a user's executor as it is.
 
     Threads, not processes: the extraction's and identification's kernels release the GIL (numba
     ``nogil``), and threads share what one process has loaded — the imports, the compiled
@@ -502,20 +471,17 @@ class _Workers:
     def __init__(self, n: int = 0, executor: Executor | None = None):
         from concurrent.futures import ThreadPoolExecutor
 
-        self.executor = executor
-        self.pools = [] if executor is not None else [ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"dzc-frames-{k}")
-                                                     for k in range(n)]
+        self.own = executor is None
+        self.executor = ThreadPoolExecutor(max_workers=n, thread_name_prefix="dzc-frames") if self.own else executor
 
-    @property
-    def pinned(self) -> bool:
-        return bool(self.pools)
+    def submit(self, fn, arg):
+        return self.executor.submit(fn, arg)
 
-    def submit(self, k: int, fn, arg):
-        return self.pools[k % len(self.pools)].submit(fn, arg) if self.pools else self.executor.submit(fn, arg)
-
-    def shutdown(self) -> None:
-        for p in self.pools:
-            p.shutdown()
+    def shutdown(self, cancel: bool = False) -> None:
+        """Stop our own threads (a user's executor is left running); with ``cancel`` the frames
+        not started are not worked on."""
+        if self.own:
+            self.executor.shutdown(cancel_futures=cancel)
 
 
 def _empty_stars():
@@ -704,10 +670,12 @@ def write_identified_csv(result: SessionResult, outdir) -> list[Path]:
 # --------------------------------------------------------------------------- orchestration
 
 def _stage1(session: Session, settings: SolveSettings, *, executor: Executor | None, workers: int | None,
-            cache: dict | None, progress: Callable | None, defect_map=None) -> tuple[list[FrameWork], object]:
+            cache: dict | None, progress: Callable | None, defect_map=None,
+            meanwhile: Callable | None = None) -> tuple[list[FrameWork], object]:
     """The per-frame work: (phase A) every frame's defect candidates and the session's defect
     map, (phase B) extraction and identification of every frame with that map applied.
-    Returns ``(works, defect_map)``."""
+    ``meanwhile()`` is called in this thread while the workers do phase A (before phase B when
+    there is no phase A); phase B's workers rely on what it loads.  Returns ``(works, defect_map)``."""
     n = len(session.frames)
     if workers is None:
         workers = min(2, os.cpu_count() or 1)
@@ -716,8 +684,14 @@ def _stage1(session: Session, settings: SolveSettings, *, executor: Executor | N
         pool = _Workers(executor=executor)
     elif workers > 1 and n >= 3:
         pool = _Workers(workers)
+    ok = False
     try:
-        defects = defect_map if defect_map is not None else _session_defects(session, settings, pool, cache)
+        if defect_map is not None:
+            defects = defect_map
+            if meanwhile is not None:
+                meanwhile()
+        else:
+            defects = _session_defects(session, settings, pool, cache, meanwhile)
         dkey = defects.digest() if defects is not None else None
         out: list[FrameWork | None] = [None] * n
         todo = []
@@ -731,7 +705,7 @@ def _stage1(session: Session, settings: SolveSettings, *, executor: Executor | N
         if progress:
             progress(done, n, "frames")
         if pool is not None and len(todo) > 1:
-            futs = {pool.submit(k, _process_frame_job, (session.frames[k], settings, defects)): k for k in todo}
+            futs = {pool.submit(_process_frame_job, (session.frames[k], settings, defects)): k for k in todo}
             from concurrent.futures import as_completed
 
             for fut in as_completed(futs):
@@ -748,10 +722,10 @@ def _stage1(session: Session, settings: SolveSettings, *, executor: Executor | N
                 done += 1
                 if progress:
                     progress(done, n, session.frames[k].name)
+        ok = True
     finally:
-        _PIXELS.clear()   # pixels of frames whose extraction was cached or went elsewhere
-        if pool is not None and pool.pinned:
-            pool.shutdown()
+        if pool is not None:
+            pool.shutdown(cancel=not ok)   # (a refusal: the frames not started are not worked on)
     if cache is not None:
         for k in todo:
             cache[_cache_key(session.frames[k], settings) + (dkey,)] = out[k]
@@ -799,14 +773,29 @@ def learn_defects(frames, settings: SolveSettings | None = None):
     return dm
 
 
-def _session_defects(session: Session, settings: SolveSettings, pool: "_Workers | None", cache: dict | None):
-    """The defect map used for this session (docs/extract.md, "Defect map"), or None.
+def _session_defects(session: Session, settings: SolveSettings, pool: "_Workers | None", cache: dict | None,
+                     meanwhile: Callable | None = None):
+    """The defect map used for this session (docs/extract.md, "Defect map"), or None;
+    ``meanwhile()`` is called (once) while the workers scan the frames, or first.
 
     ``auto``: built from the session's own frames when it has at least
     :data:`dzc.defects.MIN_FRAMES` (and kept as the instrument's map), else the instrument's
     cached map; ``session``: from the session only; ``cache``: the cached map only; ``off``:
     none.  A user's bad-pixel mask (``--bad-pixels``) is applied in any case (by the calibration).
     """
+    pending = [meanwhile] if meanwhile is not None else []
+
+    def run_meanwhile():
+        while pending:
+            pending.pop()()
+
+    dm = _defect_map_of(session, settings, pool, cache, run_meanwhile)
+    run_meanwhile()
+    return dm
+
+
+def _defect_map_of(session: Session, settings: SolveSettings, pool: "_Workers | None", cache: dict | None,
+                   meanwhile: Callable):
     from . import defects as D
 
     mode = settings.defects
@@ -826,11 +815,14 @@ def _session_defects(session: Session, settings: SolveSettings, pool: "_Workers 
                 outs[k] = cache[key]
             else:
                 todo.append(k)
-        if pool is not None and len(todo) > 1:   # (keep: the worker's pixels for the frame's extraction)
-            futs = [pool.submit(k, _outliers_job, (frames[k], settings, pool.pinned)) for k in todo]
+        if pool is not None and len(todo) > 1:
+            from . import extract   # noqa: F401  (its kernels loaded here, not by two workers at once)
+
+            futs = [pool.submit(_outliers_job, (frames[k], settings)) for k in todo]
+            meanwhile()
             got = [f.result() for f in futs]
         else:
-            got = [_outliers_job((frames[k], settings, True)) for k in todo]
+            got = [_outliers_job((frames[k], settings)) for k in todo]
         for k, o in zip(todo, got):
             outs[k] = o
             if cache is not None and o is not None:
@@ -1036,9 +1028,16 @@ def solve_sessions(source, settings: SolveSettings | None = None, *, progress: C
     settings = (settings if settings is not None else SolveSettings()).replace(**overrides)
     _check_settings(settings)
     full = _with_instrument(read_session(source, require_pairs=True, split=True), settings)
-    cat, eop = _session_resources(full, settings)
+    _check_calibration(full, settings)
+    res: list = []
+
+    def meanwhile():   # (in this thread while the workers scan the frames for defects)
+        res.extend(_session_resources(full, settings))
+        _import_later_modules()
+
     works_all, dmap = _stage1(full, settings, executor=executor, workers=workers, cache=cache, progress=progress,
-                              defect_map=defect_map)
+                              defect_map=defect_map, meanwhile=meanwhile)
+    cat, eop = res
     clock = (t_start, time.perf_counter())
     done, strays = _solve_parts(source, full, works_all, settings, dmap, cat, eop, clock, _memo_of(cache))
     return _part_results(source, full, done, strays)
@@ -1078,14 +1077,36 @@ def _with_instrument(full: Session, settings: SolveSettings) -> Session:
     return dataclasses.replace(full, frames=[ins.apply_to_frame(f) for f in full.frames])
 
 
-def _session_resources(full: Session, settings: SolveSettings):
-    """The catalogue and the Earth-orientation tables, after refusing (one clear line each) a
-    calibration of another size than the frames and epochs beyond the EOP table."""
+def _check_calibration(full: Session, settings: SolveSettings) -> None:
+    """Load the user's calibration frames (before any worker needs them) and refuse, in one line, a
+    calibration of another size than the frames."""
     calib = _calibration(settings)
     if calib is not None and calib.shape is not None and tuple(calib.shape) != full.frames[0].shape:
         name = next(iter(calib.paths.values()), None)
         raise SolveError(f"calibration is {calib.shape[1]} x {calib.shape[0]} px but the frames are "
                          f"{full.frames[0].naxis1} x {full.frames[0].naxis2} px", name)
+
+
+#: the modules the frames' extraction and identification and stage 2 import on first use, in
+#: every solve: :func:`_stage1` imports them in the calling thread while the workers scan the
+#: frames for defects (issue 19: imported in a worker, they held up both workers at the first
+#: frame's extraction, ~0.4 s of every ``dzc solve``)
+LATER_MODULES = ("scipy.spatial", "scipy.special", "scipy.sparse.csgraph", "scipy.optimize", "scipy.ndimage",
+                 "scipy.spatial.transform", "dzc.apparent", "dzc.fov", "dzc.identify", "dzc.fill", "dzc.geoid",
+                 "dzc.timeseries")
+
+
+def _import_later_modules() -> None:
+    import importlib
+
+    for name in LATER_MODULES:
+        importlib.import_module(name)
+
+
+def _session_resources(full: Session, settings: SolveSettings):
+    """The catalogue and the Earth-orientation tables, after refusing (one clear line each) a
+    calibration of another size than the frames and epochs beyond the EOP table."""
+    _check_calibration(full, settings)
     cat = _catalog(settings)
     eop = earth_orientation(settings)
     eop.at(full.frames[0].t_mid)
