@@ -29,6 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
+from . import _scratch
 from .errors import DzcError
 
 log = logging.getLogger(__name__)
@@ -140,7 +141,8 @@ class DefectMap:
         if arr.shape != tuple(self.shape):
             raise DzcError(f"frame shape {arr.shape[1]} x {arr.shape[0]} differs from the defect map's "
                            f"{self.shape[1]} x {self.shape[0]}", path)
-        out = arr.astype(np.float32, copy=True)
+        out = _scratch.empty("defects-applied", arr.shape, np.float32)
+        np.copyto(out, arr, casting="unsafe")
         if self.columns.size:
             out[:, self.columns] -= self.column_offset_adu.astype(np.float32)[None, :]
         if self.rows.size:

@@ -39,6 +39,7 @@ from typing import NamedTuple
 import numpy as np
 
 from . import _kernels as K
+from . import _scratch
 from .errors import FrameError
 from .geometry import FWHM_PER_SIGMA
 
@@ -1136,8 +1137,8 @@ def _level_lines(arr, det_arr, g: BackgroundCells, lines):
     if not todo:
         return arr, det_arr, False
     same = det_arr is arr
-    arr = arr.astype(np.float32, copy=True)
-    det_arr = arr if same else det_arr.astype(np.float32, copy=True)
+    arr = _float32_copy("levelled", arr)
+    det_arr = arr if same else _float32_copy("levelled-detection", det_arr)
     for yy, xx, off in todo:
         arr[yy, xx] -= np.float32(off)
         if not same:
@@ -1266,12 +1267,13 @@ def _detection_frame(arr, g: BackgroundCells) -> np.ndarray:
     sums)."""
     if arr.dtype.kind != "f":
         return arr
-    bad = np.flatnonzero(np.isnan(arr).reshape(-1))
+    bad = np.flatnonzero(np.isnan(arr, out=_scratch.empty("nan", arr.shape, bool)).reshape(-1))
     if bad.size == arr.size:
         raise FrameError("the frame has no valid pixel (all NaN or masked)")
     if not bad.size:
         return arr
-    det_arr = arr.copy()
+    det_arr = _scratch.empty("detection", arr.shape, arr.dtype)
+    np.copyto(det_arr, arr)
     by, bx = np.divmod(bad, arr.shape[1])
     det_arr.reshape(-1)[bad] = _bkg_at(g, by, bx)
     return det_arr
@@ -1328,9 +1330,16 @@ def _detect_stars(arr, g: BackgroundCells, gain: float, threshold_sigma: float, 
     return _Detection(arr, det_arr, cand, r, sigma, sat, lines)
 
 
+def _float32_copy(role: str, arr) -> np.ndarray:
+    """A float32 copy of ``arr`` (a reused work array in a solve's frame workers: :mod:`dzc._scratch`)."""
+    out = _scratch.empty(role, arr.shape, np.float32)
+    np.copyto(out, arr, casting="unsafe")
+    return out
+
+
 def _mask_lines(arr, lines) -> np.ndarray:
     """A float32 copy of the frame with the bands of the lines NaN."""
-    arr = arr.astype(np.float32, copy=True)
+    arr = _float32_copy("lines-masked", arr)
     for ln in lines:
         arr[_line_mask_rows(ln, arr.shape)] = np.nan
     return arr

@@ -21,6 +21,7 @@ from typing import Sequence
 
 import numpy as np
 
+from . import _scratch
 from ._io import WARNINGS_LOCK, list_frame_files
 from .geometry import pixel_angle_rad, wrap_deg
 from .errors import FrameError, SessionError
@@ -721,12 +722,13 @@ def _pixels(hdul, info: FrameInfo | None, path, size: int | None) -> np.ndarray:
         bzero, bscale = 0.0, 1.0
     if raw.dtype.kind == "i" and raw.dtype.itemsize == 2 and bzero == 32768.0 and bscale == 1.0:
         # unsigned 16 bit: flip the sign bit while converting to native byte order (one pass)
-        out = np.empty(raw.shape, np.uint16)
+        out = _scratch.empty("pixels", raw.shape, np.uint16)
         np.bitwise_xor(raw.view(raw.dtype.str.replace("i", "u")), np.uint16(0x8000), out=out)
         return out
     if raw.dtype.kind == "u" and bzero == 0.0 and bscale == 1.0:
         return np.array(raw, dtype=raw.dtype.newbyteorder("="), order="C")
-    out = raw.astype(np.float32)
+    out = _scratch.empty("pixels", raw.shape, np.float32)
+    np.copyto(out, raw, casting="unsafe")
     if bscale != 1.0:
         out *= np.float32(bscale)
     if bzero != 0.0:

@@ -18,6 +18,7 @@ import logging
 import math
 import os
 import time
+import contextlib
 from concurrent.futures import Executor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -25,7 +26,7 @@ from typing import Callable
 
 import numpy as np
 
-from . import __version__
+from . import __version__, _scratch
 from .errors import DzcError, SolveError
 from .frames import FrameInfo, Session, read_frame_data, read_session
 from .geometry import ARCSEC_PER_RAD, east_arc_arcsec, gnomonic, lonlat_deg, pixel_angle_rad, tangent_basis, unit_from_lonlat_deg
@@ -262,7 +263,8 @@ def _calibrated_pixels(info: FrameInfo, settings: SolveSettings):
     calib = _calibration(settings)
     if calib is not None:
         raw_sat = (data >= sat) if sat is not None else None
-        data, bad = calib.apply(data, info.exptime_s, path=info.path)
+        data, bad = calib.apply(data, info.exptime_s, path=info.path,
+                                out=_scratch.empty("calibrated", data.shape, np.float32))
         if raw_sat is not None:
             bad = raw_sat if bad is None else (bad | raw_sat)
             sat = None
@@ -437,8 +439,15 @@ def run_frame(info: FrameInfo, settings: SolveSettings, catalog=None, eop=None, 
 
 
 def _process_frame_job(args):
-    info, settings, defects = args
-    return run_frame(info, settings, defects=defects)
+    info, settings, defects, scratch = args
+    with _scratch_of(scratch):
+        return run_frame(info, settings, defects=defects)
+
+
+def _scratch_of(scratch):
+    """``scratch.active()`` (the frame's work arrays reused from the thread's last frame:
+    :mod:`dzc._scratch`), or nothing."""
+    return scratch.active() if scratch is not None else contextlib.nullcontext()
 
 
 def _outliers_job(args):
@@ -451,10 +460,11 @@ def _outliers_job(args):
     project's machine (issue 19)."""
     from .defects import frame_outliers
 
-    info, settings = args
+    info, settings, scratch = args
     try:
-        data, _ = _calibrated_pixels(info, settings)
-        return frame_outliers(data)
+        with _scratch_of(scratch):
+            data, _ = _calibrated_pixels(info, settings)
+            return frame_outliers(data)
     except DzcError:
         return None
 
@@ -466,13 +476,15 @@ class _Workers:
     ``nogil``), and threads share what one process has loaded — the imports, the compiled
     kernels, the catalogue, the EOP table — where each worker process had to load them again
     (~1.5 s of every ``dzc solve`` on 2 cores).  Code on the workers' path that touches
-    process-wide warning state holds :data:`dzc._io.WARNINGS_LOCK`."""
+    process-wide warning state holds :data:`dzc._io.WARNINGS_LOCK`.  Our threads reuse their work
+    arrays from frame to frame (``scratch``, :mod:`dzc._scratch`); a user's executor does not."""
 
     def __init__(self, n: int = 0, executor: Executor | None = None):
         from concurrent.futures import ThreadPoolExecutor
 
         self.own = executor is None
         self.executor = ThreadPoolExecutor(max_workers=n, thread_name_prefix="dzc-frames") if self.own else executor
+        self.scratch = _scratch.Pool() if self.own else None
 
     def submit(self, fn, arg):
         return self.executor.submit(fn, arg)
@@ -685,47 +697,49 @@ def _stage1(session: Session, settings: SolveSettings, *, executor: Executor | N
     elif workers > 1 and n >= 3:
         pool = _Workers(workers)
     ok = False
-    try:
-        if defect_map is not None:
-            defects = defect_map
-            if meanwhile is not None:
-                meanwhile()
-        else:
-            defects = _session_defects(session, settings, pool, cache, meanwhile)
-        dkey = defects.digest() if defects is not None else None
-        out: list[FrameWork | None] = [None] * n
-        todo = []
-        for k, info in enumerate(session.frames):
-            key = _cache_key(info, settings) + (dkey,)
-            if cache is not None and key in cache:
-                out[k] = cache[key]
+    with _scratch.Pool().active():   # (the frames worked on in this thread reuse its work arrays)
+        try:
+            if defect_map is not None:
+                defects = defect_map
+                if meanwhile is not None:
+                    meanwhile()
             else:
-                todo.append(k)
-        done = n - len(todo)
-        if progress:
-            progress(done, n, "frames")
-        if pool is not None and len(todo) > 1:
-            futs = {pool.submit(_process_frame_job, (session.frames[k], settings, defects)): k for k in todo}
-            from concurrent.futures import as_completed
+                defects = _session_defects(session, settings, pool, cache, meanwhile)
+            dkey = defects.digest() if defects is not None else None
+            out: list[FrameWork | None] = [None] * n
+            todo = []
+            for k, info in enumerate(session.frames):
+                key = _cache_key(info, settings) + (dkey,)
+                if cache is not None and key in cache:
+                    out[k] = cache[key]
+                else:
+                    todo.append(k)
+            done = n - len(todo)
+            if progress:
+                progress(done, n, "frames")
+            if pool is not None and len(todo) > 1:
+                futs = {pool.submit(_process_frame_job, (session.frames[k], settings, defects, pool.scratch)): k
+                        for k in todo}
+                from concurrent.futures import as_completed
 
-            for fut in as_completed(futs):
-                k = futs[fut]
-                out[k] = fut.result()
-                done += 1
-                if progress:
-                    progress(done, n, session.frames[k].name)
-        else:
-            cat = _catalog(settings)
-            eop = earth_orientation(settings)
-            for k in todo:
-                out[k] = run_frame(session.frames[k], settings, cat, eop, defects)
-                done += 1
-                if progress:
-                    progress(done, n, session.frames[k].name)
-        ok = True
-    finally:
-        if pool is not None:
-            pool.shutdown(cancel=not ok)   # (a refusal: the frames not started are not worked on)
+                for fut in as_completed(futs):
+                    k = futs[fut]
+                    out[k] = fut.result()
+                    done += 1
+                    if progress:
+                        progress(done, n, session.frames[k].name)
+            else:
+                cat = _catalog(settings)
+                eop = earth_orientation(settings)
+                for k in todo:
+                    out[k] = run_frame(session.frames[k], settings, cat, eop, defects)
+                    done += 1
+                    if progress:
+                        progress(done, n, session.frames[k].name)
+            ok = True
+        finally:
+            if pool is not None:
+                pool.shutdown(cancel=not ok)   # (a refusal: the frames not started are not worked on)
     if cache is not None:
         for k in todo:
             cache[_cache_key(session.frames[k], settings) + (dkey,)] = out[k]
@@ -764,7 +778,8 @@ def learn_defects(frames, settings: SolveSettings | None = None):
     from . import defects as D
 
     settings = settings or SolveSettings()
-    outs = [_outliers_job((f, settings)) for f in frames]
+    with _scratch.Pool().active():
+        outs = [_outliers_job((f, settings, None)) for f in frames]
     outs = [o for o in outs if o is not None and o.shape == frames[0].shape]
     if len(outs) < D.MIN_FRAMES:
         return None
@@ -818,11 +833,11 @@ def _defect_map_of(session: Session, settings: SolveSettings, pool: "_Workers | 
         if pool is not None and len(todo) > 1:
             from . import extract   # noqa: F401  (its kernels loaded here, not by two workers at once)
 
-            futs = [pool.submit(_outliers_job, (frames[k], settings)) for k in todo]
+            futs = [pool.submit(_outliers_job, (frames[k], settings, pool.scratch)) for k in todo]
             meanwhile()
             got = [f.result() for f in futs]
         else:
-            got = [_outliers_job((frames[k], settings)) for k in todo]
+            got = [_outliers_job((frames[k], settings, None)) for k in todo]
         for k, o in zip(todo, got):
             outs[k] = o
             if cache is not None and o is not None:
