@@ -390,6 +390,26 @@ def test_nans_and_mask():
     assert s3["x_px"][0] == pytest.approx(m["x_px"], abs=0.02)
 
 
+def test_detection_frame_replaces_each_nan_by_the_background():
+    from dzc.extract import _bkg_at, _detection_frame, background_cells
+
+    rng = np.random.default_rng(5)
+    img = frame([(40.4, 60.2, 30000)]).astype(np.float32)
+    bad = rng.integers(0, img.size, 57)
+    img.reshape(-1)[bad] = np.nan
+    img[:, 0] = np.nan                      # a whole column, first and last rows included
+    img[-1, :] = np.nan
+    g = background_cells(img)
+    det = _detection_frame(img, g)
+    nan = np.isnan(img)
+    assert det is not img and not np.isnan(det).any()
+    assert np.array_equal(det[~nan], img[~nan])
+    by, bx = np.nonzero(nan)
+    assert np.array_equal(det[nan], _bkg_at(g, by, bx).astype(np.float32))
+    clean = frame([(40.4, 60.2, 30000)]).astype(np.float32)
+    assert _detection_frame(clean, background_cells(clean)) is clean     # no NaN: the frame itself
+
+
 def test_all_nan_frame_is_an_error():
     with pytest.raises(FrameError, match="no valid pixel"):
         extract(np.full((32, 32), np.nan, np.float32))

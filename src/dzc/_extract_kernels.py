@@ -425,6 +425,30 @@ def bkg_at_points(grid, ycent, xcent, ys, xs):
 
 
 @njit(cache=True, nogil=True)
+def fill_nan_background(data, grid, ycent, xcent, out):
+    """``out`` (the shape and dtype of ``data``) = ``data`` with each NaN pixel replaced by the
+    background there (:func:`bkg_at`, in ``out``'s dtype); returns how many were NaN.  One pass
+    over the frame: a row is copied, and read again pixel by pixel only when it holds a NaN (an
+    integer "or" of ``v != v``: it vectorises, where a float sum would not without fast-math)."""
+    H, W = data.shape
+    n = 0
+    for y in range(H):
+        row = data[y]
+        o = out[y]
+        m = 0
+        for x in range(W):
+            v = row[x]
+            o[x] = v
+            m |= v != v
+        if m:
+            for x in range(W):
+                if row[x] != row[x]:
+                    o[x] = bkg_at(grid, ycent, xcent, np.float64(y), np.float64(x))
+                    n += 1
+    return n
+
+
+@njit(cache=True, nogil=True)
 def _window_background(grid, ycent, xcent, y0, x0, ny, nx, B, bxi, bxu):
     """:func:`bkg_at` at the pixels of the window from (y0, x0), ny x nx: ``B[j, i]`` (the column
     weights computed once, in ``bxi``, ``bxu``)."""

@@ -1267,16 +1267,11 @@ def _detection_frame(arr, g: BackgroundCells) -> np.ndarray:
     sums)."""
     if arr.dtype.kind != "f":
         return arr
-    bad = np.flatnonzero(np.isnan(arr, out=_scratch.empty("nan", arr.shape, bool)).reshape(-1))
-    if bad.size == arr.size:
-        raise FrameError("the frame has no valid pixel (all NaN or masked)")
-    if not bad.size:
-        return arr
     det_arr = _scratch.empty("detection", arr.shape, arr.dtype)
-    np.copyto(det_arr, arr)
-    by, bx = np.divmod(bad, arr.shape[1])
-    det_arr.reshape(-1)[bad] = _bkg_at(g, by, bx)
-    return det_arr
+    n_bad = K.fill_nan_background(arr, g.level, g.ycent, g.xcent, det_arr)
+    if n_bad == arr.size:
+        raise FrameError("the frame has no valid pixel (all NaN or masked)")
+    return det_arr if n_bad else arr
 
 
 def _lines_of(cand: _Candidates, fwhm: float, det_arr, sat: float) -> list:
