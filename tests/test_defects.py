@@ -170,6 +170,53 @@ def test_defect_map_finds_fixed_defects_not_stars():
         dm.apply(frames[0][:-1])
 
 
+@pytest.mark.parametrize("seed", range(6))
+def test_background_grid_after_the_map_equals_a_full_measurement(seed):
+    """dzc.solve reuses the defect pass's background grid after applying the map, measuring again
+    only DefectMap.changed_cells: the grid, and so the extraction, must be those of measuring all
+    (pixels, hot columns and rows, a user's mask, frames not a multiple of the cell)."""
+    from dzc.extract import background_cells, prepare_frame
+
+    rng = np.random.default_rng(seed)
+    H, W = (520, 460) if seed % 2 else (512, 512)
+    yy, xx = np.mgrid[:H, :W]
+    img = rng.poisson(800.0, (H, W)).astype(np.float64)
+    for y0, x0 in rng.uniform(10, min(H, W) - 10, (30, 2)):
+        img += 20000.0 * np.exp(-((yy - y0) ** 2 + (xx - x0) ** 2) / (2 * 1.4**2))
+    raw = np.clip(img, 0, 65535).astype(np.uint16)
+    n = int(rng.integers(5, 60))
+    px, py = rng.integers(0, W, n), rng.integers(0, H, n)
+    raw[py, px] = rng.integers(5000, 65535, n).astype(np.uint16)
+    cols, rows = rng.choice(W, int(rng.integers(0, 3)), replace=False), rng.choice(H, int(rng.integers(0, 2)), replace=False)
+    dm = DefectMap((H, W), px.astype(np.int64), py.astype(np.int64), np.ones(n, np.int8), np.sort(cols).astype(np.int64),
+                   rng.normal(0, 40, cols.size), np.sort(rows).astype(np.int64), rng.normal(0, 40, rows.size), 8)
+    if seed % 3 == 0:
+        mask = np.zeros((H, W), bool)
+        mask[rng.integers(0, H, 30), rng.integers(0, W, 30)] = True
+        dm = dm.with_mask(mask)
+    before = background_cells(prepare_frame(raw))
+    after = dm.apply(raw)
+    full = background_cells(prepare_frame(after))
+    changed = dm.changed_cells(before.raw.cell, before.raw.step)
+    assert changed.any() and not changed.all()
+    patched = background_cells(prepare_frame(after), before=before.raw, changed=changed)
+    for name in ("level", "rms"):
+        assert np.array_equal(getattr(patched, name), getattr(full, name), equal_nan=True), name
+    assert np.array_equal(patched.raw.nvalid, full.raw.nvalid)
+    assert (patched.noise, patched.sky) == (full.noise, full.sky)
+    a, b = extract(after), extract(after, background=patched)
+    assert a.size and all(np.array_equal(a[k], b[k], equal_nan=True) for k in a.dtype.names)
+
+
+def test_extract_refuses_a_background_grid_of_another_frame():
+    from dzc.errors import FrameError
+    from dzc.extract import background_cells
+
+    g = background_cells(np.full((128, 128), 100.0, np.float32))
+    with pytest.raises(FrameError, match="does not fit"):
+        extract(np.full((200, 128), 100.0, np.float32), background=g)
+
+
 def test_defect_map_needs_frames_and_one_shape():
     frames, _, _ = _session_frames(n=5)
     outs = [frame_outliers(f) for f in frames]

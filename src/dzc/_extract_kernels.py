@@ -255,6 +255,29 @@ def _clipped_median(buf, n, centre, sig, med, hist, integral, work, work2):
 
 
 @njit(cache=True, nogil=True)
+def _grid_cell(data, cj, ci, cell, step, level, rms, nvalid, buf, work, dbuf, work2, hist):
+    """:func:`background_grid`'s statistics of cell (cj, ci) into ``level``, ``rms``, ``nvalid``."""
+    H, W = data.shape
+    y0 = cj * cell
+    y1 = min(H, y0 + cell)
+    x0 = ci * cell
+    x1 = min(W, x0 + cell)
+    n, nd, integral = _sample_cell(data, y0, y1, x0, x1, step, buf, dbuf)
+    nvalid[cj, ci] = n
+    level[cj, ci] = np.nan
+    rms[cj, ci] = np.nan
+    if n < 8:
+        return
+    dsig = _difference_noise(dbuf, nd, hist, integral, work2)
+    # start: median and a robust sigma; clip at +-3 sigma; final: median of the clipped sample
+    med = _median_of(buf, n, hist, 1.0, integral, work)
+    sig = _start_sigma(buf, n, med, dsig, work)
+    centre, sig = _clip_iterate(buf, n, med, sig)
+    level[cj, ci] = _clipped_median(buf, n, centre, sig, med, hist, integral, work, work2)
+    rms[cj, ci] = dsig if dsig > 0.3 * sig else sig
+
+
+@njit(cache=True, nogil=True)
 def background_grid(data, cell, step):
     """Sigma-clipped median and clipped rms of each ``cell`` x ``cell`` block.
 
@@ -269,29 +292,26 @@ def background_grid(data, cell, step):
     level = np.full((ny, nx), np.nan)
     rms = np.full((ny, nx), np.nan)
     nvalid = np.zeros((ny, nx), np.int32)
+    todo = np.ones((ny, nx), np.bool_)
+    background_grid_update(data, cell, step, todo, level, rms, nvalid)
+    return level, rms, nvalid
+
+
+@njit(cache=True, nogil=True)
+def background_grid_update(data, cell, step, todo, level, rms, nvalid):
+    """:func:`background_grid` of the cells where ``todo`` is True only, into the grids ``level``,
+    ``rms``, ``nvalid`` (the others are left as they are): the grids of a frame of which only
+    those cells' samples changed, at a fraction of the cost."""
+    ny, nx = todo.shape
     buf = np.empty(((cell + step - 1) // step) ** 2 + 4, np.float64)
     work = np.empty_like(buf)
     dbuf = np.empty_like(buf)
     work2 = np.empty_like(buf)
     hist = np.zeros(1024, np.int64)
     for cj in range(ny):
-        y0 = cj * cell
-        y1 = min(H, y0 + cell)
         for ci in range(nx):
-            x0 = ci * cell
-            x1 = min(W, x0 + cell)
-            n, nd, integral = _sample_cell(data, y0, y1, x0, x1, step, buf, dbuf)
-            nvalid[cj, ci] = n
-            if n < 8:
-                continue
-            dsig = _difference_noise(dbuf, nd, hist, integral, work2)
-            # start: median and a robust sigma; clip at +-3 sigma; final: median of the clipped sample
-            med = _median_of(buf, n, hist, 1.0, integral, work)
-            sig = _start_sigma(buf, n, med, dsig, work)
-            centre, sig = _clip_iterate(buf, n, med, sig)
-            level[cj, ci] = _clipped_median(buf, n, centre, sig, med, hist, integral, work, work2)
-            rms[cj, ci] = dsig if dsig > 0.3 * sig else sig
-    return level, rms, nvalid
+            if todo[cj, ci]:
+                _grid_cell(data, cj, ci, cell, step, level, rms, nvalid, buf, work, dbuf, work2, hist)
 
 
 @njit(cache=True, nogil=True)

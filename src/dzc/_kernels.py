@@ -8,6 +8,7 @@ from ._extract_consts import *  # noqa: F401,F403
 #: the entry points called from Python (their helpers are compiled into them)
 NAMES = ("background_grid", "detect", "saddle_dips", "measure", "redetect_masked", "gaussian_sharpness",
          "gaussian_sharpness_diag", "bkg_at_points", "gather_windows", "sharp_pixels", "outlier_pixels",
-         "column_offsets", "row_offsets", "background_map", "fill_nan_background")
+         "column_offsets", "row_offsets", "background_map", "fill_nan_background",
+         "background_grid_update")
 
 globals().update(kernels("dzc._extract_kernels", NAMES))

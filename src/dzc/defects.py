@@ -62,6 +62,7 @@ class FrameOutliers:
     row_offset_adu: np.ndarray     # per row
     noise_adu: float
     truncated: bool = False
+    background_raw: object = None  # the frame's dzc.extract.RawGrid (reused by the extraction after the map)
 
 
 def frame_outliers(data, *, k_sigma: float = PIXEL_K_SIGMA) -> FrameOutliers:
@@ -81,7 +82,7 @@ def frame_outliers(data, *, k_sigma: float = PIXEL_K_SIGMA) -> FrameOutliers:
     cols = K.column_offsets(arr, g.level, g.ycent, g.xcent, _LINE_STEP)
     rows = K.row_offsets(arr, g.level, g.ycent, g.xcent, _LINE_STEP)
     return FrameOutliers(shape=(H, W), index=idx, excess_adu=excess, column_offset_adu=cols, row_offset_adu=rows,
-                         noise_adu=float(g.noise), truncated=bool(n > _CAP))
+                         noise_adu=float(g.noise), truncated=bool(n > _CAP), background_raw=g.raw)
 
 
 @dataclass
@@ -150,6 +151,28 @@ class DefectMap:
         if self.extra_mask is not None:
             out[self.extra_mask] = np.nan
         out[self.pixels_y, self.pixels_x] = np.nan
+        return out
+
+    def changed_cells(self, cell: int, step: int) -> np.ndarray:
+        """The background cells (``cell`` px, sampled every ``step``: dzc.extract.background_cells)
+        in which :meth:`apply` changes a sampled pixel (or the pixel after one): (ny, nx) boolean.
+        Elsewhere the background grid of a frame is the same before and after the map."""
+        from .extract import sampled_pixels
+
+        H, W = self.shape
+        rows = sampled_pixels(H, cell, step)
+        cols = sampled_pixels(W, cell, step, neighbour=True)
+        out = np.zeros(((H + cell - 1) // cell, (W + cell - 1) // cell), bool)
+        py, px = self.pixels_y, self.pixels_x
+        if self.extra_mask is not None:
+            my, mx = np.nonzero(self.extra_mask)
+            py, px = np.concatenate([py, my]), np.concatenate([px, mx])
+        hit = rows[py] & cols[px]
+        out[py[hit] // cell, px[hit] // cell] = True
+        c = self.columns[cols[self.columns]]
+        out[:, c // cell] = True
+        r = self.rows[rows[self.rows]]
+        out[r // cell, :] = True
         return out
 
     def with_mask(self, mask) -> "DefectMap":

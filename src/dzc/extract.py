@@ -110,6 +110,16 @@ class ExtractInfo(NamedTuple):
     n_unmeasured: int = 0     # of those, not measured because of ``measure_max`` (0 without it)
 
 
+class RawGrid(NamedTuple):
+    """The cells' statistics before the outlier cells are replaced (:func:`background_cells`)."""
+
+    level: np.ndarray     # (ny, nx) float64, clipped medians (NaN: too few samples)
+    rms: np.ndarray       # (ny, nx) float64
+    nvalid: np.ndarray    # (ny, nx) int32, samples per cell
+    cell: int             # cell size (px)
+    step: int             # every step-th pixel sampled in x and y
+
+
 class BackgroundCells(NamedTuple):
     """The background on its grid of cells (:func:`background_cells`), as the kernels use it."""
 
@@ -120,6 +130,7 @@ class BackgroundCells(NamedTuple):
     cell: int             # cell size (px)
     noise: float          # median rms
     sky: float            # median level
+    raw: RawGrid | None = None   # the statistics before smoothing
 
 
 class _Candidates(NamedTuple):
@@ -235,13 +246,47 @@ def _fill_and_smooth(grid: np.ndarray, stat_err=None) -> np.ndarray:
     return np.where(out, med, grid)
 
 
-def background_cells(arr: np.ndarray, cell: int = _DEFAULT_CELL_PX) -> BackgroundCells:
+def _grid_cell_px(shape, cell: int) -> tuple[int, int]:
+    """The cell size :func:`background_cells` uses for a frame of ``shape`` and the sampling step
+    (every step-th pixel in x and y: >= 256 samples per cell)."""
+    cell = int(max(8, min(cell, max(shape))))
+    return cell, 4 if cell >= 64 else 2 if cell >= 32 else 1
+
+
+def sampled_pixels(n: int, cell: int, step: int, neighbour: bool = False) -> np.ndarray:
+    """Along an axis of ``n`` px, which pixels :func:`background_cells` samples (boolean), with
+    ``neighbour`` also the pixel after each sampled one (the noise is measured from the differences
+    of horizontal neighbours)."""
+    out = np.zeros(n, bool)
+    off = step // 2
+    for a in range(0, n, cell):
+        b = min(n, a + cell)
+        idx = np.arange(a + min(off, b - a - 1), b, step)
+        out[idx] = True
+        if neighbour:
+            out[idx[idx + 1 < n] + 1] = True
+    return out
+
+
+def background_cells(arr: np.ndarray, cell: int = _DEFAULT_CELL_PX, *, before: RawGrid | None = None,
+                     changed: np.ndarray | None = None) -> BackgroundCells:
     """The background of a prepared frame (:func:`prepare_frame`) on a grid of ``cell`` px cells:
-    sigma-clipped levels and rms, outlier cells replaced (:func:`_fill_and_smooth`)."""
+    sigma-clipped levels and rms, outlier cells replaced (:func:`_fill_and_smooth`).
+
+    ``before``, ``changed``: the statistics (``BackgroundCells.raw``) of this frame before some of
+    its pixels changed, and the (ny, nx) cells whose samples may have (the pixels of
+    :func:`sampled_pixels`): only those cells are measured again, with the result of measuring all
+    (the solve's extraction after the defect map, issue 19)."""
     H, W = arr.shape
-    cell = int(max(8, min(cell, max(H, W))))
-    step = 4 if cell >= 64 else 2 if cell >= 32 else 1  # >= 256 samples per cell
-    level, rms, nvalid = K.background_grid(arr, cell, step)
+    cell, step = _grid_cell_px(arr.shape, cell)
+    ny, nx = (H + cell - 1) // cell, (W + cell - 1) // cell
+    if before is not None and changed is not None and (before.cell, before.step) == (cell, step) \
+            and before.level.shape == (ny, nx) and np.shape(changed) == (ny, nx):
+        level, rms, nvalid = before.level.copy(), before.rms.copy(), before.nvalid.copy()
+        K.background_grid_update(arr, cell, step, np.ascontiguousarray(changed, dtype=np.bool_), level, rms, nvalid)
+    else:
+        level, rms, nvalid = K.background_grid(arr, cell, step)
+    raw = RawGrid(level, rms, nvalid, cell, step)
     with np.errstate(invalid="ignore", divide="ignore"):
         err = 1.25 * rms / np.sqrt(np.maximum(nvalid, 1))  # error of a median
     err = np.where(np.isfinite(err), err, 0.0)
@@ -257,7 +302,7 @@ def background_cells(arr: np.ndarray, cell: int = _DEFAULT_CELL_PX) -> Backgroun
     return BackgroundCells(level=np.ascontiguousarray(level, dtype=np.float64),
                            rms=np.ascontiguousarray(rms, dtype=np.float64),
                            ycent=_cell_centres(H, cell), xcent=_cell_centres(W, cell), cell=cell,
-                           noise=noise, sky=float(np.median(level)))
+                           noise=noise, sky=float(np.median(level)), raw=raw)
 
 
 def estimate_background(data, *, mask=None, cell_px: int = _DEFAULT_CELL_PX) -> Background:
@@ -1176,7 +1221,8 @@ def _on_lines(ys, xs, lines) -> np.ndarray:
 # ----------------------------------------------------------------------------------------------
 def extract(data, *, gain_e_per_adu=None, saturation_adu=None, threshold_sigma: float = 5.0,
             fwhm_px=None, max_stars=None, mask=None, keep_suspect: bool = False,
-            background_cell_px: int = _DEFAULT_CELL_PX, return_info: bool = False, measure_max: int | None = None):
+            background_cell_px: int = _DEFAULT_CELL_PX, return_info: bool = False, measure_max: int | None = None,
+            background: BackgroundCells | None = None):
     """Detect and measure the stars of a frame.
 
     Parameters
@@ -1204,6 +1250,8 @@ def extract(data, *, gain_e_per_adu=None, saturation_adu=None, threshold_sigma: 
         ranked within the limit only.  For callers that use only the brightest stars (the solve
         identifies a few hundred); a star of the full list that is a duplicate of an unmeasured
         brighter one can then be returned.  Default None: all candidates are measured.
+    background : this frame's :func:`background_cells` (with ``background_cell_px``) when the
+        caller has it; default: computed here.
 
     Returns
     -------
@@ -1212,7 +1260,7 @@ def extract(data, *, gain_e_per_adu=None, saturation_adu=None, threshold_sigma: 
     """
     _check_options(threshold_sigma, fwhm_px, max_stars, measure_max)
     arr = prepare_frame(data, mask)
-    g = background_cells(arr, background_cell_px)
+    g = background_cells(arr, background_cell_px) if background is None else _checked_background(background, arr.shape)
     gain = _effective_gain(g, gain_e_per_adu)
     arr, det_arr, cand, r, sigma, sat, lines = _detect_stars(arr, g, gain, threshold_sigma, fwhm_px, saturation_adu)
     fwhm = sigma * FWHM_PER_SIGMA
@@ -1247,6 +1295,14 @@ def extract(data, *, gain_e_per_adu=None, saturation_adu=None, threshold_sigma: 
         stars = stars[: int(max_stars)]
     log.debug("extract: %d stars, fwhm %.2f px, noise %.2f ADU, saturation %s", stars.size, fwhm, g.noise, sat)
     return (stars, info) if return_info else stars
+
+
+def _checked_background(g: BackgroundCells, shape) -> BackgroundCells:
+    """``g``, after a FrameError when its grid is not one of a frame of ``shape``."""
+    H, W = shape
+    if g.level.shape != ((H + g.cell - 1) // g.cell, (W + g.cell - 1) // g.cell) or g.level.shape != g.rms.shape:
+        raise FrameError(f"background grid {g.level.shape} does not fit a {W} x {H} frame in {g.cell} px cells")
+    return g
 
 
 def _check_options(threshold_sigma, fwhm_px, max_stars, measure_max=None) -> None:

@@ -273,6 +273,39 @@ def _calibrated_pixels(info: FrameInfo, settings: SolveSettings):
     return data, sat
 
 
+@dataclass(frozen=True)
+class _DefectScan:
+    """A frame's defect candidates from the session's defect pass (:class:`dzc.defects.FrameOutliers`)
+    and the stamp (modification time, size) of the file they were read from."""
+
+    stamp: tuple
+    outliers: object
+
+
+def _file_stamp(path) -> tuple:
+    st = os.stat(path)
+    return st.st_mtime_ns, st.st_size
+
+
+def _background_after_map(scan: "_DefectScan | None", info: FrameInfo, data, defects):
+    """The background grid (:func:`dzc.extract.background_cells`) of a frame's pixels after the
+    defect map, from the defect pass's grid of the same pixels before it: only the cells in which
+    the map changes a sampled pixel are measured again, with the grid a full measurement gives
+    (~2 instead of ~19 ms for a 4096² frame).  None (the extraction measures it) without a scan,
+    a map, or when the file changed since the scan."""
+    if scan is None or not defects or scan.outliers is None or scan.outliers.background_raw is None:
+        return None
+    raw = scan.outliers.background_raw
+    try:
+        if tuple(scan.outliers.shape) != data.shape or _file_stamp(info.path) != scan.stamp:
+            return None
+    except OSError:
+        return None
+    from .extract import background_cells, prepare_frame
+
+    return background_cells(prepare_frame(data), raw.cell, before=raw, changed=defects.changed_cells(raw.cell, raw.step))
+
+
 #: :func:`measure_limit`: detections measured beyond the catalogue stars expected in the field
 #: (stars of other catalogues, blends, the scatter of the star counts)
 MEASURE_MARGIN = 200
@@ -294,9 +327,12 @@ def measure_limit(n_window: int, fov, latitude_deg: float) -> int:
     return int(math.ceil(n_window * share)) + MEASURE_MARGIN
 
 
-def process_frame(info: FrameInfo, settings: SolveSettings, catalog=None, eop=None, defects=None) -> FrameWork:
+def process_frame(info: FrameInfo, settings: SolveSettings, catalog=None, eop=None, defects=None,
+                  scan=None) -> FrameWork:
     """Stage 1 for one frame: pixels → stars → identified catalogue stars (no plate yet).
-    ``defects``: the session's :class:`dzc.defects.DefectMap` (applied before extraction).
+    ``defects``: the session's :class:`dzc.defects.DefectMap` (applied before extraction);
+    ``scan``: this frame's :class:`_DefectScan` from building it, whose background grid is
+    reused where the map changes no sampled pixel (the same grid, issue 19).
     Unless ``settings.all_stars``, only the detections the catalogue window can match are
     measured (:func:`measure_limit`)."""
     from .extract import extract
@@ -308,7 +344,8 @@ def process_frame(info: FrameInfo, settings: SolveSettings, catalog=None, eop=No
     t0 = time.perf_counter()
     data, sat = read_calibrated(info, settings, defects)
     t1 = time.perf_counter()
-    stars, xinfo = extract(data, saturation_adu=sat, return_info=True, measure_max=limit)
+    stars, xinfo = extract(data, saturation_adu=sat, return_info=True, measure_max=limit,
+                           background=_background_after_map(scan, info, data, defects))
     del data
     t2 = time.perf_counter()
     work = FrameWork(info=info, stars=stars)
@@ -424,14 +461,14 @@ def _identify_blind(work: FrameWork, settings: SolveSettings, xy, flux, scale_ra
     return summary, res, cat, dirs, zen
 
 
-def run_frame(info: FrameInfo, settings: SolveSettings, catalog=None, eop=None, defects=None) -> FrameWork:
+def run_frame(info: FrameInfo, settings: SolveSettings, catalog=None, eop=None, defects=None, scan=None) -> FrameWork:
     """:func:`process_frame`, with a frame's own problems (an unreadable file, too few stars, a
     failed identification) turned into a dropped frame; problems of the whole session (the
     catalogue, the Earth-orientation table) still raise.  The same in every execution path."""
     from .errors import CatalogError, EOPError
 
     try:
-        return process_frame(info, settings, catalog, eop, defects)
+        return process_frame(info, settings, catalog, eop, defects, scan)
     except (CatalogError, EOPError):
         raise
     except DzcError as exc:
@@ -439,9 +476,9 @@ def run_frame(info: FrameInfo, settings: SolveSettings, catalog=None, eop=None, 
 
 
 def _process_frame_job(args):
-    info, settings, defects, scratch = args
+    info, settings, defects, scratch, scan = args
     with _scratch_of(scratch):
-        return run_frame(info, settings, defects=defects)
+        return run_frame(info, settings, defects=defects, scan=scan)
 
 
 def _scratch_of(scratch):
@@ -697,6 +734,7 @@ def _stage1(session: Session, settings: SolveSettings, *, executor: Executor | N
     elif workers > 1 and n >= 3:
         pool = _Workers(workers)
     ok = False
+    scans: list = [None] * n   # (each frame's defect-pass scan, for its extraction)
     with _scratch.Pool().active():   # (the frames worked on in this thread reuse its work arrays)
         try:
             if defect_map is not None:
@@ -704,7 +742,7 @@ def _stage1(session: Session, settings: SolveSettings, *, executor: Executor | N
                 if meanwhile is not None:
                     meanwhile()
             else:
-                defects = _session_defects(session, settings, pool, cache, meanwhile)
+                defects = _session_defects(session, settings, pool, cache, meanwhile, scans)
             dkey = defects.digest() if defects is not None else None
             out: list[FrameWork | None] = [None] * n
             todo = []
@@ -718,7 +756,7 @@ def _stage1(session: Session, settings: SolveSettings, *, executor: Executor | N
             if progress:
                 progress(done, n, "frames")
             if pool is not None and len(todo) > 1:
-                futs = {pool.submit(_process_frame_job, (session.frames[k], settings, defects, pool.scratch)): k
+                futs = {pool.submit(_process_frame_job, (session.frames[k], settings, defects, pool.scratch, scans[k])): k
                         for k in todo}
                 from concurrent.futures import as_completed
 
@@ -732,7 +770,7 @@ def _stage1(session: Session, settings: SolveSettings, *, executor: Executor | N
                 cat = _catalog(settings)
                 eop = earth_orientation(settings)
                 for k in todo:
-                    out[k] = run_frame(session.frames[k], settings, cat, eop, defects)
+                    out[k] = run_frame(session.frames[k], settings, cat, eop, defects, scans[k])
                     done += 1
                     if progress:
                         progress(done, n, session.frames[k].name)
@@ -789,9 +827,10 @@ def learn_defects(frames, settings: SolveSettings | None = None):
 
 
 def _session_defects(session: Session, settings: SolveSettings, pool: "_Workers | None", cache: dict | None,
-                     meanwhile: Callable | None = None):
+                     meanwhile: Callable | None = None, scans: list | None = None):
     """The defect map used for this session (docs/extract.md, "Defect map"), or None;
-    ``meanwhile()`` is called (once) while the workers scan the frames, or first.
+    ``meanwhile()`` is called (once) while the workers scan the frames, or first; ``scans[k]``
+    is set to frame k's :class:`_DefectScan` when the map is built from the session.
 
     ``auto``: built from the session's own frames when it has at least
     :data:`dzc.defects.MIN_FRAMES` (and kept as the instrument's map), else the instrument's
@@ -804,13 +843,13 @@ def _session_defects(session: Session, settings: SolveSettings, pool: "_Workers 
         while pending:
             pending.pop()()
 
-    dm = _defect_map_of(session, settings, pool, cache, run_meanwhile)
+    dm = _defect_map_of(session, settings, pool, cache, run_meanwhile, scans)
     run_meanwhile()
     return dm
 
 
 def _defect_map_of(session: Session, settings: SolveSettings, pool: "_Workers | None", cache: dict | None,
-                   meanwhile: Callable):
+                   meanwhile: Callable, scans: list | None):
     from . import defects as D
 
     mode = settings.defects
@@ -823,9 +862,11 @@ def _defect_map_of(session: Session, settings: SolveSettings, pool: "_Workers | 
     shape = frames[0].shape
     if mode in ("auto", "session") and len(frames) >= D.MIN_FRAMES:
         outs: list = [None] * len(frames)
+        stamps: list = [None] * len(frames)
         todo = []
         for k, info in enumerate(frames):
             key = ("outliers",) + _cache_key(info, settings)
+            stamps[k] = key[2:4]   # (the file's modification time and size, before it is read)
             if cache is not None and key in cache:
                 outs[k] = cache[key]
             else:
@@ -842,6 +883,9 @@ def _defect_map_of(session: Session, settings: SolveSettings, pool: "_Workers | 
             outs[k] = o
             if cache is not None and o is not None:
                 cache[("outliers",) + _cache_key(frames[k], settings)] = o
+        if scans is not None:
+            for k, o in enumerate(outs):
+                scans[k] = _DefectScan(stamps[k], o) if o is not None else None
         outs = [o for o in outs if o is not None and o.shape == shape]
         if len(outs) >= D.MIN_FRAMES:
             dm = D.build_defect_map(outs, instrument=inst)

@@ -42,7 +42,7 @@ def compile_kernels(verbose: bool = False, size: int = 256) -> float:
     """Run every common kernel once (compiling or loading it) on ``size``² frames; returns the
     seconds it took."""
     from .defects import build_defect_map, frame_outliers
-    from .extract import extract
+    from .extract import background_cells, extract
     from .geometry import gnomonic_inverse, unit_from_lonlat_deg
     from .identify import identify
 
@@ -52,6 +52,9 @@ def compile_kernels(verbose: bool = False, size: int = 256) -> float:
     frame_outliers(frames[0].astype(np.float32))
     dmap = build_defect_map(outs)
     calibrated = dmap.apply(frames[0])                      # float32, defect pixels NaN (as in a solve)
+    raw = outs[0].background_raw                             # (the solve's grid after the map)
+    extract(calibrated, measure_max=40, background=background_cells(
+        calibrated, raw.cell, before=raw, changed=dmap.changed_cells(raw.cell, raw.step)))
     for data in (calibrated, frames[0]):
         extract(data, measure_max=40)
         stars = extract(data)
