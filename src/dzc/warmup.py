@@ -101,12 +101,30 @@ def build_ahead_of_time(verbose: bool = False) -> int:
         return 0
 
 
+def compile_sources(verbose: bool = False) -> int:
+    """Byte-compile dzc's own modules into their ``__pycache__`` (what ``pip install`` does for a
+    regular installation; an editable one, or an environment with ``PYTHONDONTWRITEBYTECODE``,
+    would otherwise compile ~35,000 lines of source again in every ``dzc`` process: 0.12 s of
+    each ``dzc solve`` on this project's machine, issue 19).  Python reads them even where it
+    writes none, and ignores one whose source has changed since.  Returns the files compiled."""
+    import compileall
+    from pathlib import Path
+
+    root = Path(__file__).parent
+    n = sum(1 for _ in root.rglob("*.py"))
+    ok = compileall.compile_dir(str(root), quiet=1, workers=1)
+    if verbose:
+        print(f"dzc: {n} source files byte-compiled{'' if ok else ' (some could not be)'}")
+    return n
+
+
 def main() -> int:
     import os
 
     from . import _aot
 
     aot = _aot.enabled()
+    compile_sources(verbose=True)
     os.environ["DZC_AOT"] = "0"   # this run uses the JIT dispatchers: their signatures are what is built
     compile_kernels(verbose=True)
     compile_simulator(verbose=True)
