@@ -865,8 +865,8 @@ def _defect_map_of(session: Session, settings: SolveSettings, pool: "_Workers | 
         stamps: list = [None] * len(frames)
         todo = []
         for k, info in enumerate(frames):
+            stamps[k] = _file_stamp(info.path)   # (before it is read: a later change shows as another stamp)
             key = ("outliers",) + _cache_key(info, settings)
-            stamps[k] = key[2:4]   # (the file's modification time and size, before it is read)
             if cache is not None and key in cache:
                 outs[k] = cache[key]
             else:
