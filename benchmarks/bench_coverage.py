@@ -77,16 +77,27 @@ def run_session(scenario: str, seed: int, workdir: str) -> list[dict]:
     import dzc.solve as _solve
 
     captured: list = []
+    pending: dict = {}
     _honest = _solve.honest_sigma
+    _within = _solve.within_pair_residuals
+
+    def capture_within(M, p_px, tilt_half_sum_rad=None, **kw):   # the axis pixels' inputs (rad, px)
+        pending["within_inputs"] = {
+            "M": np.asarray(M, float).tolist(), "p_px": np.asarray(p_px, float).tolist(),
+            "tilt_half_sum_rad": None if tilt_half_sum_rad is None else np.asarray(tilt_half_sum_rad, float).tolist()}
+        return _within(M, p_px, tilt_half_sum_rad, **kw)
 
     def capture(between, within, formal, **kw):    # the σ model's inputs, for --json (offline studies)
         captured.append({"between": np.asarray(between).tolist(),
                          "within": None if within is None else np.asarray(within).tolist(),
                          "formal": np.asarray(formal).tolist(), "systematic": list(kw.get("systematic_arcsec", (0, 0))),
-                         "within_dof": None if kw.get("within_dof") is None else np.asarray(kw["within_dof"]).tolist()})
+                         "within_dof": None if kw.get("within_dof") is None else np.asarray(kw["within_dof"]).tolist(),
+                         "within_inputs": pending.pop("within_inputs", None) if within is not None else None})
+        pending.clear()
         return _honest(between, within, formal, **kw)
 
     _solve.honest_sigma = capture
+    _solve.within_pair_residuals = capture_within
     cache: dict = {}
     try:
         full = solve_session(out, cache=cache, workers=1)
@@ -178,12 +189,15 @@ def pooled_tail(recs: list[dict], min_pairs: int) -> str:
 def recompute(args) -> int:
     """The table of a recorded run (``--json``) with each mean and σ recomputed by the current
     model, from the σ model's inputs the run recorded (the used pairs' values about their mean,
-    their axis pixels' scatter and its dof, the formal σ, the systematic terms) and the mean's
+    their axis pixels' scatter and its dof, the formal σ, the systematic terms; in records from
+    2026-12-25 on also the axis pixels themselves with their Jacobians and tilt half-sums, from
+    which the scatter is redone by today's ``within_pair_residuals``) and the mean's
     error: each used pair's error is its value about the mean plus the mean's error, so the mean
     of the same pairs under today's weights (dzc.zenith.pair_variance_scale) and its error follow.
     The pairs the outlier test kept are the run's; the result is otherwise what the current dzc
     would have reported for the same frames."""
-    from dzc.zenith import honest_sigma, pair_variance_scale
+    from dzc.zenith import honest_sigma, pair_variance_scale, within_pair_residuals, within_weight_damping
+    from dzc.geometry import ARCSEC_PER_RAD
 
     recs = [r for f in args.recompute for r in json.loads(Path(f).read_text())]   # several runs: one table
     n_redone = 0
@@ -195,8 +209,15 @@ def recompute(args) -> int:
         e = np.asarray(si["between"], float) + [r["err_lat"], r["err_lon"]]   # each used pair's error
         w = 1.0 / pair_variance_scale(F)
         err = np.sum(w * e, axis=0) / np.sum(w, axis=0)
-        u = honest_sigma(e - err, None if si["within"] is None else np.asarray(si["within"]),
-                         F, within_dof=si.get("within_dof"),
+        within, within_dof = si["within"], si.get("within_dof")
+        wi = si.get("within_inputs")
+        if wi is not None:     # the axis pixels' residuals redone by today's dzc.zenith.within_pair_residuals
+            w_en, dof_en = within_pair_residuals(np.asarray(wi["M"]), np.asarray(wi["p_px"]), wi["tilt_half_sum_rad"]
+                                                 and np.asarray(wi["tilt_half_sum_rad"]), return_dof=True,
+                                                 other_ss_rad2=within_weight_damping(e - err, F))
+            within, within_dof = w_en[:, ::-1] * ARCSEC_PER_RAD, dof_en[::-1]
+        u = honest_sigma(e - err, None if within is None else np.asarray(within),
+                         F, within_dof=within_dof,
                          systematic_arcsec=tuple(si.get("systematic", (0.0, 0.0))))
         r["err_lat"], r["err_lon"] = float(err[0]), float(err[1])
         r["sig_lat"], r["sig_lon"] = u.sigma_lat_arcsec, u.sigma_lon_arcsec
