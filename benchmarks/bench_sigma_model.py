@@ -22,6 +22,16 @@ weighted as dzc weights it, by 1 / dzc.zenith.pair_variance_scale).
 
 With fewer trials a cell's beyond-3σ rate is a noisy figure (±0.15 % at 2,000 for a rate of
 0.5 %), and a 1 % check then fails by chance: the README quotes 10,000.
+
+``--axis-fit``: the within-pair counterparts are not drawn as independent residuals with n − 1
+dof each but made as dzc makes them: each pair's axis pixel is drawn with the frames' noise on
+the sky through a DZC's geometry (pair k's sensor turned by 45°·k, mirrored, 12.4″/px) and
+``dzc.zenith.within_pair_residuals`` fits the common pixel, with the axis weights damped by
+``within_weight_damping`` and the dof shared by leverage, exactly as ``dzc.solve`` calls it.
+That fit is where an anisotropic night's noisy axis leaks into the quiet one (through the
+common pixel), which the plain draw leaves out.  About 25 times slower (2.5 ms a trial):
+
+    python benchmarks/bench_sigma_model.py --axis-fit --trials 4000 --scenarios "timing 80 ms" anisotropic
 """
 from __future__ import annotations
 
@@ -54,8 +64,42 @@ SCENARIOS = {
 PAIRS = (1, 2, 3, 4, 5, 8, 16)
 
 
+#: the axis pixels' geometry of --axis-fit: arcsec per pixel, and the turn between pairs (deg)
+AXIS_FIT_SCALE_ARCSEC_PX = 12.4
+AXIS_FIT_STEP_DEG = 45.0
+
+
+def pair_jacobians(n: int) -> list[np.ndarray]:
+    """M_k (rad per px) of n opposite pairs of a DZC: pair k's sensor turned by 45°·k (repeating
+    after 4, as the second half of a cycle does), mirrored as a sensor seen through a telescope."""
+    from dzc.geometry import ARCSEC_PER_RAD
+
+    out = []
+    for k in range(n):
+        a = np.radians(AXIS_FIT_STEP_DEG * (k % 4))
+        c, s_ = np.cos(a), np.sin(a)
+        out.append(np.array([[c, s_], [s_, -c]]) * AXIS_FIT_SCALE_ARCSEC_PX / ARCSEC_PER_RAD)
+    return out
+
+
+def fitted_within(rng, sp_en: np.ndarray, F: np.ndarray, between: np.ndarray):
+    """The within-pair residuals (n, 2; latitude, longitude, arcsec) and their dof as
+    ``dzc.solve`` makes them: axis pixels with the frames' noise (east, north σ ``sp_en`` with the
+    plate solutions' own error ``F``), the common pixel fitted by within_pair_residuals."""
+    from dzc.geometry import ARCSEC_PER_RAD
+    from dzc.zenith import within_pair_residuals, within_weight_damping
+
+    n = F.shape[0]
+    M = pair_jacobians(n)
+    eps = rng.normal(0, 1, (n, 2)) * np.sqrt(sp_en ** 2 + F[:, ::-1] ** 2) / ARCSEC_PER_RAD
+    P = [np.linalg.solve(m, e) + 512.0 for m, e in zip(M, eps)]
+    r, dof = within_pair_residuals(M, P, None, return_dof=True,
+                                   other_ss_rad2=within_weight_damping(between, F))
+    return r[:, ::-1] * ARCSEC_PER_RAD, dof[::-1]
+
+
 def run_cell(args) -> tuple[str, int, np.ndarray, np.ndarray]:
-    name, n, trials, seed = args
+    name, n, trials, seed, axis_fit = args
     from dzc.zenith import honest_sigma, pair_variance_scale
 
     s_lat, s_lon, formal, common = SCENARIOS[name]
@@ -71,12 +115,17 @@ def run_cell(args) -> tuple[str, int, np.ndarray, np.ndarray]:
             F = np.full((n, 2), formal)
         # a pair's error: image motion and its plate solutions' own error (the same in its axis pixel)
         e = rng.normal(0, 1, (n, 2)) * np.sqrt(sp ** 2 + F ** 2)
-        w = rng.normal(0, 1, (n, 2)) * np.sqrt(sp ** 2 + F ** 2)
-        w -= w.mean(axis=0)
+        if not axis_fit:
+            w = rng.normal(0, 1, (n, 2)) * np.sqrt(sp ** 2 + F ** 2)
+            w -= w.mean(axis=0)
         g = pair_variance_scale(F)
         m = np.sum(e / g, axis=0) / np.sum(1 / g, axis=0)        # the mean dzc takes
         err[t] = m + rng.normal(0, common, 2)
-        u = honest_sigma(e - m, w if n > 1 else None, F)
+        if axis_fit and n > 1:
+            w, wdof = fitted_within(rng, sp[::-1], F, e - m)
+            u = honest_sigma(e - m, w, F, within_dof=wdof)
+        else:
+            u = honest_sigma(e - m, w if n > 1 and not axis_fit else None, F)
         sig[t] = (u.sigma_lat_arcsec, u.sigma_lon_arcsec)
     beyond3 = np.mean(np.abs(err / sig) > 3, axis=0)
     ratio = sig.mean(axis=0) / np.sqrt(np.mean(err ** 2, axis=0))
@@ -90,13 +139,17 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--scenarios", nargs="+", default=list(SCENARIOS), choices=list(SCENARIOS), metavar="NAME",
                     help="the scenarios to run (default all): " + ", ".join(SCENARIOS))
+    ap.add_argument("--axis-fit", action="store_true",
+                    help="make the within-pair residuals by fitting the common axis pixel as dzc does "
+                         "(the noisy axis leaks into the quiet one); ~25 x slower")
     add_check_args(ap)
     args = ap.parse_args(argv)
     t0 = time.perf_counter()
-    cells = [(name, n, args.trials, args.seed) for name in args.scenarios for n in PAIRS]
+    cells = [(name, n, args.trials, args.seed, args.axis_fit) for name in args.scenarios for n in PAIRS]
     with ProcessPoolExecutor(max_workers=args.workers) as ex:
         res = list(ex.map(run_cell, cells))
-    print(f"the σ model alone: {args.trials} trials per cell ({time.perf_counter() - t0:.0f} s)")
+    how = "the axis pixels fitted as dzc fits them" if args.axis_fit else "independent within-pair residuals"
+    print(f"the σ model alone ({how}): {args.trials} trials per cell ({time.perf_counter() - t0:.0f} s)")
     hdr = f"{'scenario':14s} {'pairs':>5s} {'>3σ lat':>8s} {'>3σ lon':>8s} {'σ/rms lat':>9s} {'σ/rms lon':>9s}"
     print(hdr)
     print("-" * len(hdr))
