@@ -140,7 +140,8 @@ def test_quiet_axis_of_an_anisotropic_session_is_not_held_by_the_prior():
     as the frames share them (2.4 latitude, 3.6 longitude: 5.4 and 6.6 dof, 6 on average).  The
     F-test finds the axes different; the quiet axis yields to its data on the axes' mean dof, so
     its σ is the data's own Student-t bound, not the 0.25″ prior's (1.45 × that bound when it
-    yielded only at 6 dof of its own).  A pooled session is unchanged."""
+    yielded only at 6 dof of its own).  The same in a pooled session (the prior held its axis
+    with 5.4 dof there until 2026-12-25: 1.45 × the bound)."""
     s = np.array([1.0, -1.0, 1.0, -1.0])
     B = np.c_[0.1 * math.sqrt(3 / 4) * s, 0.5 * math.sqrt(3 / 4) * s[::-1]]
     W = np.c_[0.1 * math.sqrt(2.4 / 4) * s[[0, 0, 1, 1]], 0.5 * math.sqrt(3.6 / 4) * s[[0, 1, 1, 0]]]
@@ -149,11 +150,58 @@ def test_quiet_axis_of_an_anisotropic_session_is_not_held_by_the_prior():
     assert not u.pooled
     assert u.sigma_lat_arcsec <= 1.15 * u.data_bound_lat_arcsec, (u.sigma_lat_arcsec, u.data_bound_lat_arcsec)
     assert u.sigma_lat_arcsec >= u.data_bound_lat_arcsec
-    # the same scatter on both axes: pooled, and the prior still counts for the axis with 5.4 dof
-    # (max(pooled, own)): σ unchanged by the rule above
+    # the same scatter on both axes: pooled, and the axis with 5.4 dof yields on the mean too
     Bi, Wi = np.c_[B[:, 0], B[:, 0][::-1]], np.c_[W[:, 0], W[:, 0][::-1]]
     v = honest_sigma(Bi, Wi, F, within_dof=(2.4, 3.6))
-    assert v.pooled and v.sigma_lat_arcsec > 1.3 * v.data_bound_lat_arcsec
+    assert v.pooled and v.sigma_lat_arcsec <= 1.15 * v.data_bound_lat_arcsec, (v.sigma_lat_arcsec, v.data_bound_lat_arcsec)
+
+
+def test_dof_thresholds_are_met_within_rounding():
+    """4 pairs' leverage dof sum to 2n − 2 = 6 only up to rounding (6 − 1.8e-15 in 14 % of the
+    rendered 4-pair sessions): such a session is pooled and yields exactly as one with 6."""
+    rng = np.random.default_rng(5)
+    B = rng.normal(0, 0.1, (4, 2))
+    B -= B.mean(axis=0)
+    W = rng.normal(0, 0.1, (4, 2))
+    F = np.full((4, 2), 0.005)
+    exact = honest_sigma(B, W, F, within_dof=(3.0, 3.0))
+    rounded = honest_sigma(B, W, F, within_dof=(3.0, 3.0 - 1.8e-15))
+    assert exact.pooled == rounded.pooled
+    assert rounded.sigma_lat_arcsec == pytest.approx(exact.sigma_lat_arcsec, rel=1e-9)
+    assert rounded.sigma_lon_arcsec == pytest.approx(exact.sigma_lon_arcsec, rel=1e-9)
+
+
+def test_quiet_night_at_four_pairs_is_not_held_by_the_prior():
+    """A quiet night (0.08″ per pair on both axes, a third of the prior's 0.25″), 4 pairs, the
+    within-pair residuals made as dzc.solve makes them: the axis pixels of pairs turned by 45°
+    steps, the common pixel fitted with damped weights, the dof shared by leverage.  Leverage puts
+    one axis below 6 dof in practically every session (5.7–6.0); when that axis yielded only on its
+    own dof, the prior held it and σ was 1.66 × the RMS error (bench_sigma_model.py --axis-fit);
+    now 1.32."""
+    from dzc.geometry import ARCSEC_PER_RAD
+    from dzc.zenith import within_pair_residuals, within_weight_damping
+
+    rng = np.random.default_rng(11)
+    n, sp = 4, 0.08
+    F = np.full((n, 2), 0.017)
+    M = []
+    for k in range(n):                    # pair k's sensor turned by 45°·k, mirrored; 12.4″/px
+        c, s_ = math.cos(math.radians(45 * k)), math.sin(math.radians(45 * k))
+        M.append(np.array([[c, s_], [s_, -c]]) * 12.4 / ARCSEC_PER_RAD)
+    err, sig = [], []
+    for _ in range(1500):
+        e = rng.normal(0, math.hypot(sp, 0.017), (n, 2))
+        m = e.mean(axis=0)
+        eps = rng.normal(0, math.hypot(sp, 0.017), (n, 2)) / ARCSEC_PER_RAD
+        P = [np.linalg.solve(mk, x) + 512.0 for mk, x in zip(M, eps)]
+        r, dof = within_pair_residuals(M, P, None, return_dof=True, other_ss_rad2=within_weight_damping(e - m, F))
+        u = honest_sigma(e - m, r[:, ::-1] * ARCSEC_PER_RAD, F, within_dof=dof[::-1])
+        err.append(m)
+        sig.append((u.sigma_lat_arcsec, u.sigma_lon_arcsec))
+    err, sig = np.array(err), np.array(sig)
+    ratio = sig.mean(axis=0) / np.sqrt(np.mean(err ** 2, axis=0))
+    assert np.all(ratio < 1.45), ratio            # 1.66 with the old rule
+    assert np.mean(np.abs(err) > 3 * sig) < 0.01
 
 
 def test_within_pair_residuals_measure_the_pair_variance():

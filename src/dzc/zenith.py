@@ -392,6 +392,10 @@ DATA_GUARD_LEVEL = 0.995
 POSTERIOR_LEVEL = 0.99
 #: the prior also yields to data smaller than it once they have this many dof (4 pairs)
 YIELD_MIN_DOF = 6
+#: dof thresholds (POOL_MIN_DOF, YIELD_MIN_DOF) are met within this: the leverage dof of 4 pairs
+#: sum to 2n − 2 = 6 only up to rounding (6 − 1.8e-15 in 14 % of rendered 4-pair sessions,
+#: which were then neither pooled nor yielded)
+DOF_TOLERANCE = 1e-9
 #: reweighting passes of the common axis pixel in :func:`within_pair_residuals`
 WITHIN_WEIGHT_ITERATIONS = 4
 #: pairs' worth of the prior (PRIOR_PAIR_SIGMA_ARCSEC) in the axis weights of those passes, with
@@ -541,7 +545,7 @@ def _posterior_variance(s0_sq: float, ss: float, dof: float, prior_dof: float,
     r = 1.0
     if dof > 0 and ss > 0:
         v = ss / dof
-        r = min(1.0, s0_sq / v) if (dof if yield_dof is None else yield_dof) < YIELD_MIN_DOF \
+        r = min(1.0, s0_sq / v) if (dof if yield_dof is None else yield_dof) < YIELD_MIN_DOF - DOF_TOLERANCE \
             else min(s0_sq / v, (v / s0_sq) ** 2)
     nu0 = prior_dof * r
     nu = nu0 + dof
@@ -568,8 +572,8 @@ def honest_sigma(between_arcsec: np.ndarray, within_arcsec: np.ndarray | None, f
     pairs (a scaled inverse chi-square); the data add their sums of squares and dof:
     s² = (ν0·s0² + SS)/(ν0 + ν).  The prior yields to data that contradict it (its weight shrinks
     by s0²/ŝ² when the data's variance ŝ² is larger) and, once the data have YIELD_MIN_DOF dof
-    (the axes' mean when the axes are not pooled: leverage gives a quiet axis fewer), to quieter
-    data (by (ŝ²/s0²)²).  The mean's σ is s/√n · :func:`honest_factor` (ν0 + ν) at
+    (the axis' own or the axes' mean, whichever is larger: leverage shares the within-pair dof
+    unevenly), to quieter data (by (ŝ²/s0²)²).  The mean's σ is s/√n · :func:`honest_factor` (ν0 + ν) at
     POSTERIOR_LEVEL, and never
     less than the data's own Student-t bound t_q(ν)·ŝ/√n / 3 (q from DATA_GUARD_LEVEL), so that
     |error| > 3σ happens at most 0.5 % of the time under the model whatever the true per-pair σ
@@ -611,15 +615,17 @@ def honest_sigma(between_arcsec: np.ndarray, within_arcsec: np.ndarray | None, f
     p_aniso = None
     pooled = False
     mean_dof = dof.sum() / 2.0       # leverage moves within-pair dof between the axes
-    if mean_dof >= POOL_MIN_DOF and min(ss) > 0:
+    if mean_dof >= POOL_MIN_DOF - DOF_TOLERANCE and min(ss) > 0:
         ratio = (ss[0] / dof[0]) / (ss[1] / dof[1])
         cdf = float(fdtr(dof[0], dof[1], ratio))   # F(dof0, dof1) cdf
         p_aniso = 2.0 * min(cdf, 1.0 - cdf)
         pooled = p_aniso >= anisotropy_alpha
-    # the axes of a session the F-test finds anisotropic yield on their mean dof: leverage gives the
-    # quiet axis fewer (about 5.4 of 6 at 4 pairs), which held its σ at the prior's 0.25″ (σ/RMS
-    # 2.3 at 4–7 pairs with 0.12″/0.5″ image motion); pooled sessions keep each axis' own rule
-    yd = [None if pooled else max(float(dof[a]), mean_dof) for a in range(2)]
+    # each axis yields on the axes' mean dof: leverage shares the within-pair dof unevenly, so at 4
+    # pairs one axis holds fewer than 6 in practically every session (the quiet axis of an
+    # anisotropic night about 5.3, the smaller of alike axes 5.4–6.0), and an axis below
+    # YIELD_MIN_DOF kept its σ at the prior's 0.25″: σ/RMS 2.3 at 4–7 pairs with 0.12″/0.5″ image
+    # motion, and 1.66 at 4 pairs of a quiet 0.08″ night (bench_sigma_model --axis-fit; 1.32 now)
+    yd = [max(float(dof[a]), mean_dof) for a in range(2)]
     own = [_posterior_variance(float(s0_sq[a]), float(ss[a]), float(dof[a]), prior_dof, yd[a]) for a in range(2)]
     if pooled:
         s_sq, nu = _posterior_variance(float(s0_sq.mean()), float(ss.sum()), float(dof.sum()), prior_dof)
