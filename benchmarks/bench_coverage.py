@@ -56,10 +56,7 @@ PAIR_COUNTS = (1, 2, 3, 4, 8, 16)
 def run_session(scenario: str, seed: int, workdir: str) -> list[dict]:
     """Render one session, solve it and its pair subsets; return one record per subset."""
     os.environ.setdefault("DZC_DEFECTS_DIR", str(Path(workdir) / "defects"))
-    from dzc.errors import DzcError
-    from dzc.frames import read_session
     from dzc.simulate import SimConfig, simulate_session
-    from dzc.solve import solve_session
 
     rng = np.random.default_rng(seed)
     from astropy.time import Time
@@ -79,13 +76,14 @@ def run_session(scenario: str, seed: int, workdir: str) -> list[dict]:
     captured: list = []
     pending: dict = {}
     _honest = _solve.honest_sigma
-    _within = _solve.within_pair_residuals
+    _within = _solve.within_pair_arcsec
 
-    def capture_within(M, p_px, tilt_half_sum_rad=None, **kw):   # the axis pixels' inputs (rad, px)
-        pending["within_inputs"] = {
+    def capture_within(M, p_px, tilt_half_sum_rad, between, formal, prior_pair_sigma_arcsec=None):
+        pending["within_inputs"] = {      # the axis pixels' inputs (rad per px, px, rad)
             "M": np.asarray(M, float).tolist(), "p_px": np.asarray(p_px, float).tolist(),
-            "tilt_half_sum_rad": None if tilt_half_sum_rad is None else np.asarray(tilt_half_sum_rad, float).tolist()}
-        return _within(M, p_px, tilt_half_sum_rad, **kw)
+            "tilt_half_sum_rad": None if tilt_half_sum_rad is None else np.asarray(tilt_half_sum_rad, float).tolist(),
+            "prior_pair_sigma_arcsec": prior_pair_sigma_arcsec}
+        return _within(M, p_px, tilt_half_sum_rad, between, formal, prior_pair_sigma_arcsec)
 
     def capture(between, within, formal, **kw):    # the σ model's inputs, for --json (offline studies)
         captured.append({"between": np.asarray(between).tolist(),
@@ -97,7 +95,20 @@ def run_session(scenario: str, seed: int, workdir: str) -> list[dict]:
         return _honest(between, within, formal, **kw)
 
     _solve.honest_sigma = capture
-    _solve.within_pair_residuals = capture_within
+    _solve.within_pair_arcsec = capture_within
+    try:
+        return _solve_subsets(scenario, seed, out, lat_t, lon_t, captured)
+    finally:        # (the pool's worker solves the next session with fresh wrappers)
+        _solve.honest_sigma = _honest
+        _solve.within_pair_arcsec = _within
+
+
+def _solve_subsets(scenario, seed, out, lat_t, lon_t, captured) -> list[dict]:
+    """Solve a rendered session whole, then its disjoint pair subsets; one record per subset."""
+    from dzc.errors import DzcError
+    from dzc.frames import read_session
+    from dzc.solve import solve_session
+
     cache: dict = {}
     try:
         full = solve_session(out, cache=cache, workers=1)
@@ -196,8 +207,7 @@ def recompute(args) -> int:
     of the same pairs under today's weights (dzc.zenith.pair_variance_scale) and its error follow.
     The pairs the outlier test kept are the run's; the result is otherwise what the current dzc
     would have reported for the same frames."""
-    from dzc.zenith import honest_sigma, pair_variance_scale, within_pair_residuals, within_weight_damping
-    from dzc.geometry import ARCSEC_PER_RAD
+    from dzc.zenith import honest_sigma, pair_variance_scale, within_pair_arcsec
 
     recs = [r for f in args.recompute for r in json.loads(Path(f).read_text())]   # several runs: one table
     n_redone = 0
@@ -212,10 +222,9 @@ def recompute(args) -> int:
         within, within_dof = si["within"], si.get("within_dof")
         wi = si.get("within_inputs")
         if wi is not None:     # the axis pixels' residuals redone by today's dzc.zenith.within_pair_residuals
-            w_en, dof_en = within_pair_residuals(np.asarray(wi["M"]), np.asarray(wi["p_px"]), wi["tilt_half_sum_rad"]
-                                                 and np.asarray(wi["tilt_half_sum_rad"]), return_dof=True,
-                                                 other_ss_rad2=within_weight_damping(e - err, F))
-            within, within_dof = w_en[:, ::-1] * ARCSEC_PER_RAD, dof_en[::-1]
+            tilt = None if wi["tilt_half_sum_rad"] is None else np.asarray(wi["tilt_half_sum_rad"])
+            within, within_dof = within_pair_arcsec(np.asarray(wi["M"]), np.asarray(wi["p_px"]), tilt, e - err, F,
+                                                    wi.get("prior_pair_sigma_arcsec"))
         u = honest_sigma(e - err, None if within is None else np.asarray(within),
                          F, within_dof=within_dof,
                          systematic_arcsec=tuple(si.get("systematic", (0.0, 0.0))))

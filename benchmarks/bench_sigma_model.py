@@ -26,8 +26,8 @@ With fewer trials a cell's beyond-3σ rate is a noisy figure (±0.15 % at 2,000 
 ``--axis-fit``: the within-pair counterparts are not drawn as independent residuals with n − 1
 dof each but made as dzc makes them: each pair's axis pixel is drawn with the frames' noise on
 the sky through a DZC's geometry (pair k's sensor turned by 45°·k, mirrored, 12.4″/px) and
-``dzc.zenith.within_pair_residuals`` fits the common pixel, with the axis weights damped by
-``within_weight_damping`` and the dof shared by leverage, exactly as ``dzc.solve`` calls it.
+``dzc.zenith.within_pair_arcsec`` fits the common pixel, with the axis weights damped by the
+pairs' scatter and the prior and the dof shared by leverage, the call ``dzc.solve`` makes.
 That fit is where an anisotropic night's noisy axis leaks into the quiet one (through the
 common pixel), which the plain draw leaves out.  About 25 times slower (2.5 ms a trial):
 
@@ -87,15 +87,13 @@ def fitted_within(rng, sp_en: np.ndarray, F: np.ndarray, between: np.ndarray):
     ``dzc.solve`` makes them: axis pixels with the frames' noise (east, north σ ``sp_en`` with the
     plate solutions' own error ``F``), the common pixel fitted by within_pair_residuals."""
     from dzc.geometry import ARCSEC_PER_RAD
-    from dzc.zenith import within_pair_residuals, within_weight_damping
+    from dzc.zenith import within_pair_arcsec
 
     n = F.shape[0]
     M = pair_jacobians(n)
     eps = rng.normal(0, 1, (n, 2)) * np.sqrt(sp_en ** 2 + F[:, ::-1] ** 2) / ARCSEC_PER_RAD
     P = [np.linalg.solve(m, e) + 512.0 for m, e in zip(M, eps)]
-    r, dof = within_pair_residuals(M, P, None, return_dof=True,
-                                   other_ss_rad2=within_weight_damping(between, F))
-    return r[:, ::-1] * ARCSEC_PER_RAD, dof[::-1]
+    return within_pair_arcsec(M, P, None, between, F)
 
 
 def run_cell(args) -> tuple[str, int, np.ndarray, np.ndarray]:

@@ -158,17 +158,17 @@ def test_quiet_axis_of_an_anisotropic_session_is_not_held_by_the_prior():
 
 def test_dof_thresholds_are_met_within_rounding():
     """4 pairs' leverage dof sum to 2n − 2 = 6 only up to rounding (6 − 1.8e-15 in 14 % of the
-    rendered 4-pair sessions): such a session is pooled and yields exactly as one with 6."""
-    rng = np.random.default_rng(5)
-    B = rng.normal(0, 0.1, (4, 2))
-    B -= B.mean(axis=0)
-    W = rng.normal(0, 0.1, (4, 2))
+    rendered 4-pair sessions): such a session is pooled, and an anisotropic one yields, exactly
+    as one with 6."""
+    s = np.array([1.0, -1.0, 1.0, -1.0])
     F = np.full((4, 2), 0.005)
-    exact = honest_sigma(B, W, F, within_dof=(3.0, 3.0))
-    rounded = honest_sigma(B, W, F, within_dof=(3.0, 3.0 - 1.8e-15))
-    assert exact.pooled == rounded.pooled
-    assert rounded.sigma_lat_arcsec == pytest.approx(exact.sigma_lat_arcsec, rel=1e-9)
-    assert rounded.sigma_lon_arcsec == pytest.approx(exact.sigma_lon_arcsec, rel=1e-9)
+    for B, W, pooled in [(np.c_[0.1 * s, 0.1 * s[::-1]], np.c_[0.1 * s[[0, 0, 1, 1]], 0.1 * s[[0, 1, 1, 0]]], True),
+                         (np.c_[0.1 * s, 0.5 * s[::-1]], np.c_[0.1 * s[[0, 0, 1, 1]], 0.5 * s[[0, 1, 1, 0]]], False)]:
+        exact = honest_sigma(B, W, F, within_dof=(3.0, 3.0))
+        rounded = honest_sigma(B, W, F, within_dof=(3.0 - 1.8e-15, 3.0))     # (the quiet axis)
+        assert exact.pooled is pooled and rounded.pooled is pooled and rounded.anisotropy_p is not None
+        assert rounded.sigma_lat_arcsec == pytest.approx(exact.sigma_lat_arcsec, rel=1e-9)
+        assert rounded.sigma_lon_arcsec == pytest.approx(exact.sigma_lon_arcsec, rel=1e-9)
 
 
 def test_quiet_night_at_four_pairs_is_not_held_by_the_prior():
@@ -176,10 +176,10 @@ def test_quiet_night_at_four_pairs_is_not_held_by_the_prior():
     within-pair residuals made as dzc.solve makes them: the axis pixels of pairs turned by 45°
     steps, the common pixel fitted with damped weights, the dof shared by leverage.  Leverage puts
     one axis below 6 dof in practically every session (5.7–6.0); when that axis yielded only on its
-    own dof, the prior held it and σ was 1.66 × the RMS error (bench_sigma_model.py --axis-fit);
-    now 1.32."""
+    own dof, the prior held it: σ/RMS 1.69 on this test's draws (1.66 in bench_sigma_model.py
+    --axis-fit), 1.35 now (1.32)."""
     from dzc.geometry import ARCSEC_PER_RAD
-    from dzc.zenith import within_pair_residuals, within_weight_damping
+    from dzc.zenith import within_pair_arcsec
 
     rng = np.random.default_rng(11)
     n, sp = 4, 0.08
@@ -194,8 +194,8 @@ def test_quiet_night_at_four_pairs_is_not_held_by_the_prior():
         m = e.mean(axis=0)
         eps = rng.normal(0, math.hypot(sp, 0.017), (n, 2)) / ARCSEC_PER_RAD
         P = [np.linalg.solve(mk, x) + 512.0 for mk, x in zip(M, eps)]
-        r, dof = within_pair_residuals(M, P, None, return_dof=True, other_ss_rad2=within_weight_damping(e - m, F))
-        u = honest_sigma(e - m, r[:, ::-1] * ARCSEC_PER_RAD, F, within_dof=dof[::-1])
+        w, dof = within_pair_arcsec(M, P, None, e - m, F)
+        u = honest_sigma(e - m, w, F, within_dof=dof)
         err.append(m)
         sig.append((u.sigma_lat_arcsec, u.sigma_lon_arcsec))
     err, sig = np.array(err), np.array(sig)

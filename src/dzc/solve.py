@@ -33,7 +33,7 @@ from .geometry import ARCSEC_PER_RAD, east_arc_arcsec, gnomonic, lonlat_deg, pix
 from .zenith import (
     axis_covariance, axis_point, check_tilt_readings, deflection_arcsec, honest_sigma, joint_adjustment,
     pair_tilt_half_sum, pair_tilt_vector, pair_variance_scale, plumb_line, session_mean, sky_axes, tilt_gain,
-    within_pair_residuals, within_weight_damping,
+    within_pair_arcsec,
 )
 
 log = logging.getLogger("dzc.solve")
@@ -1438,10 +1438,7 @@ def _uncertainty(pairs: list[PairSolution], mean, settings: SolveSettings, syste
         V = V * used_t[:, None]
         # the axis weights of the common pixel damped by data independent of its residuals: the
         # pairs' scatter between them and the prior
-        damping = within_weight_damping(between, formal, settings.prior_pair_sigma_arcsec)
-        w_en, dof_en = within_pair_residuals(M, P, list(V), return_dof=True, other_ss_rad2=damping)
-        within = w_en[:, ::-1] * ARCSEC_PER_RAD       # (north, east)
-        within_dof = dof_en[::-1]
+        within, within_dof = within_pair_arcsec(M, P, list(V), between, formal, settings.prior_pair_sigma_arcsec)
     return honest_sigma(between, within, formal, within_dof=within_dof,
                         prior_pair_sigma_arcsec=settings.prior_pair_sigma_arcsec,
                         systematic_arcsec=(systematic_arcsec, systematic_arcsec))

@@ -211,6 +211,19 @@ def within_weight_damping(between_arcsec: np.ndarray, formal_arcsec: np.ndarray,
     return ss[::-1] / ARCSEC_PER_RAD ** 2, B.shape[0] - 1 + WITHIN_WEIGHT_PRIOR_DOF
 
 
+def within_pair_arcsec(M: Sequence[np.ndarray], p_px: Sequence[np.ndarray],
+                       tilt_half_sum_rad: Sequence[np.ndarray] | None, between_arcsec: np.ndarray,
+                       formal_arcsec: np.ndarray, prior_pair_sigma_arcsec: float | None = None,
+                       ) -> tuple[np.ndarray, np.ndarray]:
+    """The pairs' axis-pixel residuals as :func:`honest_sigma` takes them: :func:`within_pair_residuals`
+    with its axis weights damped by :func:`within_weight_damping` (the pairs' scatter
+    ``between_arcsec`` (n, 2) and the prior), as (n, 2) (latitude, longitude) arcsec, and their
+    leverage dof (latitude, longitude)."""
+    damping = within_weight_damping(between_arcsec, formal_arcsec, prior_pair_sigma_arcsec)
+    r_en, dof_en = within_pair_residuals(M, p_px, tilt_half_sum_rad, return_dof=True, other_ss_rad2=damping)
+    return r_en[:, ::-1] * ARCSEC_PER_RAD, dof_en[::-1]
+
+
 def _finite_formal(formal_arcsec) -> np.ndarray:
     """The pairs' formal σ (n, 2) with a non-finite value replaced by its axis' largest finite one."""
     F = np.atleast_2d(np.asarray(formal_arcsec, float)).copy()
@@ -541,7 +554,8 @@ def _posterior_variance(s0_sq: float, ss: float, dof: float, prior_dof: float,
     their own (then the classical Student-t interval holds without it), by (ŝ²/s0²)² when it is
     smaller: a quiet axis is not held up by the prior (its share ν0·s0² of the sum of squares
     shrinks with ŝ², not only its dof).  ``yield_dof``: the dof that decide the latter (default
-    ``dof``; :func:`honest_sigma` gives the axes' mean to an axis of an anisotropic session)."""
+    ``dof``; :func:`honest_sigma` gives the larger of the axis' own and the axes' mean dof,
+    pooled or not).  Thresholds are met within DOF_TOLERANCE."""
     r = 1.0
     if dof > 0 and ss > 0:
         v = ss / dof
