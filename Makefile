@@ -26,7 +26,8 @@ bench: $(STAMP)
 
 # Every benchmark with its full arguments (the README's command lines) and --check: compares its
 # figures with the README's (each script's CLAIMS).  Runs them all, then lists those that missed a
-# figure and exits 1 (about 2 hours on 2 cores, 45 min of it the coverage benchmark; not in CI; `make check-claims CLAIMS_FLAGS=--no-timing`
+# figure and exits 1 (about 2 h 10 min on 2 cores, 45 min of it the coverage benchmark, 6 min the σ model
+# with fitted axis pixels; not in CI; `make check-claims CLAIMS_FLAGS=--no-timing`
 # leaves out the speed figures).  `make test` runs a fast subset (tests/test_claims.py).
 CLAIMS_FLAGS ?=
 check-claims: $(STAMP)
@@ -34,7 +35,8 @@ check-claims: $(STAMP)
 	    "bench_simulate.py" "bench_extract.py" "bench_blind.py" "bench_batch.py" "bench_solve.py" \
 	    "bench_clouds.py --seeds 4" "bench_clouds.py --preset kaf16803 --seeds 2" \
 	    "bench_clouds.py --cover 0.85 --seeds 3" "bench_accuracy.py" "bench_defects.py" \
-	    "bench_sigma_model.py" "bench_coverage.py --sessions 80 --seed 9000"; do \
+	    "bench_sigma_model.py" "bench_sigma_model.py --axis-fit --trials 4000" \
+	    "bench_coverage.py --sessions 80 --seed 9000"; do \
 	  echo "== $$b --check $(CLAIMS_FLAGS)"; \
 	  $(PY) benchmarks/$$b --check $(CLAIMS_FLAGS) || failed="$$failed\n  $$b"; \
 	done; \
