@@ -123,7 +123,7 @@ def run_cell(args) -> tuple[str, int, np.ndarray, np.ndarray]:
             w, wdof = fitted_within(rng, sp[::-1], F, e - m)
             u = honest_sigma(e - m, w, F, within_dof=wdof)
         else:
-            u = honest_sigma(e - m, w if n > 1 and not axis_fit else None, F)
+            u = honest_sigma(e - m, w if n > 1 else None, F)
         sig[t] = (u.sigma_lat_arcsec, u.sigma_lon_arcsec)
     beyond3 = np.mean(np.abs(err / sig) > 3, axis=0)
     ratio = sig.mean(axis=0) / np.sqrt(np.mean(err ** 2, axis=0))

@@ -49,6 +49,14 @@ class Pool:
             _local.pool = before
 
 
+def copy(role: str, arr, dtype) -> np.ndarray:
+    """``arr`` converted to ``dtype`` (unsafe casting, as ``arr.astype(dtype)``) in :func:`empty`'s
+    array for ``role``."""
+    out = empty(role, np.shape(arr), dtype)
+    np.copyto(out, arr, casting="unsafe")
+    return out
+
+
 def empty(role: str, shape, dtype) -> np.ndarray:
     """An uninitialised array: the calling thread's buffer for ``role`` inside :meth:`Pool.active`
     (overwritten by the next call for that role in this thread), else a new one."""

@@ -142,8 +142,7 @@ class DefectMap:
         if arr.shape != tuple(self.shape):
             raise DzcError(f"frame shape {arr.shape[1]} x {arr.shape[0]} differs from the defect map's "
                            f"{self.shape[1]} x {self.shape[0]}", path)
-        out = _scratch.empty("defects-applied", arr.shape, np.float32)
-        np.copyto(out, arr, casting="unsafe")
+        out = _scratch.copy("defects-applied", arr, np.float32)
         if self.columns.size:
             out[:, self.columns] -= self.column_offset_adu.astype(np.float32)[None, :]
         if self.rows.size:

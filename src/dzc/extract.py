@@ -1182,8 +1182,8 @@ def _level_lines(arr, det_arr, g: BackgroundCells, lines):
     if not todo:
         return arr, det_arr, False
     same = det_arr is arr
-    arr = _float32_copy("levelled", arr)
-    det_arr = arr if same else _float32_copy("levelled-detection", det_arr)
+    arr = _scratch.copy("levelled", arr, np.float32)     # (reused work arrays in a solve's frame workers)
+    det_arr = arr if same else _scratch.copy("levelled-detection", det_arr, np.float32)
     for yy, xx, off in todo:
         arr[yy, xx] -= np.float32(off)
         if not same:
@@ -1381,16 +1381,9 @@ def _detect_stars(arr, g: BackgroundCells, gain: float, threshold_sigma: float, 
     return _Detection(arr, det_arr, cand, r, sigma, sat, lines)
 
 
-def _float32_copy(role: str, arr) -> np.ndarray:
-    """A float32 copy of ``arr`` (a reused work array in a solve's frame workers: :mod:`dzc._scratch`)."""
-    out = _scratch.empty(role, arr.shape, np.float32)
-    np.copyto(out, arr, casting="unsafe")
-    return out
-
-
 def _mask_lines(arr, lines) -> np.ndarray:
     """A float32 copy of the frame with the bands of the lines NaN."""
-    arr = _float32_copy("lines-masked", arr)
+    arr = _scratch.copy("lines-masked", arr, np.float32)
     for ln in lines:
         arr[_line_mask_rows(ln, arr.shape)] = np.nan
     return arr

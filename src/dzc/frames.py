@@ -727,8 +727,7 @@ def _pixels(hdul, info: FrameInfo | None, path, size: int | None) -> np.ndarray:
         return out
     if raw.dtype.kind == "u" and bzero == 0.0 and bscale == 1.0:
         return np.array(raw, dtype=raw.dtype.newbyteorder("="), order="C")
-    out = _scratch.empty("pixels", raw.shape, np.float32)
-    np.copyto(out, raw, casting="unsafe")
+    out = _scratch.copy("pixels", raw, np.float32)
     if bscale != 1.0:
         out *= np.float32(bscale)
     if bzero != 0.0:
