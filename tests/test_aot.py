@@ -17,7 +17,8 @@ from dzc import _aot
 CURRENT = _aot.enabled() and _aot.loaded()[0] is not None
 needs_module = pytest.mark.skipif(not CURRENT, reason="no current ahead-of-time module (python -m dzc.warmup builds it)")
 
-#: extraction, defect candidates and identification of the warm-up's synthetic frames, printed as
+#: extraction, defect candidates and identification of the warm-up's synthetic frames, and plate
+#: fits of the three models, printed as
 #: a digest of every output array (run once with the compiled module, once with DZC_AOT=0)
 _DIGEST = textwrap.dedent("""
     import hashlib, json, sys
@@ -34,6 +35,16 @@ _DIGEST = textwrap.dedent("""
         h[name] = hashlib.sha256(np.ascontiguousarray(s).tobytes()).hexdigest()
     h["outliers"] = hashlib.sha256(b"".join(np.ascontiguousarray(getattr(o, k)).tobytes() for o in outs
                                             for k in ("index", "excess_adu", "column_offset_adu", "row_offset_adu"))).hexdigest()
+    from dzc.geometry import gnomonic_inverse, unit_from_lonlat_deg
+    from dzc.plate import fit_plate
+    rng = np.random.default_rng(5)
+    xy = rng.uniform(0.0, 256.0, (80, 2))
+    d = xy - 127.5
+    z = d * 5e-5 * (1.0 + 1e-6 * np.sum(d * d, axis=1))[:, None] + rng.normal(0.0, 1e-6, d.shape)
+    dirs = gnomonic_inverse(z, unit_from_lonlat_deg(10.0, 50.0))
+    for model in ("similarity", "affine", "affine+radial"):
+        p = fit_plate(xy, dirs, weights=rng.uniform(0.5, 2.0, 80), model=model, shape=(256, 256))
+        h[model] = hashlib.sha256(p.params.tobytes() + p.param_cov.tobytes()).hexdigest()
     print(json.dumps({"digest": h, "numba": "numba" in sys.modules}))
 """)
 

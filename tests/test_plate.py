@@ -254,3 +254,59 @@ def test_summary_says_whether_a_camera_model_was_used_and_standard_dxy():
         e[k] = 1e-3
         num = (sol.pixel_to_standard(pts + e) - sol.pixel_to_standard(pts - e)) / 2e-3
         assert np.allclose(num, jac[:, :, k], rtol=1e-7, atol=0)
+
+
+@pytest.mark.parametrize("model", ["similarity", "affine", "affine+radial"])
+def test_the_compiled_fit_step_agrees_with_scipy_least_squares(model):
+    """dzc.plate._fit_once (the compiled kernel of dzc._plate_kernels) against scipy's
+    least_squares on the same weighted residuals: noisy stars with unequal weights, a start
+    away from the solution; the parameters to 1e-5 of their σ (Gauss–Newton stops when a step
+    moves no model position by 1e-13 rad, ~1e-6 of a position's σ here), the model positions
+    to 1e-7", (JᵀWJ)⁻¹ to 1e-7."""
+    from scipy.optimize import least_squares
+
+    from dzc.plate import _fit_once, _initial_params, _model_eval
+
+    rng = np.random.default_rng(7)
+    n = 300
+    d = rng.uniform(-1500, 1500, (n, 2))
+    th = 0.7
+    A = S * _rot(th)
+    p_true = {"similarity": np.array([A[0, 0], A[1, 0], 1e-4, -2e-4]),
+              "affine": np.array([*(A * [[1.001, 1.0], [1.0, 0.999]]).ravel(), 1e-4, -2e-4]),
+              "affine+radial": np.array([*A.ravel(), 1e-4, -2e-4, 3e-8])}[model]
+    zeta, _ = _model_eval(model, p_true, d, 1)
+    sig = rng.uniform(0.2, 1.0, n) / ARCSEC_PER_RAD
+    zeta = zeta + rng.normal(0.0, 1.0, (n, 2)) * sig[:, None]
+    w = 1.0 / sig ** 2
+    p0, flip = _initial_params(model, d, zeta, w)
+    if model == "affine+radial":
+        p0[6] = -2e-8   # (the linear start has k1 = 0: start on the other side)
+    params, cov = _fit_once(model, d, zeta, w, p0, flip)
+
+    def resid(p):
+        f, _ = _model_eval(model, p, d, flip)
+        return ((f - zeta) * np.sqrt(w)[:, None]).ravel()
+
+    def jac(p):
+        _, J = _model_eval(model, p, d, flip)
+        return (J * np.sqrt(w)[:, None, None]).reshape(2 * n, -1)
+
+    ref = least_squares(resid, p0, jac=jac, method="lm", xtol=1e-15, ftol=1e-15, gtol=1e-15, x_scale="jac")
+    J = jac(ref.x)
+    cov_ref = np.linalg.inv(J.T @ J)
+    err = np.sqrt(np.diag(cov_ref))
+    assert np.max(np.abs(params - ref.x) / err) < 1e-5
+    f, _ = _model_eval(model, params, d, flip)
+    f_ref, _ = _model_eval(model, ref.x, d, flip)
+    assert np.max(np.abs(f - f_ref)) * ARCSEC_PER_RAD < 1e-7
+    assert np.max(np.abs(cov - cov_ref) / np.outer(err, err)) < 1e-7
+
+
+def test_the_compiled_fit_step_refuses_a_singular_system():
+    from dzc.plate import _fit_once
+
+    d = np.c_[np.linspace(-100, 100, 20), np.zeros(20)]     # all stars on one row: y unconstrained
+    zeta = d * S
+    with pytest.raises(SolveError, match="singular"):
+        _fit_once("affine", d, zeta, np.ones(20), np.zeros(6), 1)

@@ -1,4 +1,4 @@
-"""Ahead-of-time compiled kernels: the numba loops of extraction and identification as a plain
+"""Ahead-of-time compiled kernels: the numba loops of extraction, identification and the plate fit as a plain
 extension module, so that a ``dzc`` process need not import numba and load ~70 cached kernels
 (~1.5 s of every ``dzc solve``; README, "The whole solution").
 
@@ -27,7 +27,7 @@ import numpy as np
 
 _HERE = Path(__file__).parent
 #: the sources the compiled module is made of (their hash is the stamp)
-SOURCES = ("_extract_kernels.py", "_extract_consts.py", "_identify_kernels.py")
+SOURCES = ("_extract_kernels.py", "_extract_consts.py", "_identify_kernels.py", "_plate_kernels.py")
 MODULE = "_kernels_aot"
 MANIFEST = _HERE / f"{MODULE}.json"
 _SCALARS = {bool: "bool", int: "int64", float: "float64"}
@@ -62,11 +62,20 @@ def loaded():
     return _state["mod"], _state["exports"]
 
 
+#: arg_spec of arrays by (dtype, ndim, C-contiguous, writeable): formatting the dtype's name was
+#: ~8 µs of every argument, ~0.7 ms of Python holding the GIL per frame's kernel calls
+_ARRAY_SPECS: dict = {}
+
+
 def arg_spec(x) -> str:
     """The type of argument ``x`` as the manifest spells an exported signature's argument."""
     if isinstance(x, np.ndarray):
-        layout = "C" if x.flags.c_contiguous else "A"
-        return f"array:{x.dtype}:{x.ndim}:{layout}:{'rw' if x.flags.writeable else 'ro'}"
+        flags = x.flags
+        key = (x.dtype, x.ndim, flags.c_contiguous, flags.writeable)
+        spec = _ARRAY_SPECS.get(key)
+        if spec is None:
+            spec = _ARRAY_SPECS[key] = f"array:{x.dtype}:{x.ndim}:{'C' if key[2] else 'A'}:{'rw' if key[3] else 'ro'}"
+        return spec
     if isinstance(x, np.generic):
         return "bool" if x.dtype == np.bool_ else str(x.dtype)
     return _SCALARS.get(type(x), type(x).__name__)

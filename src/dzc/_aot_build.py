@@ -27,7 +27,7 @@ def _spec(t) -> str:
 def build(verbose: bool = True) -> int:
     """Build the module; returns the number of exported signatures (0: nothing to build)."""
     t0 = time.perf_counter()
-    from . import _aot, _extract_kernels, _identify_kernels
+    from . import _aot, _extract_kernels, _identify_kernels, _plate_kernels
     from ._kernels import NAMES
 
     with warnings.catch_warnings():
@@ -50,7 +50,8 @@ def build(verbose: bool = True) -> int:
         cc = CC(_aot.MODULE)
         cc.output_dir = tmp
         cc.verbose = False
-        for mod, names in ((_extract_kernels, NAMES), (_identify_kernels, ("_match_ref_triangles",))):
+        for mod, names in ((_extract_kernels, NAMES), (_identify_kernels, ("_match_ref_triangles",)),
+                           (_plate_kernels, ("fit_once",))):
             for name in names:
                 d = getattr(mod, name)
                 options[d.py_func] = dict(d.targetoptions)

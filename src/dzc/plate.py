@@ -196,47 +196,36 @@ def _model_dxy(model: str, params: np.ndarray, d: np.ndarray, flip: int) -> np.n
     return A[None] @ G
 
 
-def _solve_normal(J2: np.ndarray, r2: np.ndarray, w2: np.ndarray, *, check_condition: bool = True) -> tuple[np.ndarray, np.ndarray]:
-    """Weighted linear least squares step: minimise Σ w (J δ − r)²; returns δ and (JᵀWJ)⁻¹.
+_SINGULAR = "plate fit is singular: the stars do not constrain the model (too few or collinear)"
+_MODEL_CODE = {"similarity": 0, "affine": 1, "affine+radial": 2}   # (dzc._plate_kernels)
+_kernel: dict = {}
 
-    ``check_condition`` also refuses an ill-conditioned (near-singular) system; the Gauss–Newton
-    steps skip that SVD, the final covariance (which every fit computes) does it."""
-    sw = np.sqrt(w2)
-    A = J2 * sw[:, None]
-    colscale = np.sqrt(np.sum(A * A, axis=0))
-    colscale[colscale == 0] = 1.0
-    As = A / colscale
-    N = As.T @ As
-    try:
-        Ninv = np.linalg.inv(N)
-    except np.linalg.LinAlgError:
-        raise SolveError("plate fit is singular: the stars do not constrain the model (too few or collinear)") from None
-    if not np.all(np.isfinite(Ninv)) or (check_condition and np.linalg.cond(N) > 1e14):
-        raise SolveError("plate fit is singular: the stars do not constrain the model (too few or collinear)")
-    delta = (Ninv @ (As.T @ (r2 * sw))) / colscale
-    cov = Ninv / np.outer(colscale, colscale)
-    return delta, cov
+
+def _fit_kernel():
+    """:func:`dzc._plate_kernels.fit_once`: compiled ahead of time when built, else numba's JIT
+    (resolved on the first fit, so that importing this module loads neither)."""
+    if not _kernel:
+        from ._aot import kernels
+
+        _kernel.update(kernels("dzc._plate_kernels", ("fit_once",)))
+    return _kernel["fit_once"]
 
 
 def _fit_once(model, d, zeta, w, params0, flip, max_iter=30):
     """Weighted least-squares fit of ``model``; returns (params, (JᵀWJ)⁻¹).
 
     The similarity and affine models are linear in their parameters (one step from any start);
-    the radial model is solved by Gauss–Newton from ``params0``.
+    the radial model is solved by Gauss–Newton from ``params0``, until a step moves no star's
+    model position by more than 1e-13 rad (0.02 µas).  The steps are the compiled
+    :func:`dzc._plate_kernels.fit_once` (column-scaled normal equations); a singular or
+    ill-conditioned (condition number > 1e14) normal matrix raises :class:`SolveError`.
     """
-    params = params0.copy()
-    w2 = np.repeat(w, 2)
-    for _ in range(max_iter if model == "affine+radial" else 1):
-        f, J = _model_eval(model, params, d, flip)
-        J2 = J.reshape(-1, len(params))
-        delta, cov = _solve_normal(J2, (zeta - f).reshape(-1), w2, check_condition=False)
-        params = params + delta
-        # converged when the step moves no star's model position by more than 1e-13 rad (0.02 µas)
-        if model == "affine+radial" and np.max(np.abs(J2 @ delta)) < 1e-13:
-            break
-    _, J = _model_eval(model, params, d, flip)
-    J2 = J.reshape(-1, len(params))
-    _, cov = _solve_normal(J2, np.zeros(J2.shape[0]), w2)
+    f64 = np.float64
+    params, cov, N, status = _fit_kernel()(
+        _MODEL_CODE[model], np.ascontiguousarray(d, f64), np.ascontiguousarray(zeta, f64),
+        np.ascontiguousarray(w, f64), np.ascontiguousarray(params0, f64), int(flip), int(max_iter))
+    if status != 0 or not np.all(np.isfinite(cov)) or np.linalg.cond(N) > 1e14:
+        raise SolveError(_SINGULAR)
     return params, cov
 
 

@@ -2,7 +2,7 @@
 
     python -m dzc.warmup        # `make venv` runs it after installing
 
-The hot loops of extraction and identification are numba functions compiled on first use and
+The hot loops of extraction, identification and the plate fit are numba functions compiled on first use and
 cached next to the package's sources (``dzc/__pycache__``, or ``$NUMBA_CACHE_DIR``).  Compiling
 them costs one to two minutes of CPU, which a fresh installation would otherwise spend inside its
 first ``dzc solve`` (README, "The whole solution").  This module runs each kernel on small synthetic frames (16-bit and float, with stars, a saturated
@@ -45,6 +45,7 @@ def compile_kernels(verbose: bool = False, size: int = 256) -> float:
     from .extract import background_cells, extract
     from .geometry import gnomonic_inverse, unit_from_lonlat_deg
     from .identify import identify
+    from .plate import fit_plate
 
     t0 = time.perf_counter()
     frames = _synthetic_frames(size=size)
@@ -66,6 +67,8 @@ def compile_kernels(verbose: bool = False, size: int = 256) -> float:
     refs = gnomonic_inverse((xy - centre) * scale, zen)
     identify(xy, stars["flux"], refs, -2.5 * np.log10(np.maximum(stars["flux"], 1.0)), center_dir=zen,
              scale_rad_per_px=scale, center_px=centre, max_offset_rad=0.01, shape=(size, size))
+    for model in ("similarity", "affine", "affine+radial"):   # the plate fit's kernel (one signature)
+        fit_plate(xy, refs, weights=np.ones(len(xy)), model=model, shape=(size, size))
     dt = time.perf_counter() - t0
     if verbose:
         print(f"dzc: numba kernels compiled or loaded from their cache in {dt:.1f} s")
