@@ -371,7 +371,8 @@ def fill_frame(target: dict, neighbors: list, size, center=None, *, method: str 
 class _Expected(NamedTuple):
     """The stars the neighbours predict on the target's sensor (through the paper's model)."""
 
-    xy: dict                  #: id → list of predicted positions (px), one per neighbour
+    ids: np.ndarray           #: the predicted stars' ids, in the order the neighbours first show them
+    xy: np.ndarray            #: (N, 2) their predicted positions (px), the mean over the neighbours that show them
     n_fitted: int             #: neighbours whose trajectory could be fitted
     best_common: int          #: the most stars the target shares with one neighbour
 
@@ -379,7 +380,7 @@ class _Expected(NamedTuple):
 def _expected_stars(t_ids, t_xy, neighbors: list, size, center, min_common: int) -> _Expected:
     """Each neighbour's stars carried into the frame through the trajectory fitted on the
     common stars (at least ``min_common``); those that land on the sensor."""
-    expected: dict = {}
+    ids, xy = [], []
     n_fit = 0
     best_common = 0
     for k, nb in enumerate(neighbors):
@@ -392,9 +393,21 @@ def _expected_stars(t_ids, t_xy, neighbors: list, size, center, min_common: int)
         p = traj.predict(n_xy)
         keep = on_sensor(p, size)
         n_fit += 1
-        for i, q in zip(n_ids[keep], p[keep]):
-            expected.setdefault(_id_key(i), []).append(q)
-    return _Expected(expected, n_fit, best_common)
+        ids.append(n_ids[keep])
+        xy.append(p[keep])
+    if not ids:
+        return _Expected(np.zeros(0, t_ids.dtype), np.zeros((0, 2)), n_fit, best_common)
+    all_ids, all_xy = np.concatenate(ids), np.concatenate(xy)
+    # one row per star (in the order first shown), its positions summed in the neighbours' order
+    uniq, first, inv = np.unique(all_ids, return_index=True, return_inverse=True)
+    order = np.argsort(first, kind="stable")
+    rank = np.empty_like(order)
+    rank[order] = np.arange(order.size)
+    row = rank[inv.reshape(-1)]
+    total = np.zeros((uniq.size, 2))
+    np.add.at(total, row, all_xy)
+    count = np.bincount(row, minlength=uniq.size)
+    return _Expected(uniq[order], total / count[:, None], n_fit, best_common)
 
 
 def _clouded_over(t_ids, neighbors: list, nx: int, ny: int, best_common: int, min_common: int):
@@ -480,8 +493,7 @@ def needs_filling(target_ids, target_xy, neighbors: list, size, center=None, *,
     expected = _expected_stars(t_ids, t_xy, neighbors, size, center, min_common)
     if expected.n_fitted == 0:
         return _clouded_over(t_ids, neighbors, nx, ny, expected.best_common, min_common)
-    e_ids = np.array(list(expected.xy.keys()))
-    e_xy = np.array([np.mean(v, axis=0) for v in expected.xy.values()])
+    e_ids, e_xy = expected.ids, expected.xy
     seen = np.isin(e_ids, t_ids)
     n_exp = len(e_ids)
     n_seen = int(seen.sum())
