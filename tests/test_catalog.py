@@ -352,3 +352,23 @@ def test_concurrent_first_use_is_safe(tmp_path):
     files = sorted(p.name for p in tmp_path.iterdir())
     assert [f for f in files if f.endswith(".dzcat")] == [os.path.basename(paths.pop())]
     assert not [f for f in files if f.endswith(".tmp")]
+
+
+def test_describe_is_kept_in_the_cache_for_the_store_as_it_is(tmp_path, monkeypatch):
+    monkeypatch.setenv("DZC_CACHE_DIR", str(tmp_path / "cache"))
+    src = tmp_path / "export.csv"
+    _gaia_table().write(src, format="ascii.csv")
+    out = C.import_catalog(src, tmp_path / "g.dzcat")
+    first = C.Catalog.open(out).describe()
+    assert first["stars"] > 0 and list((tmp_path / "cache" / "catalog-info").glob("g.dzcat-*.json"))
+    calls = []
+    orig = C.Catalog._describe
+    monkeypatch.setattr(C.Catalog, "_describe", lambda self: calls.append(1) or orig(self))
+    assert C.Catalog.open(out).describe() == first and not calls      # read from the cache
+    # the store rewritten (another size and time): counted again
+    t = _gaia_table()
+    t.remove_rows([0, 1])
+    t.write(src, format="ascii.csv", overwrite=True)
+    C.import_catalog(src, out)
+    again = C.Catalog.open(out).describe()
+    assert calls and again["stars"] == first["stars"] - 2
