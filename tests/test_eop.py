@@ -97,3 +97,20 @@ def test_a_parsed_table_is_cached_and_a_bad_cache_is_parsed_again(tmp_path, monk
     monkeypatch.setattr(E, "_TABLES", {})
     third = EarthOrientation(iers.IERS_A_FILE).at(t)
     assert np.array_equal(first.yp_rad, third.yp_rad)
+
+
+def test_values_of_a_scalar_epoch_are_kept_and_equal_a_fresh_lookup():
+    eo = EarthOrientation()
+    t = Time("2021-03-04T05:06:07.5", scale="utc")
+    first = eo.at(t)
+    assert eo.at(Time(t.jd1, t.jd2, format="jd", scale="utc")) is first     # the same epoch: kept
+    fresh = EarthOrientation().at(t)
+    assert (first.dut1_s, first.xp_rad, first.yp_rad) == (fresh.dut1_s, fresh.xp_rad, fresh.yp_rad)
+    other = eo.at(t + 1 * u.s)
+    assert other is not first and other.dut1_s != first.dut1_s
+    arr = eo.at(Time([t.utc, (t + 1 * u.s).utc]))                       # arrays are looked up every time
+    assert np.array_equal(arr.dut1_s, [first.dut1_s, other.dut1_s])
+    late = eo.last_date + 40 * u.day
+    for _ in range(2):     # a refusal is not kept as an answer
+        with pytest.raises(EOPError, match="beyond"):
+            eo.at(late)

@@ -23,6 +23,8 @@ from .geometry import RAD_PER_ARCSEC
 __all__ = ["EOP", "EarthOrientation", "default_earth_orientation"]
 
 _TABLES: dict = {}
+#: :meth:`EarthOrientation.at` keeps the values of this many scalar epochs (then starts afresh)
+_MEMO_SIZE = 4096
 _LOCK = threading.Lock()
 
 
@@ -166,19 +168,35 @@ class EarthOrientation:
         pred = np.flatnonzero(flags == "P") if flags is not None else np.zeros(0, int)
         self.predicted_from = Time(mjd[pred[0]], format="mjd", scale="utc") if len(pred) else None
         self._iers = iers
+        self._memo: dict = {}    # (scale, jd1, jd2) of a scalar epoch → its EOP (at)
 
     def __repr__(self) -> str:
         return (f"<EarthOrientation {self.source}: {self.first_date.iso[:10]} .. {self.last_date.iso[:10]}"
                 f"{', extrapolation allowed' if self.allow_extrapolation else ''}>")
 
     def at(self, t_utc) -> EOP:
-        """UT1−UTC and polar motion at ``t_utc`` (astropy ``Time``, scalar or array)."""
+        """UT1−UTC and polar motion at ``t_utc`` (astropy ``Time``, scalar or array).
+
+        The values of a scalar epoch are kept (a solve asks for each frame's epoch two or three
+        times, and astropy's table interpolation costs ~3 ms of Python a call)."""
         from astropy.time import Time
 
+        t = t_utc if isinstance(t_utc, Time) else Time(t_utc, scale="utc")
+        key = (t.scale, float(t.jd1), float(t.jd2)) if np.ndim(t.jd1) == 0 else None
+        hit = self._memo.get(key) if key is not None else None
+        if hit is not None:
+            return hit
+        out = self._at(t)
+        if key is not None:
+            if len(self._memo) >= _MEMO_SIZE:
+                self._memo.clear()
+            self._memo[key] = out
+        return out
+
+    def _at(self, t) -> EOP:
         import erfa
 
         iers = self._iers
-        t = t_utc if isinstance(t_utc, Time) else Time(t_utc, scale="utc")
         with WARNINGS_LOCK, warnings.catch_warnings():
             warnings.simplefilter("ignore", erfa.ErfaWarning)  # "dubious year" past the leap-second table
             dut1, st1 = self.table.ut1_utc(t, return_status=True)
