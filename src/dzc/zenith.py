@@ -41,9 +41,15 @@ class AxisPoint:
     jac_j: np.ndarray = field(repr=False, default=None)
 
 
-def _jacobian(m: PixelMap, p: np.ndarray, center: np.ndarray, h: float = 0.5) -> np.ndarray:
-    pts = np.array([p + [h, 0], p - [h, 0], p + [0, h], p - [0, h]])
-    t = gnomonic(m(pts), center)[0]
+def _stencil(p: np.ndarray, h: float = 0.5) -> np.ndarray:
+    """The pixel p and its four neighbours ±h in x and y (the central differences of _jacobian)."""
+    return np.array([p, p + [h, 0], p - [h, 0], p + [0, h], p - [0, h]])
+
+
+def _jacobian(dirs: np.ndarray, center: np.ndarray, h: float = 0.5) -> np.ndarray:
+    """d(tangent coordinates about ``center``)/d(pixel) by central differences from a map's
+    directions at :func:`_stencil` (rows 1–4)."""
+    t = gnomonic(dirs[1:5], center)[0]
     return np.stack([(t[0] - t[1]) / (2 * h), (t[2] - t[3]) / (2 * h)], axis=-1)  # (2 coords, 2 px)
 
 
@@ -56,20 +62,24 @@ def axis_point(map_i: PixelMap, map_j: PixelMap, start_px: Sequence[float], *, t
     p = np.asarray(start_px, float).copy()
     it = 0
     for it in range(1, max_iter + 1):
-        di, dj = map_i(p[None])[0], map_j(p[None])[0]
+        pts = _stencil(p)     # (each map once per step: p and the Jacobian's neighbours)
+        ui, uj = map_i(pts), map_j(pts)
+        di, dj = ui[0], uj[0]
         center = unit(di + dj)
         r = gnomonic(np.stack([di, dj]), center)[0]
         f = r[0] - r[1]
-        J = _jacobian(map_i, p, center) - _jacobian(map_j, p, center)
+        J = _jacobian(ui, center) - _jacobian(uj, center)
         step = np.linalg.solve(J, -f)
         p += step
         if np.hypot(*step) < tol_px:
             break
-    di, dj = map_i(p[None])[0], map_j(p[None])[0]
+    pts = _stencil(p)
+    ui, uj = map_i(pts), map_j(pts)
+    di, dj = ui[0], uj[0]
     a = unit(di + dj)
     mism = float(np.linalg.norm(np.cross(di, dj))) * ARCSEC_PER_RAD
     return AxisPoint(pixel=p, direction=a, mismatch_arcsec=mism, iterations=it,
-                     jac_i=_jacobian(map_i, p, a), jac_j=_jacobian(map_j, p, a))
+                     jac_i=_jacobian(ui, a), jac_j=_jacobian(uj, a))
 
 
 def axis_covariance(ap: AxisPoint, cov_i: np.ndarray, cov_j: np.ndarray) -> np.ndarray:
