@@ -2,11 +2,11 @@
 :mod:`dzc.plate` takes it through :mod:`dzc._aot`, the ahead-of-time compiled module when it is
 built).
 
-One fit of ~150–800 stars is a few Gauss–Newton steps of a 4–7 parameter model; written with
-numpy arrays each step is ~30 small array operations, ~0.45 ms a fit of which nearly all is
-Python holding the GIL (a solve fits ~350 of them: in its two worker threads, which then wait for
-each other, and in the main thread's refraction iteration).  Here it is ~0.08 ms, without the GIL
-(issue 19).  The arithmetic is that of the numpy version it replaces — column-scaled normal
+One call fits ~150–800 stars with a few Gauss–Newton steps of a 4–7 parameter model; written
+with numpy arrays each step is ~30 small array operations, ~0.45 ms a call of which nearly all
+is Python holding the GIL (a solve makes ~350 calls: in its two worker threads, which then wait
+for each other, and in the main thread's refraction iteration).  Here it is ~0.08 ms, without
+the GIL (issue 19).  The arithmetic is that of the numpy version it replaces — column-scaled normal
 equations, the step's convergence test on the old Jacobian — and gives the same model positions
 to 1e-12" (``tests/test_plate.py``).
 

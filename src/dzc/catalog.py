@@ -13,8 +13,8 @@ of proper motion, uncertainties) and for the import formats.
 from __future__ import annotations
 
 import contextlib
-import hashlib
 import copy
+import hashlib
 import json
 import logging
 import os
