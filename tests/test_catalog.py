@@ -372,3 +372,8 @@ def test_describe_is_kept_in_the_cache_for_the_store_as_it_is(tmp_path, monkeypa
     C.import_catalog(src, out)
     again = C.Catalog.open(out).describe()
     assert calls and again["stars"] == first["stars"] - 2
+    # the same bytes touched (another modification time, the same size): counted again
+    calls.clear()
+    st = out.stat()
+    os.utime(out, ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))
+    assert C.Catalog.open(out).describe() == again and calls

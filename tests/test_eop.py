@@ -114,3 +114,8 @@ def test_values_of_a_scalar_epoch_are_kept_and_equal_a_fresh_lookup():
     for _ in range(2):     # a refusal is not kept as an answer
         with pytest.raises(EOPError, match="beyond"):
             eo.at(late)
+    eo.allow_extrapolation = True       # an extrapolated value is not kept for a table that refuses it
+    assert eo.at(late).extrapolated
+    eo.allow_extrapolation = False
+    with pytest.raises(EOPError, match="beyond"):
+        eo.at(late)

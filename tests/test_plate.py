@@ -310,3 +310,13 @@ def test_the_compiled_fit_step_refuses_a_singular_system():
     zeta = d * S
     with pytest.raises(SolveError, match="singular"):
         _fit_once("affine", d, zeta, np.ones(20), np.zeros(6), 1)
+    # nearly collinear (on the line y = x/2 but for 1e-6 px): invertible, but the condition
+    # number of the (column-scaled) normal matrix refuses it
+    d2 = d.copy()
+    d2[:, 1] = 0.5 * d2[:, 0]
+    d2[::2, 1] += 1e-6
+    with pytest.raises(SolveError, match="singular"):
+        _fit_once("affine", d2, d2 * S, np.ones(20), np.zeros(6), 1)
+    # and a shape the compiled kernel would read past is refused before it
+    with pytest.raises(SolveError, match="inconsistent shapes"):
+        _fit_once("affine+radial", d, zeta, np.ones(20), np.zeros(6), 1)

@@ -7,8 +7,9 @@ with numpy arrays each step is ~30 small array operations, ~0.45 ms a call of wh
 is Python holding the GIL (a solve makes ~350 calls: in its two worker threads, which then wait
 for each other, and in the main thread's refraction iteration).  Here it is ~0.08 ms, without
 the GIL (issue 19).  The arithmetic is that of the numpy version it replaces — column-scaled normal
-equations, the step's convergence test on the old Jacobian — and gives the same model positions
-to 1e-12" (``tests/test_plate.py``).
+equations, the step's convergence test on the Jacobian before the step — and gave the same
+model positions to 1.4e-12" in the 349 calls of a realistic 4096² session's solve;
+``tests/test_plate.py`` checks it against scipy's ``least_squares``.
 
 Models (``model`` code): 0 similarity (p, q, b_ξ, b_η), 1 affine (a11, a12, a21, a22, b_ξ, b_η),
 2 affine + radial (… , k1): ``(ξ, η) = A · d · (1 + k1 |d|²) + b`` for pixel offsets ``d`` from

@@ -210,8 +210,9 @@ class Catalog:
     Queries return copies (structured arrays of :data:`CATALOG_DTYPE`).
     """
 
-    def __init__(self, path: Path, header: dict, data: np.ndarray):
+    def __init__(self, path: Path, header: dict, data: np.ndarray, stat: os.stat_result | None = None):
         self.path = Path(path)
+        self._stat = stat      # the store file's as it was opened (the key of describe's cache)
         self.header = header
         self.name = header.get("name", self.path.stem)
         self._data = data
@@ -234,6 +235,7 @@ class Catalog:
     def _read(cls, path: Path) -> "Catalog":
         try:
             with open(path, "rb") as f:
+                st = os.fstat(f.fileno())
                 magic = f.read(len(MAGIC))
                 if magic != MAGIC:
                     raise CatalogError(
@@ -263,7 +265,7 @@ class Catalog:
                                f"{data_offset + count * CATALOG_DTYPE.itemsize})", path=path)
         data = (np.memmap(path, dtype=CATALOG_DTYPE, mode="r", offset=data_offset, shape=(count,))
                 if count else np.zeros(0, CATALOG_DTYPE))
-        return cls(path, header, data)
+        return cls(path, header, data, st)
 
     # -- basic protocol -----------------------------------------------------------------------
     def __len__(self) -> int:
@@ -295,9 +297,15 @@ class Catalog:
         return copy.deepcopy(self._described)
 
     def _describe_cache_file(self) -> Path | None:
+        """Where the summary is kept: a file named for the store and the hash of its path and of
+        the file as it was opened (size, modification and change times, inode), so that a store
+        rebuilt or replaced since, even with the same size and time, is counted again."""
+        st = self._stat
+        if st is None:
+            return None
         try:
-            st = self.path.stat()
-            key = f"{_DESCRIBE_SCHEMA}|{self.path.resolve()}|{st.st_size}|{st.st_mtime_ns}"
+            key = (f"{_DESCRIBE_SCHEMA}|{self.path.resolve()}|{st.st_size}|{st.st_mtime_ns}|{st.st_ctime_ns}|"
+                   f"{st.st_ino}")
         except OSError:
             return None
         return cache_dir() / "catalog-info" / f"{self.path.name}-{hashlib.sha1(key.encode()).hexdigest()[:16]}.json"

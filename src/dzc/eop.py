@@ -168,7 +168,7 @@ class EarthOrientation:
         pred = np.flatnonzero(flags == "P") if flags is not None else np.zeros(0, int)
         self.predicted_from = Time(mjd[pred[0]], format="mjd", scale="utc") if len(pred) else None
         self._iers = iers
-        self._memo: dict = {}    # (scale, jd1, jd2) of a scalar epoch → its EOP (at)
+        self._memo: dict = {}    # (scale, jd1, jd2, allow_extrapolation) of a scalar epoch → its EOP (at)
 
     def __repr__(self) -> str:
         return (f"<EarthOrientation {self.source}: {self.first_date.iso[:10]} .. {self.last_date.iso[:10]}"
@@ -182,7 +182,7 @@ class EarthOrientation:
         from astropy.time import Time
 
         t = t_utc if isinstance(t_utc, Time) else Time(t_utc, scale="utc")
-        key = (t.scale, float(t.jd1), float(t.jd2)) if np.ndim(t.jd1) == 0 else None
+        key = (t.scale, float(t.jd1), float(t.jd2), self.allow_extrapolation) if np.ndim(t.jd1) == 0 else None
         hit = self._memo.get(key) if key is not None else None
         if hit is not None:
             return hit

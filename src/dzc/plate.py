@@ -221,9 +221,14 @@ def _fit_once(model, d, zeta, w, params0, flip, max_iter=30):
     ill-conditioned (condition number > 1e14) normal matrix raises :class:`SolveError`.
     """
     f64 = np.float64
-    params, cov, N, status = _fit_kernel()(
-        _MODEL_CODE[model], np.ascontiguousarray(d, f64), np.ascontiguousarray(zeta, f64),
-        np.ascontiguousarray(w, f64), np.ascontiguousarray(params0, f64), int(flip), int(max_iter))
+    d, zeta = np.ascontiguousarray(d, f64), np.ascontiguousarray(zeta, f64)
+    w, params0 = np.ascontiguousarray(w, f64), np.ascontiguousarray(params0, f64)
+    n = d.shape[0]
+    if (params0.shape != (len(PARAM_NAMES[model]),) or d.shape != (n, 2) or zeta.shape != (n, 2)
+            or w.shape != (n,)):   # (the compiled kernel does not check its arrays' bounds)
+        raise SolveError(f"plate fit: inconsistent shapes (stars {d.shape}, {zeta.shape}, weights {w.shape}, "
+                         f"parameters {params0.shape} for the {model} model)")
+    params, cov, N, status = _fit_kernel()(_MODEL_CODE[model], d, zeta, w, params0, int(flip), int(max_iter))
     if status != 0 or not np.all(np.isfinite(cov)) or np.linalg.cond(N) > 1e14:
         raise SolveError(_SINGULAR)
     return params, cov

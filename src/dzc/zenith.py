@@ -41,12 +41,16 @@ class AxisPoint:
     jac_j: np.ndarray = field(repr=False, default=None)
 
 
-def _stencil(p: np.ndarray, h: float = 0.5) -> np.ndarray:
+#: the step (px) of the axis point's central differences (:func:`_stencil`, :func:`_jacobian`)
+_STENCIL_H_PX = 0.5
+
+
+def _stencil(p: np.ndarray, h: float = _STENCIL_H_PX) -> np.ndarray:
     """The pixel p and its four neighbours ±h in x and y (the central differences of _jacobian)."""
     return np.array([p, p + [h, 0], p - [h, 0], p + [0, h], p - [0, h]])
 
 
-def _jacobian(dirs: np.ndarray, center: np.ndarray, h: float = 0.5) -> np.ndarray:
+def _jacobian(dirs: np.ndarray, center: np.ndarray, h: float = _STENCIL_H_PX) -> np.ndarray:
     """d(tangent coordinates about ``center``)/d(pixel) by central differences from a map's
     directions at :func:`_stencil` (rows 1–4)."""
     t = gnomonic(dirs[1:5], center)[0]
