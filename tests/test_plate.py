@@ -320,3 +320,11 @@ def test_the_compiled_fit_step_refuses_a_singular_system():
     # and a shape the compiled kernel would read past is refused before it
     with pytest.raises(SolveError, match="inconsistent shapes"):
         _fit_once("affine+radial", d, zeta, np.ones(20), np.zeros(6), 1)
+
+
+def test_the_plate_models_codes_are_the_kernels():
+    from dzc import _plate_kernels as K
+    from dzc.plate import _MODEL_CODE, MODELS
+
+    assert _MODEL_CODE == {"similarity": K.SIMILARITY, "affine": K.AFFINE, "affine+radial": K.AFFINE_RADIAL}
+    assert set(_MODEL_CODE) == set(MODELS)

@@ -22,6 +22,7 @@ import math
 import numba
 import numpy as np
 
+#: the model codes (``dzc.plate._MODEL_CODE`` gives them by name without importing numba)
 SIMILARITY, AFFINE, AFFINE_RADIAL = 0, 1, 2
 
 
