@@ -24,10 +24,13 @@ FAST = {
     "extract": ["bench_extract.py", "--quick", "--no-sep", "--no-speed"],
     "solve": ["bench_solve.py", "--preset", "small", "--repeat", "0", "--dir", "{tmp}"],
     "clouds": ["bench_clouds.py", "--seeds", "1", "--dir", "{tmp}"],
-    # the README's 10,000 trials per cell (~80 s): with 400 a cell's beyond-3σ rate is ±0.35 %
-    # and a model at 0.5–0.7 % failed the 1 % check by chance; "unequal pairs" misses its 1.5 at 4
+    # 4,000 trials per cell (the README's 10,000 took 176 s of the suite's 430 s beside the other
+    # worker, close to this test's 280 s timeout on a slower machine; 4,000: 40 s idle).  The seed
+    # is fixed, so the figures are the same on every run: the highest beyond-3σ rate is 0.9 %
+    # (timing 120 ms, 1 pair; ±0.15 % from the trials' count).  With 400 trials a cell's rate was
+    # ±0.35 % and a model at 0.5–0.7 % failed the 1 % check.  "unequal pairs" misses its 1.5 at 4
     # pairs (the README says so; tests/test_honest.py::test_honest_sigma_unequal_pairs holds it)
-    "sigma_model": ["bench_sigma_model.py", "--scenarios", "equal 0.18", "quiet 0.08", "noisy 0.5", "timing 80 ms",
+    "sigma_model": ["bench_sigma_model.py", "--trials", "4000", "--scenarios", "equal 0.18", "quiet 0.08", "noisy 0.5", "timing 80 ms",
                     "timing 120 ms", "anisotropic", "mild 1.5:1", "mild 2:1", "few stars"],
 }
 
