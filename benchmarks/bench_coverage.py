@@ -18,6 +18,7 @@ every pair count; mean σ ≤ 1.5 × the RMS error for ≥ 4 pairs.
     python benchmarks/bench_coverage.py --check         # exit 1 when a target is missed
     python benchmarks/bench_coverage.py --recompute coverage.json   # the same run, mean and σ by today's model
     python benchmarks/bench_coverage.py --recompute a.json b.json   # runs of other seeds as one table
+    python benchmarks/bench_coverage.py --recompute a.json --draws  # + the drawn image motion's part of each error
 """
 from __future__ import annotations
 
@@ -53,20 +54,27 @@ SCENARIOS = {
 PAIR_COUNTS = (1, 2, 3, 4, 8, 16)
 
 
-def run_session(scenario: str, seed: int, workdir: str) -> list[dict]:
-    """Render one session, solve it and its pair subsets; return one record per subset."""
-    os.environ.setdefault("DZC_DEFECTS_DIR", str(Path(workdir) / "defects"))
-    from dzc.simulate import SimConfig, simulate_session
-
-    rng = np.random.default_rng(seed)
+def session_config(scenario: str, seed: int):
+    """The simulator's configuration of the session ``seed`` of ``scenario`` (dzc.simulate.SimConfig)."""
     from astropy.time import Time
     import astropy.units as u
 
+    from dzc.simulate import SimConfig
+
+    rng = np.random.default_rng(seed)
     # each session at another sidereal time: another star field (67 min apart)
     start = (Time("2025-10-15T14:00:00", scale="utc") + (seed % 1000) * 67 * u.min).isot[:23]
-    cfg = SimConfig.preset("small", defects="typical", n_frames=32, seed=seed, start_utc=start,
-                           xi_arcsec=float(rng.uniform(-20, 20)), eta_arcsec=float(rng.uniform(-20, 20)),
-                           **SCENARIOS[scenario])
+    return SimConfig.preset("small", defects="typical", n_frames=32, seed=seed, start_utc=start,
+                            xi_arcsec=float(rng.uniform(-20, 20)), eta_arcsec=float(rng.uniform(-20, 20)),
+                            **SCENARIOS[scenario])
+
+
+def run_session(scenario: str, seed: int, workdir: str) -> list[dict]:
+    """Render one session, solve it and its pair subsets; return one record per subset."""
+    os.environ.setdefault("DZC_DEFECTS_DIR", str(Path(workdir) / "defects"))
+    from dzc.simulate import simulate_session
+
+    cfg = session_config(scenario, seed)
     out = Path(workdir) / f"{scenario}-{seed}"
     simulate_session(out, cfg, overwrite=True)
     truth = json.loads((out / "truth.json").read_text())
@@ -197,6 +205,74 @@ def pooled_tail(recs: list[dict], min_pairs: int) -> str:
             f"({100 * k / len(z):.2f} %); P(≥ {k} | 0.27 % each) = {tail:.2f}")
 
 
+#: the longitude error of a time stamp late by 1 s: the sidereal day's rate (arcsec of longitude
+#: per second of UT1), times cos φ for the east-west arc
+SIDEREAL_ARCSEC_PER_S = 15.041067
+
+
+def pair_frames(k: int) -> tuple[int, int]:
+    """The frames (0-based) of the ``k``-th opposite pair in time order of a rendered session of
+    two 16-frame cycles: frames ``8b + i`` and ``8b + i + 4`` (45° steps, 4 apart = 180°)."""
+    b, i = divmod(k, 4)
+    return 8 * b + i, 8 * b + i + 4
+
+
+def draws_table(recs: list[dict]) -> str:
+    """How much of each error is what the simulator drew, and what is left: dzc's own.
+
+    For each subset of a session that kept all 16 pairs (its pairs are then known, :func:`pair_frames`),
+    the mean over its frames of the image motion the simulator drew (``SessionSimulator(cfg)``
+    redraws it from the seed without rendering: ``motion_en_arcsec``, along local east and north)
+    and of the time stamps' errors (``timing_error_s``, as longitude).  An error of the mean that
+    is only the drawn image motion and clock is ``e = −(mean motion) − 15.04″/s·cos φ·(mean clock
+    error)``; ``e − that`` is the error dzc adds (plate solutions, centroids, model).  Printed per
+    scenario and pair count: the RMS error, the RMS of the draws' part and what 0.25″/√(2n) etc.
+    would give on average, their correlation, and the RMS of dzc's own part."""
+    from collections import defaultdict
+
+    from dzc.simulate import SessionSimulator
+
+    by = defaultdict(list)
+    for r in recs:
+        by[(r["scenario"], r["seed"])].append(r)
+    rows = defaultdict(list)          # (scenario, n) -> [(e_lat, e_lon, d_lat, d_lon, expected var lat, lon)]
+    for (sc, seed), rs in sorted(by.items()):
+        if not any(r["n"] == 16 and r.get("pairs_used") == 16 for r in rs):
+            continue
+        cfg = session_config(sc, seed)
+        sim = SessionSimulator(cfg)
+        m_en = np.asarray(sim.motion_en_arcsec, float)            # (32, 2) east, north
+        clock = np.asarray(sim.timing_error_s, float)             # DATE-OBS − true start, s
+        cos_lat = math.cos(math.radians(cfg.lat_deg))
+        se = cfg.image_motion_arcsec if cfg.image_motion_east_arcsec is None else cfg.image_motion_east_arcsec
+        sn = cfg.image_motion_arcsec if cfg.image_motion_north_arcsec is None else cfg.image_motion_north_arcsec
+        k_of_n: dict = defaultdict(int)
+        for r in rs:           # the records of a session are in the order of its subsets (n, then g)
+            n = r["n"]
+            g = k_of_n[n]
+            k_of_n[n] += 1
+            if "err_lat" not in r or r.get("pairs_used") != n:
+                continue
+            fr = np.array([f for k in range(g * n, (g + 1) * n) for f in pair_frames(k)])
+            d_lat = -m_en[fr, 1].mean()
+            d_lon = -m_en[fr, 0].mean() - SIDEREAL_ARCSEC_PER_S * cos_lat * clock[fr].mean()
+            v_clock = (SIDEREAL_ARCSEC_PER_S * cos_lat * cfg.timing_jitter_s) ** 2
+            rows[(sc, n)].append((r["err_lat"], r["err_lon"], d_lat, d_lon, sn ** 2 / fr.size,
+                                  (se ** 2 + v_clock) / fr.size))
+    out = [f"{'scenario':12s} {'pairs':>5s} {'n':>5s}   {'rms e':>6s} {'drawn':>6s} {'expect':>6s} {'corr':>5s} "
+           f"{'dzc own':>7s}  (lat | lon, arcsec)"]
+    for (sc, n), v in sorted(rows.items(), key=lambda kv: (list(SCENARIOS).index(kv[0][0]), kv[0][1])):
+        a = np.array(v)
+        cells = []
+        for ax in (0, 1):
+            e, d = a[:, ax], a[:, 2 + ax]
+            c = float(np.corrcoef(e, d)[0, 1]) if len(e) > 2 and np.std(d) > 0 else float("nan")
+            cells.append(f"{math.sqrt(np.mean(e ** 2)):6.4f} {math.sqrt(np.mean(d ** 2)):6.4f} "
+                         f"{math.sqrt(np.mean(a[:, 4 + ax])):6.4f} {c:+5.2f} {math.sqrt(np.mean((e - d) ** 2)):7.4f}")
+        out.append(f"{sc:12s} {n:5d} {len(a):5d}   " + " | ".join(cells))
+    return "\n".join(out)
+
+
 def recompute(args) -> int:
     """The table of a recorded run (``--json``) with each mean and σ recomputed by the current
     model, from the σ model's inputs the run recorded (the used pairs' values about their mean,
@@ -240,6 +316,10 @@ def recompute(args) -> int:
           + ("all met" if ok else "NOT all met"))
     refused = [r for r in recs if "session_refused" in r]
     print(f"sessions refused in one line (no result, nothing to cover): {len(refused)}")
+    if args.draws:
+        print("\nthe errors against what the simulator drew (sessions that kept all 16 pairs; "
+              "'drawn': the image motion's and the clock's part, 'dzc own': the rest):")
+        print(draws_table(recs))
     return check(args, CLAIMS, figs)
 
 
@@ -254,6 +334,9 @@ def main(argv=None) -> int:
                     help="render nothing: recompute every subset's mean and σ with the current model "
                          "(dzc.zenith.honest_sigma) from the σ inputs --json records hold (several: one table), "
                          "and print the same table")
+    ap.add_argument("--draws", action="store_true",
+                    help="with --recompute: split each error into what the simulator drew (image motion, "
+                         "clock; redrawn from the seed) and dzc's own part")
     add_check_args(ap)
     args = ap.parse_args(argv)
     if args.recompute:
