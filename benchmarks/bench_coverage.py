@@ -239,6 +239,8 @@ def draws_table(recs: list[dict]) -> str:
     for (sc, seed), rs in sorted(by.items()):
         if not any(r["n"] == 16 and r.get("pairs_used") == 16 for r in rs):
             continue
+        if any(sum(1 for r in rs if r["n"] == n) > 16 // n for n in PAIR_COUNTS):
+            continue           # the same session in two records: its subsets' order is not known
         cfg = session_config(sc, seed)
         sim = SessionSimulator(cfg)
         m_en = np.asarray(sim.motion_en_arcsec, float)            # (32, 2) east, north
@@ -339,6 +341,8 @@ def main(argv=None) -> int:
                          "clock; redrawn from the seed) and dzc's own part")
     add_check_args(ap)
     args = ap.parse_args(argv)
+    if args.draws and not args.recompute:
+        ap.error("--draws works on recorded runs: give them with --recompute")
     if args.recompute:
         return recompute(args)
     t0 = time.perf_counter()

@@ -57,3 +57,16 @@ def test_draws_table_finds_the_own_part():
     # a session that lost a pair (the pairing is then unknown) is left out
     recs2 = [dict(r, pairs_used=15) if r["n"] == 16 else r for r in _records("realistic", 9100, 0.03, rng)]
     assert "realistic" not in bench.draws_table(recs2)
+
+
+def test_a_session_recorded_twice_is_left_out():
+    rng = np.random.default_rng(6)
+    recs = _records("realistic", 9101, 0.03, rng)
+    assert "realistic" in bench.draws_table(recs)
+    assert "realistic" not in bench.draws_table(recs + _records("realistic", 9101, 0.03, rng))
+
+
+def test_draws_needs_recorded_runs(capsys):
+    with pytest.raises(SystemExit) as exc:
+        bench.main(["--draws"])
+    assert exc.value.code == 2 and "--recompute" in capsys.readouterr().err
