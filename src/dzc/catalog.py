@@ -282,8 +282,8 @@ class Catalog:
     def describe(self) -> dict:
         """A summary (JSON-serialisable) of what the store holds (worked out once per store: the
         counts scan every star, ~50 ms for the default store, so they are kept in the cache
-        folder, ``$DZC_CACHE_DIR/catalog-info/``, for the store's path, size and modification
-        time; each call gets its own copy)."""
+        folder, ``$DZC_CACHE_DIR/catalog-info/``, keyed by the store's path and the file as it was
+        opened: :meth:`_describe_cache_file`; each call gets its own copy)."""
         if self._described is None:
             cache = self._describe_cache_file()
             self._described = _read_json_or_none(cache)
