@@ -82,3 +82,62 @@ def test_warmup_runs_every_common_kernel():
     frames = _synthetic_frames(n=1)
     assert frames[0].dtype.name == "uint16" and frames[0].max() == 65535   # a saturated star
     assert compile_kernels() > 0
+
+
+FOV_ARGV = ["fov", "--pixels", "4096", "--pixel-size-um", "9", "--focal-length-mm", "1000", "--latitude", "50"]
+
+
+def _console(tmp_path, argv, env_extra=None):
+    """Run dzc.cli.console_main with ``argv`` in a fresh interpreter that has registered an atexit
+    handler and holds an object whose finaliser runs only at the interpreter's teardown; returns
+    the process and which of the two marks were written."""
+    import os
+
+    code = ("import atexit, sys\n"
+            f"A, F = {str(tmp_path / 'atexit')!r}, {str(tmp_path / 'teardown')!r}\n"
+            "atexit.register(lambda: open(A, 'w').write('ran'))\n"
+            "class Mark:\n"
+            "    def __del__(self, _open=open):\n"
+            "        _open(F, 'w').write('ran')\n"
+            "mark = Mark()\n"
+            f"sys.argv = ['dzc'] + {argv!r}\n"
+            "from dzc.cli import console_main\n"
+            "console_main()\n")
+    env = dict(os.environ, **(env_extra or {}))
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
+    return proc, (tmp_path / "atexit").exists(), (tmp_path / "teardown").exists()
+
+
+def test_console_script_skips_the_teardown_but_runs_atexit_and_flushes(tmp_path):
+    """The `dzc` command leaves without clearing every module (~0.2 s after a solve): atexit
+    handlers still run, the whole output arrives through a pipe, the exit code is kept."""
+    proc, ran_atexit, ran_teardown = _console(tmp_path, FOV_ARGV + ["--json"])
+    assert proc.returncode == 0, proc.stderr
+    assert json.loads(proc.stdout)["pixels_x"] == 4096          # flushed whole before os._exit
+    assert ran_atexit and not ran_teardown
+
+    proc, ran_atexit, ran_teardown = _console(tmp_path, ["solve", str(tmp_path / "nothing-here")])
+    assert proc.returncode == 2
+    assert proc.stderr.strip().splitlines()[-1].startswith("dzc: error: ")
+
+
+def test_console_script_full_exit_on_request(tmp_path):
+    proc, ran_atexit, ran_teardown = _console(tmp_path, FOV_ARGV, {"DZC_FULL_EXIT": "1"})
+    assert proc.returncode == 0, proc.stderr
+    assert ran_atexit and ran_teardown
+
+
+def test_console_script_waits_for_a_running_thread(tmp_path):
+    """A non-daemon thread still running at the end: the normal exit, which waits for it."""
+    import os
+
+    done = tmp_path / "thread-done"
+    code = ("import sys, threading, time\n"
+            f"def work():\n    time.sleep(0.3)\n    open({str(done)!r}, 'w').write('x')\n"
+            "threading.Thread(target=work).start()\n"
+            f"sys.argv = ['dzc'] + {FOV_ARGV!r}\n"
+            "from dzc.cli import console_main\n"
+            "console_main()\n")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=dict(os.environ))
+    assert proc.returncode == 0, proc.stderr
+    assert done.exists()

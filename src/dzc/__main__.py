@@ -1,6 +1,4 @@
 """``python -m dzc``: the same as the ``dzc`` command."""
-import sys
+from .cli import console_main
 
-from .cli import main
-
-sys.exit(main())
+console_main()

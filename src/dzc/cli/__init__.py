@@ -159,5 +159,39 @@ def main(argv: list[str] | None = None) -> int:
         return 1
 
 
+def console_main() -> None:
+    """The ``dzc`` console script (and ``python -m dzc``): :func:`main`, then a quick exit.
+
+    After a command has returned, its outputs are written and closed (atomically, ``dzc._io``);
+    what the interpreter would still do is clear every module one by one, which after a solve
+    (astropy, scipy, numpy loaded) takes ~0.2 s for nothing a user can see.  So this runs what
+    was registered with :mod:`atexit` (logging's flush, temporary folders' clean-up, Dask's and
+    multiprocessing's shutdown), flushes standard output and error, and leaves with
+    :func:`os._exit`.  It falls back to the normal exit when a thread other than the main one
+    is still running (the interpreter would wait for it), and when ``DZC_FULL_EXIT=1`` (e.g. for
+    a memory profiler that reports at finalisation).  Library callers of :func:`main` are not
+    affected."""
+    rc = main()
+    _quick_exit(rc)
+
+
+def _quick_exit(rc: int) -> None:
+    import threading
+
+    if os.environ.get("DZC_FULL_EXIT", "") not in ("", "0") or any(
+            t is not threading.main_thread() and t.is_alive() and not t.daemon for t in threading.enumerate()):
+        sys.exit(rc)
+    import atexit
+
+    atexit._run_exitfuncs()      # prints (does not raise) what a handler raises, as at a normal exit
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):   # as the interpreter: a failed flush of stdout is exit 120
+            if stream is sys.stdout and rc == 0:
+                rc = 120
+    os._exit(rc)
+
+
 if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
+    console_main()
