@@ -461,7 +461,52 @@ def test_header_position_two_degrees_off(session, tmp_path):
     r = solve_session(s, workers=1).to_dict()
     assert r["xi_arcsec"] is None and r["eta_arcsec"] is None
     assert within_3_sigma(r, truth)
-    assert any("not reported" in w and "SITELAT" in w for w in r["warnings"])
+    assert any("not reported" in w and "SITELAT" in w and "Φ, Λ stand" in w for w in r["warnings"])
+
+
+def test_gps_time_stamps_show_as_a_clock_error_in_the_warning(session, tmp_path):
+    """DATE-OBS in GPS time (UTC + 18 s): Λ moves by −ω·18 s (η by ~−135″·cos φ … beyond 120″),
+    Φ does not; the warning names the clock error that makes the longitude difference, with its
+    sign (a late time stamp makes Λ smaller)."""
+    import re
+    from astropy.time import Time, TimeDelta
+
+    d, truth = session
+
+    def gps(h):
+        h["DATE-OBS"] = (Time(h["DATE-OBS"], scale="utc") + TimeDelta(18.0, format="sec")).isot
+
+    r = solve_session(_copy(d, tmp_path / "gps", gps), workers=1).to_dict()
+    assert r["xi_arcsec"] is None
+    assert abs(r["astronomical_latitude_deg"] - truth["astronomical_latitude_deg"]) * 3600 < 3 * r["sigma_latitude_arcsec"]
+    w = next(w for w in r["warnings"] if "not reported" in w)
+    m = re.search(r"time stamps ([+-][0-9.]+) s off", w)
+    assert m and "longitude alone" in w and "Λ is wrong as well" in w, w
+    assert 17.0 < float(m.group(1)) < 19.5        # 18 s, give or take the session's own η / (ω cos φ)
+
+
+def test_a_focal_length_off_in_the_header_is_named(session, tmp_path):
+    """FOCALLEN 4 % long: the plates still fit (the identification holds to ±6 %), the result is
+    right and a warning gives the focal length the plates find; 10 % long: a refusal whose line
+    names the plate scale it assumed."""
+    from dzc.solve import SCALE_WARN_FRACTION
+
+    d, truth = session
+    f0 = fits.getheader(next(d.glob("frame_*.fits")))["FOCALLEN"]
+
+    def longer(factor):
+        return lambda h: h.__setitem__("FOCALLEN", h["FOCALLEN"] * factor)
+
+    r = solve_session(_copy(d, tmp_path / "f4", longer(1.04)), workers=1).to_dict()
+    assert within_3_sigma(r, truth)
+    w = [w for w in r["warnings"] if w.startswith("the plate scale is")]
+    assert len(w) == 1 and "+4.0%" in w[0], r["warnings"]
+    assert f"focal length is {f0:.1f} mm" in w[0]
+    assert SCALE_WARN_FRACTION < 0.04
+    r = solve_session(d, workers=1).to_dict()
+    assert not any(w.startswith("the plate scale is") for w in r["warnings"])
+    with pytest.raises(SolveError, match=r"its plate scale, [0-9.]+\"/px of FOCALLEN and XPIXSZ, to ±6%"):
+        solve_session(_copy(d, tmp_path / "f10", longer(1.10)), workers=1, blind=False)
 
 
 def test_max_deflection_option(session, tmp_path):

@@ -119,7 +119,9 @@ def test_wrong_approximate_position_refused_without_blind(clean_session):
     assert "\n" not in msg and exc.value.path == str(d)
     assert re.fullmatch(re.escape(f"{d}: no opposite pair could be solved: 16 of 16 frames dropped, e.g. ")
                         + r"frame_0\d\d\.fits: identification failed \(false-match probability 10\^-?\d+\.\d too high "
-                        r"\(need ≤ 10\^-9\) with \d+ matches\)", msg), msg
+                        r"\(need ≤ 10\^-9\) with \d+ matches; it assumes the header's position, SITELAT, SITELONG and "
+                        r"DATE-OBS, right to \d\.\d\d° and its plate scale, [0-9.]+\"/px of FOCALLEN and XPIXSZ, to ±6%\)",
+                        msg), msg
 
 
 def test_settings_overrides_are_settings_fields(tmp_path):

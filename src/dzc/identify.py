@@ -48,6 +48,8 @@ from ._aot import kernels as _kernels
 # the compiled loops (dzc._identify_kernels): ahead-of-time compiled when built, else numba's JIT
 _match_ref_triangles = _kernels("dzc._identify_kernels", ("_match_ref_triangles",))["_match_ref_triangles"]
 
+#: how far the true plate scale may be from the header's (FOCALLEN, XPIXSZ) for the local identification
+SCALE_TOLERANCE = 0.06
 #: a match is refused when a random position would find a reference star within the final match
 #: radius with more than this probability (the pairs would not be unambiguous)
 MAX_RANDOM_MATCH_PROBABILITY = 0.1
@@ -369,7 +371,7 @@ def identify(
     center_px,
     max_offset_rad: float,
     shape=None,
-    scale_tolerance: float = 0.06,
+    scale_tolerance: float = SCALE_TOLERANCE,
     min_matches: int = 8,
     max_log10_fmp: float = -9.0,
     allow_radial: bool = True,

@@ -408,7 +408,12 @@ def identify_frame(work: FrameWork, settings: SolveSettings, catalog=None, eop=N
     if blind is not None:
         work.ident["blind"] = blind
     if not res.ok:
-        work.outcome = FrameOutcome.dropped(f"identification failed ({res.reason})")
+        from .identify import SCALE_TOLERANCE
+
+        work.outcome = FrameOutcome.dropped(
+            f"identification failed ({res.reason}; it assumes the header's position, SITELAT, SITELONG and DATE-OBS, "
+            f"right to {max(fov.approx_max_lat_error_deg, 0.5):.2f}° and its plate scale, "
+            f"{math.degrees(scale) * 3600:.3f}\"/px of FOCALLEN and XPIXSZ, to ±{SCALE_TOLERANCE:.0%})")
         return work
     work.img_idx = gi[np.asarray(res.img_idx)]
     ridx = np.asarray(res.ref_idx)
@@ -1557,6 +1562,7 @@ def _session_result(part: _Part, plates, pairs: list[PairSolution], mean, check,
     site = _mean_site([works[k].info for k in ok_frames] or [part.session.frames[0]])
     xi, eta = deflection_arcsec(mean.lat_deg, mean.lon_deg, site[0], site[1])
     xi, eta = _plausible(xi, eta, mean, works, settings, warnings)
+    _check_scale(works, plates, ok_frames, warnings)
     n_blind = sum(1 for w in works if w.outcome.ok and (w.ident.get("blind") or {}).get("ok"))
     if n_blind:
         warnings.append(f"{n_blind} of {len(works)} frames identified without a prior (blind identification): "
@@ -1767,8 +1773,47 @@ def _plausible(xi: float, eta: float, mean, works, settings: SolveSettings, warn
     why = (f"beyond the identification window ({window / 3600:.2f}°)" if off > window else
            f"|ξ| or |η| > {lim:g}\" (--max-deflection; no deflection of the vertical on Earth is that large)")
     warnings.append(f"the header position SITELAT/SITELONG is {txt} from the astronomical position, {why}: ξ, η are "
-                    "not reported (they need a trustworthy geodetic position); Φ, Λ stand")
+                    f"not reported (they need a trustworthy geodetic position); {_longitude_only_note(xi, eta, mean, lim)}")
     return None, None
+
+
+#: the fitted plate scale may differ this much from the header's (FOCALLEN, XPIXSZ/YPIXSZ) before a
+#: warning says so: the local identification holds to ±SCALE_TOLERANCE (6 %) and then fails on every
+#: frame, so a wrong FOCALLEN is worth correcting well before
+SCALE_WARN_FRACTION = 0.02
+
+
+def _check_scale(works, plates, ok_frames, warnings: list[str]) -> None:
+    """A warning when the plates' median scale is more than SCALE_WARN_FRACTION from the header's."""
+    if not ok_frames:
+        return
+    fitted = float(np.median([plates[k].plate.scale_arcsec_per_px for k in ok_frames]))
+    info = works[ok_frames[0]].info
+    nominal = math.sqrt(info.pixel_scale_x_arcsec * info.pixel_scale_y_arcsec)
+    rel = fitted / nominal - 1.0
+    if abs(rel) > SCALE_WARN_FRACTION:
+        warnings.append(f"the plate scale is {fitted:.4f}\"/px, {rel:+.1%} from the {nominal:.4f}\"/px of FOCALLEN "
+                        f"{info.focal_length_mm:g} mm and XPIXSZ {info.pixel_size_x_um:g} µm: with these pixels the focal "
+                        f"length is {info.focal_length_mm * nominal / fitted:.1f} mm; correct FOCALLEN (beyond ±6 % the "
+                        "identification fails)")
+
+
+def _longitude_only_note(xi_arcsec: float, eta_arcsec: float, mean, lim_arcsec: float) -> str:
+    """"Φ, Λ stand", or, when the difference is in longitude alone (|ξ| plausible), what it would be
+    as a clock error: Λ comes from the stars and DATE-OBS, and a time stamp Δt late makes Λ
+    smaller by ω·Δt (ω the Earth's rotation rate, 15.04″ of longitude per second).  GPS time in
+    DATE-OBS instead of UTC shows as ~+18 s (more or less the deflection's own η/cos φ / ω), a
+    time zone as whole hours."""
+    if abs(xi_arcsec) > lim_arcsec:
+        return "Φ, Λ stand"
+    from .trajectory import EARTH_ROTATION_RATE_RAD_PER_S
+
+    d_lon_rad = math.radians(eta_arcsec / 3600.0) / max(math.cos(math.radians(mean.lat_deg)), 1e-6)
+    dt_s = -d_lon_rad / EARTH_ROTATION_RATE_RAD_PER_S        # DATE-OBS minus the true time that fits
+    dt = f"{dt_s / 3600.0:+.2f} h" if abs(dt_s) >= 1800.0 else f"{dt_s:+.1f} s"
+    return (f"Φ stands; the difference is in longitude alone (ξ {xi_arcsec:+.1f}\"), as a wrong SITELONG or "
+            f"time stamps {dt} off would make: if DATE-OBS is not UTC (GPS time runs 18 s ahead, TAI 37 s; a "
+            "time zone whole hours), Λ is wrong as well")
 
 
 def _frame_dict(w: FrameWork, fp: FramePlate | None) -> dict:
