@@ -141,3 +141,18 @@ def test_console_script_waits_for_a_running_thread(tmp_path):
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=dict(os.environ))
     assert proc.returncode == 0, proc.stderr
     assert done.exists()
+
+
+def test_console_script_output_to_a_full_disk_is_not_exit_0(tmp_path):
+    """Standard output that cannot be written at the final flush (/dev/full): exit 120, as Python."""
+    import os
+
+    if not os.path.exists("/dev/full"):
+        pytest.skip("no /dev/full here")
+    code = ("import sys\n"
+            f"sys.argv = ['dzc'] + {FOV_ARGV + ['--json']!r}\n"
+            "from dzc.cli import console_main\n"
+            "console_main()\n")
+    with open("/dev/full", "w") as full:
+        proc = subprocess.run([sys.executable, "-c", code], stdout=full, stderr=subprocess.PIPE, text=True)
+    assert proc.returncode != 0

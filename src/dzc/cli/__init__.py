@@ -187,7 +187,9 @@ def _quick_exit(rc: int) -> None:
     for stream in (sys.stdout, sys.stderr):
         try:
             stream.flush()
-        except (OSError, ValueError):   # as the interpreter: a failed flush of stdout is exit 120
+        except BrokenPipeError:     # the reader went away (`dzc … | head`): not an error of ours, as in main
+            pass
+        except (OSError, ValueError):   # e.g. a full disk; as the interpreter: a failed flush of stdout is exit 120
             if stream is sys.stdout and rc == 0:
                 rc = 120
     os._exit(rc)
