@@ -155,6 +155,36 @@ def test_atomic_writer_refuses_to_replace_a_fits_file(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["f.dat"]   # no temporary file left
 
 
+def test_a_full_disk_is_an_error_of_the_place_not_an_internal_error(tmp_path, monkeypatch, capsys):
+    """ENOSPC while an output is written: one line naming the file and the cause, exit 2, no
+    temporary file left and no half file; another OSError inside the block stays what it is."""
+    import errno
+
+    from dzc._io import OutputError, atomic_open
+
+    out = tmp_path / "result.json"
+    with pytest.raises(OutputError, match=r"cannot write \(no space left on device\); nothing was written"):
+        with atomic_open(out) as fh:
+            fh.write("{")
+            raise OSError(errno.ENOSPC, "No space left on device")
+    assert list(tmp_path.iterdir()) == []
+    with pytest.raises(FileNotFoundError):
+        with atomic_open(out):
+            raise FileNotFoundError(errno.ENOENT, "No such file or directory", "some-input")
+    assert list(tmp_path.iterdir()) == []
+
+    import dzc._io as io
+
+    def full(fd, *a, **k):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(io.os, "replace", full)
+    rc = main(["simulate", str(tmp_path / "sim"), "--preset", "small", "--frames", "2", "--noise-free"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and err[-1].startswith("dzc: error: ") and "no space left on device" in err[-1], err
+    assert "internal error" not in "\n".join(err)
+
+
 def test_unwritable_output_is_refused_before_the_work(tmp_path):
     """A read-only place: as root every ordinary folder is writable, so /proc (where no file can
     be created) stands in for it; as another user a folder without write permission."""

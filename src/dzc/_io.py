@@ -11,6 +11,7 @@ caller writes FITS on purpose (``replace_fits=True``).  See docs/cli.md, "Output
 """
 from __future__ import annotations
 
+import errno
 import json
 import math
 import os
@@ -128,6 +129,10 @@ def check_output(path: str | os.PathLike | None, *, option: str, inputs=(), fold
     return out
 
 
+#: errors of writing a file (not of dzc): a full disk or quota, a failing or read-only device, too large a file
+_WRITE_ERRNOS = frozenset(getattr(errno, n) for n in ("ENOSPC", "EDQUOT", "EIO", "EROFS", "EFBIG") if hasattr(errno, n))
+
+
 def _normal_mode(tmp: str) -> None:
     umask = os.umask(0)
     os.umask(umask)
@@ -158,11 +163,14 @@ def atomic_path(path: str | os.PathLike, *, mkdir: bool = False, replace_fits: b
         _normal_mode(tmp)
         yield Path(tmp)
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as exc:
         try:
             os.unlink(tmp)
         except OSError:
             pass
+        if isinstance(exc, OSError) and exc.errno in _WRITE_ERRNOS:   # a full disk is no bug of dzc's
+            raise OutputError(f"cannot write ({(exc.strerror or type(exc).__name__).lower()}); nothing was written",
+                              path) from None
         raise
 
 
