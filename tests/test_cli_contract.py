@@ -163,7 +163,7 @@ def test_a_full_disk_is_an_error_of_the_place_not_an_internal_error(tmp_path, mo
     from dzc._io import OutputError, atomic_open
 
     out = tmp_path / "result.json"
-    with pytest.raises(OutputError, match=r"cannot write \(no space left on device\); nothing was written"):
+    with pytest.raises(OutputError, match=r"cannot write \(no space left on device\)$"):
         with atomic_open(out) as fh:
             fh.write("{")
             raise OSError(errno.ENOSPC, "No space left on device")

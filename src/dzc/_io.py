@@ -169,7 +169,7 @@ def atomic_path(path: str | os.PathLike, *, mkdir: bool = False, replace_fits: b
         except OSError:
             pass
         if isinstance(exc, OSError) and exc.errno in _WRITE_ERRNOS:   # a full disk is no bug of dzc's
-            raise OutputError(f"cannot write ({(exc.strerror or type(exc).__name__).lower()}); nothing was written",
+            raise OutputError(f"cannot write ({(exc.strerror or type(exc).__name__).lower()})",
                               path) from None
         raise
 
