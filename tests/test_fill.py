@@ -364,3 +364,20 @@ def test_fill_failures_are_caught_as_one_line_dzc_errors(tmp_path, capsys):
                "--size", "100,100", "--out", str(tmp_path / "o.csv")])
     assert rc == 2 and capsys.readouterr().err == "dzc: error: give at most two --neighbor lists, got 3\n"
     assert not (tmp_path / "o.csv").exists()
+
+
+def test_label_cells_is_ndimage_label():
+    """dzc.fill.label_cells (csgraph, no scipy.ndimage import in a solve) numbers the 4-connected
+    regions exactly as scipy.ndimage.label does, on random masks of the fill's grid sizes."""
+    from scipy import ndimage
+
+    from dzc.fill import label_cells
+
+    rng = np.random.default_rng(3)
+    for _ in range(500):
+        gy, gx = rng.integers(1, 33, 2)
+        m = rng.random((gy, gx)) < rng.uniform(0.05, 0.95)
+        want, n_want = ndimage.label(m)
+        got, n_got = label_cells(m)
+        assert n_got == n_want and np.array_equal(got, want)
+    assert label_cells(np.zeros((3, 4), bool))[1] == 0

@@ -279,3 +279,31 @@ def test_joint_adjustment_recovers_plumb():
     j = joint_adjustment(maps, (512, 512), tilts_arcsec=tilts)
     assert np.allclose(j.pixel, cam.dir_to_pixel(0.0, cam.A), atol=1e-4)
     assert np.linalg.norm(np.cross(j.plumb, cam.U)) * ARCSEC_PER_RAD < 1e-3
+
+
+def test_joint_adjustment_minimum_is_scipy_least_squares():
+    """The joint adjustment's own Gauss–Newton (no scipy.optimize import in a solve) finds the
+    minimum scipy.optimize.least_squares finds, from a start 40 px off, with image motion."""
+    from scipy.optimize import least_squares
+
+    from dzc.geometry import gnomonic, unit
+    from dzc.zenith import _gauss_newton_2
+
+    rng = np.random.default_rng(8)
+    cam = Camera(tilt_e=-3.0, tilt_n=2.0)
+    thetas = [0, 45, 90, 135, 180, 225, 270, 315]
+
+    def moved(m, delta_rad):      # a frame's image motion: all its directions shifted alike
+        return lambda xy: unit(m(xy) + delta_rad)
+
+    maps = [moved(cam.pixel_to_dir(t), rng.normal(0, 0.3 / ARCSEC_PER_RAD, 3)) for t in thetas]
+
+    def resid(p):
+        d = np.array([m(p[None])[0] for m in maps])
+        return gnomonic(d, unit(d.mean(axis=0)))[0].ravel() * ARCSEC_PER_RAD
+
+    p0 = np.array(cam.dir_to_pixel(0.0, cam.A)) + [40.0, -25.0]
+    ref = least_squares(resid, p0, x_scale=100.0, xtol=1e-12, ftol=1e-12).x
+    got = _gauss_newton_2(resid, p0)
+    assert np.allclose(got, ref, atol=1e-6)
+    assert np.sum(resid(got) ** 2) <= np.sum(resid(ref) ** 2) * (1 + 1e-9)      # both at the residuals' rounding

@@ -438,20 +438,50 @@ def _star_grids(e_xy, seen, nx: int, ny: int, stars_per_cell: float):
     return exp_grid, seen_grid
 
 
+def label_cells(mask: np.ndarray) -> tuple[np.ndarray, int]:
+    """The 4-connected regions of the True cells of a 2-D ``mask``: labels 1 … n in the raster
+    order of each region's first cell, 0 elsewhere, and n -- what ``scipy.ndimage.label`` gives
+    with its default structure, from :func:`scipy.sparse.csgraph.connected_components` (which the
+    extraction has loaded already; scipy.ndimage costs a solve ~50 ms of import)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    mask = np.asarray(mask, bool)
+    labels = np.zeros(mask.shape, np.int64)
+    cells = np.flatnonzero(mask)                       # raster order
+    if not len(cells):
+        return labels, 0
+    node = np.full(mask.size, -1, np.int64)
+    node[cells] = np.arange(len(cells))
+    grid = node.reshape(mask.shape)
+    right = (grid[:, :-1] >= 0) & (grid[:, 1:] >= 0)
+    down = (grid[:-1, :] >= 0) & (grid[1:, :] >= 0)
+    a = np.r_[grid[:, :-1][right], grid[:-1, :][down]]
+    b = np.r_[grid[:, 1:][right], grid[1:, :][down]]
+    g = coo_matrix((np.ones(len(a)), (a, b)), shape=(len(cells), len(cells)))
+    n, comp = connected_components(g, directed=False)
+    # connected_components numbers the components as it meets them in node order, i.e. in the
+    # raster order of their first cell; made explicit here, since it is ndimage's numbering
+    first = np.full(n, len(cells), np.int64)
+    np.minimum.at(first, comp, np.arange(len(cells)))
+    rank = np.empty(n, np.int64)
+    rank[np.argsort(first, kind="stable")] = np.arange(n)
+    labels.ravel()[cells] = rank[comp] + 1
+    return labels, int(n)
+
+
 def _empty_region(exp_grid, seen_grid, nx: int, ny: int, min_region_stars: int,
                   max_region_fraction: float) -> dict | None:
     """The largest connected region of cells (by expected stars) that expects at least
     ``min_region_stars`` stars of which at most ``max_region_fraction`` were identified."""
-    from scipy import ndimage
-
     gy, gx = exp_grid.shape
     deficient = seen_grid <= max_region_fraction * exp_grid      # includes cells expecting none
-    labels, n_lab = ndimage.label(deficient)
+    labels, n_lab = label_cells(deficient)
     if not n_lab:
         return None
     idx = np.arange(1, n_lab + 1)
-    e_sum = ndimage.sum(exp_grid, labels, idx)
-    s_sum = ndimage.sum(seen_grid, labels, idx)
+    e_sum = np.bincount(labels.ravel(), weights=exp_grid.ravel(), minlength=n_lab + 1)[1:]
+    s_sum = np.bincount(labels.ravel(), weights=seen_grid.ravel(), minlength=n_lab + 1)[1:]
     ok = (e_sum >= min_region_stars) & (s_sum <= max_region_fraction * e_sum)
     if not np.any(ok):
         return None

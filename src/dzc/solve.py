@@ -1155,7 +1155,7 @@ def _check_calibration(full: Session, settings: SolveSettings) -> None:
 #: every solve: :func:`_stage1` imports them in the calling thread while the workers scan the
 #: frames for defects (issue 19: imported in a worker, they held up both workers at the first
 #: frame's extraction, ~0.4 s of every ``dzc solve``)
-LATER_MODULES = ("scipy.spatial", "scipy.special", "scipy.sparse.csgraph", "scipy.optimize", "scipy.ndimage",
+LATER_MODULES = ("scipy.spatial", "scipy.special", "scipy.sparse.csgraph",
                  "scipy.spatial.transform", "dzc.apparent", "dzc.fov", "dzc.identify", "dzc.fill", "dzc.geoid",
                  "dzc.timeseries")
 

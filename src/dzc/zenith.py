@@ -344,14 +344,34 @@ class JointSolution:
     rms_arcsec: float
 
 
+def _gauss_newton_2(resid, p0: np.ndarray, *, h_px: float = 1e-3, tol_px: float = 1e-10, max_iter: int = 30) -> np.ndarray:
+    """The minimum of |resid(p)|² over a pixel p (2 values) by Gauss–Newton steps with a
+    central-difference Jacobian (step ``h_px``): the frames' maps are smooth and nearly linear
+    over a pixel, so it converges in 2–4 steps; stops when a step is below ``tol_px``.  (What
+    scipy.optimize.least_squares did here, without its ~80 ms import in every solve.)"""
+    p = np.asarray(p0, float).copy()
+    for _ in range(max_iter):
+        r = resid(p)
+        J = np.empty((len(r), 2))
+        for j in range(2):
+            e = np.zeros(2)
+            e[j] = h_px
+            J[:, j] = (resid(p + e) - resid(p - e)) / (2.0 * h_px)
+        step, *_ = np.linalg.lstsq(J, -r, rcond=None)
+        p = p + step
+        if not np.all(np.isfinite(p)):
+            raise ArithmeticError("the joint adjustment diverged")
+        if np.max(np.abs(step)) < tol_px:
+            break
+    return p
+
+
 def joint_adjustment(maps: Sequence[PixelMap], start_px: Sequence[float], *,
                      tilts_arcsec: Sequence[tuple[float, float] | None] | None = None) -> JointSolution:
     """One axis pixel and one axis direction for all frames: minimise Σ_k |d_k(p) − A|² over the
     pixel p (A the mean direction), then the tilt from all readings at once: TILTX_k = t·ex_k + z_x,
     TILTY_k = t·ey_k + z_y with t (2 components, fixed on the Earth) and the zero offset z (fixed in
     the instrument) as unknowns.  σ from the residual scatter of the frames' directions."""
-    from scipy.optimize import least_squares
-
     maps = list(maps)
     p0 = np.asarray(start_px, float)
 
@@ -360,8 +380,7 @@ def joint_adjustment(maps: Sequence[PixelMap], start_px: Sequence[float], *,
         a = unit(d.mean(axis=0))
         return gnomonic(d, a)[0].ravel() * ARCSEC_PER_RAD
 
-    sol = least_squares(resid, p0, x_scale=100.0, xtol=1e-12, ftol=1e-12)
-    p = sol.x
+    p = _gauss_newton_2(resid, p0)
     d = np.array([m(p[None])[0] for m in maps])
     a = unit(d.mean(axis=0))
     r = gnomonic(d, a)[0] * ARCSEC_PER_RAD
