@@ -94,6 +94,21 @@ def sep_time(paths, reading: bool = False) -> float:
     return total
 
 
+_LAUNCHER = ("import os, subprocess, sys\n"
+             "c = subprocess.Popen(sys.argv[1:])\n"
+             "_, status, usage = os.wait4(c.pid, 0)\n"
+             "print(os.waitstatus_to_exitcode(status), usage.ru_maxrss)\n")
+
+
+def _peak_rss_mb(cmd) -> float:
+    """Peak resident memory of ``cmd`` (MB), as the child of a bare Python launcher."""
+    out = subprocess.run([sys.executable, "-c", _LAUNCHER, *cmd], capture_output=True, text=True, check=True)
+    code, kb = out.stdout.split()
+    if int(code) != 0:
+        raise SystemExit(f"{' '.join(cmd)} failed (exit {code})")
+    return int(kb) / 1024
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--preset", default="kaf16803")
@@ -146,14 +161,12 @@ def main() -> int:
         dcmd = max(abs(same[k] - ref[k]) * 3600 for k in ("astronomical_latitude_deg", "astronomical_longitude_deg"))
     else:
         dcmd = math.nan
-    # the solve's own peak memory: the command in a child process of its own (os.wait4 gives that
-    # child's usage alone; this process also simulated the sessions and may have built the
-    # catalogue store, which need more)
-    child = subprocess.Popen(cmd)
-    _, status, usage = os.wait4(child.pid, 0)
-    if status != 0:
-        raise SystemExit(f"{' '.join(cmd)} failed (status {status})")
-    peak_mb = usage.ru_maxrss / 1024
+    # the solve's own peak memory: the command started by a small launcher process.  A child's
+    # ru_maxrss is the larger of its own peak and the resident memory it had before its exec, a
+    # copy of its parent's at fork: started from this process (which simulated the sessions, holds
+    # their frames for SEP and may have built the catalogue store) it reported this process'
+    # ~750 MB, not the solve's ~490 MB; a bare Python launcher has ~10 MB
+    peak_mb = _peak_rss_mb(cmd)
     print(f"\n## dzc solve, 16-frame {args.preset} sessions ({args.plate_model}, {args.workers} workers)\n")
     print("| session | dPhi [\"] | dLambda cos Phi [\"] | sigma Phi [\"] | sigma Lambda [\"] | pairs | |err|/sigma (max) | solve wall [s] | identify [ms/frame] | extract [ms/frame, CPU] |")
     print("|---|---|---|---|---|---|---|---|---|---|")
