@@ -175,14 +175,38 @@ def test_a_full_disk_is_an_error_of_the_place_not_an_internal_error(tmp_path, mo
 
     import dzc._io as io
 
-    def full(fd, *a, **k):
+    def full(*a, **k):
         raise OSError(errno.ENOSPC, "No space left on device")
 
-    monkeypatch.setattr(io.os, "replace", full)
+    # inside dzc's atomic writers only (a global os.replace would also fail numba's cache writes
+    # on a machine whose kernel cache is not warm: a different error, not dzc's)
+    monkeypatch.setattr(io, "_normal_mode", full)
     rc = main(["simulate", str(tmp_path / "sim"), "--preset", "small", "--frames", "2", "--noise-free"])
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and err[-1].startswith("dzc: error: ") and "no space left on device" in err[-1], err
     assert "internal error" not in "\n".join(err)
+
+
+def test_a_full_cache_folder_costs_only_the_cache(tmp_path, monkeypatch):
+    """dzc's own caches (EOP table, defect map, geoid window, catalogue summary) are written on a
+    best-effort basis: a full disk there is no error of the command (the next process rebuilds)."""
+    import errno
+
+    import dzc._io as io
+    from dzc import eop, geoid
+    from dzc.defects import DefectMap
+
+    def full(*a, **k):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setenv("DZC_CACHE_DIR", str(tmp_path / "cache"))
+    monkeypatch.setattr(io, "_normal_mode", full)
+    (tmp_path / "finals.txt").write_text("x")
+    eop._store_table(tmp_path / "finals.txt", {"a": 1})
+    geoid._store_window(tmp_path / "grid.bin", 0, 0, np.zeros((4, 4)))
+    dm = DefectMap.empty((8, 8), source="session", instrument="cam-1")
+    assert dm.save_cache() is None
+    assert not [p for p in (tmp_path / "cache").rglob("*") if p.is_file() and not p.name.endswith(".lock")]
 
 
 def test_unwritable_output_is_refused_before_the_work(tmp_path):

@@ -25,7 +25,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from ._io import WARNINGS_LOCK, atomic_open, write_json_atomic
+from ._io import WARNINGS_LOCK, OutputError, atomic_open, write_json_atomic
 from .errors import CatalogError
 
 log = logging.getLogger(__name__)
@@ -292,7 +292,7 @@ class Catalog:
                 if cache is not None:
                     try:
                         write_json_atomic(cache, self._described)
-                    except (OSError, ValueError, TypeError):
+                    except (OSError, OutputError, ValueError, TypeError):
                         pass   # no cache: the next process counts again
         return copy.deepcopy(self._described)
 

@@ -222,7 +222,7 @@ class DefectMap:
 
     def save_cache(self) -> Path | None:
         """Keep this map as the instrument's (written atomically; a cache problem is only logged)."""
-        from ._io import atomic_open
+        from ._io import OutputError, atomic_open
 
         if not self.instrument or self.source != "session":
             return None
@@ -230,7 +230,7 @@ class DefectMap:
         try:
             with atomic_open(path, "w", mkdir=True, encoding="utf-8") as fh:
                 json.dump(self.to_json(), fh)
-        except OSError as exc:
+        except (OSError, OutputError) as exc:   # a full or read-only cache: no cache, no error
             log.info("defect map cache not written (%s)", exc)
             return None
         return path

@@ -127,7 +127,7 @@ def _cached_table(file):
 def _store_table(file, table) -> None:
     import pickle
 
-    from ._io import atomic_open
+    from ._io import OutputError, atomic_open
 
     path = _table_cache_file(file)
     if path is None:
@@ -135,8 +135,8 @@ def _store_table(file, table) -> None:
     try:
         with atomic_open(path, "wb", mkdir=True) as fh:
             pickle.dump(table, fh, protocol=pickle.HIGHEST_PROTOCOL)
-    except (OSError, pickle.PicklingError):
-        pass   # no cache: the next process parses the file again
+    except (OSError, OutputError, pickle.PicklingError):
+        pass   # no cache (a full or read-only cache folder): the next process parses the file again
 
 
 class EarthOrientation:

@@ -164,12 +164,12 @@ def _cached_window(path: Path, row0: int, col0: int) -> np.ndarray | None:
 def _store_window(path: Path, row0: int, col0: int, win: np.ndarray) -> None:
     """Keep a window for the next solve of the station (written atomically; a cache that cannot be
     written only costs the next process the read from the grid file)."""
-    from ._io import atomic_open
+    from ._io import OutputError, atomic_open
 
     try:
         with atomic_open(_window_cache_file(path, row0, col0), "wb", mkdir=True) as fh:
             np.save(fh, win, allow_pickle=False)
-    except OSError:
+    except (OSError, OutputError):
         pass
 
 
