@@ -930,6 +930,10 @@ def test_real_solver_four_sessions_resume(tmp_path, client, survey):
     assert pts["RIGA"] == pytest.approx([24.116, 56.951], abs=1e-9)
 
 
+# its own waits (the kill up to 120 s, the killed worker's restart up to 600 s) must fit in its
+# timeout: under the default 300 s a slow restart on a busy fresh clone ended in pytest-timeout's
+# os._exit of the whole pytest worker ("node down: Not properly terminated", seen at stop 34)
+@pytest.mark.timeout(900)
 def test_real_solver_worker_killed_mid_session(tmp_path, client, survey):
     root, truth = survey
     for p in [*root.glob("*/night1/running.*.pid"), root / "victim.lock"]:
