@@ -160,3 +160,8 @@ def test_console_script_output_to_a_full_disk_is_not_exit_0(tmp_path):
     with open("/dev/full", "w") as full:
         proc = subprocess.run([sys.executable, "-c", code], stdout=full, stderr=subprocess.PIPE, text=True)
     assert proc.returncode != 0
+    # the command's own print fails first: an error of the place (exit 2, one line), not of dzc
+    assert proc.returncode == 2, proc.stderr
+    assert proc.stderr.strip().splitlines() == [
+        "dzc: error: cannot write the output (no space left on device; standard output or a file being written)"], \
+        proc.stderr

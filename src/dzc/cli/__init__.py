@@ -152,6 +152,14 @@ def main(argv: list[str] | None = None) -> int:
               file=sys.stderr)
         return EXIT_INTERRUPTED
     except Exception as exc:  # unexpected: still one line, traceback with --verbose
+        from .._io import _WRITE_ERRNOS
+
+        if isinstance(exc, OSError) and exc.errno in _WRITE_ERRNOS:   # e.g. standard output on a full disk
+            why = (exc.strerror or type(exc).__name__).lower()
+            print(f"dzc: error: {exc.filename}: cannot write ({why})" if exc.filename else
+                  f"dzc: error: cannot write the output ({why}; standard output or a file being written)",
+                  file=sys.stderr)
+            return 2
         if args.verbose:
             raise
         msg = " ".join(f"{type(exc).__name__}: {exc}".split())
