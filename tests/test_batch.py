@@ -139,8 +139,15 @@ def cluster(tmp_path_factory):
     # kill (it would otherwise inherit the then-current test's DZC_DEFECTS_DIR of conftest.py and
     # see other cached maps than its peer: different results for the same session)
     env = {"DZC_DEFECTS_DIR": str(tmp_path_factory.mktemp("worker-defect-maps"))}
-    with LocalCluster(n_workers=2, processes=True, threads_per_worker=1, dashboard_address=":0",
-                      silence_logs=int(os.environ.get("DZC_TEST_DASK_LOGLEVEL", "50")), env=env) as c:
+    # a worker the kill test kills is restarted by its nanny; distributed's SpecCluster closes that
+    # nanny for good when the new worker has not registered within lost-worker-timeout (15 s by
+    # default), which on a busy fresh clone it had not ("Only 1/2 workers arrived after 600", the
+    # log showing "Closing Nanny … Reason: nanny-close" right after the restart; stop 34)
+    import dask
+
+    with dask.config.set({"distributed.deploy.lost-worker-timeout": "900s"}), \
+            LocalCluster(n_workers=2, processes=True, threads_per_worker=1, dashboard_address=":0",
+                         silence_logs=int(os.environ.get("DZC_TEST_DASK_LOGLEVEL", "50")), env=env) as c:
         yield c
 
 
