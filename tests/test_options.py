@@ -415,6 +415,27 @@ def test_internal_error_is_one_line_exit_1(monkeypatch, capsys):
         main(["-v", *FOV])
 
 
+def test_a_full_disk_is_exit_2_but_an_io_error_stays_internal(monkeypatch, capsys):
+    """An OSError only a write can have (ENOSPC, …) ends a command as an error of the place, one
+    line, exit 2, naming the file when the error does; EIO (a failing disk, also on reads) stays
+    an internal error."""
+    import errno
+
+    import dzc.cli.fov
+
+    def raising(exc):
+        def run(args):
+            raise exc
+        return run
+
+    monkeypatch.setattr(dzc.cli.fov, "run", raising(OSError(errno.ENOSPC, "No space left on device", "out.json")))
+    rc, out, err = cli(capsys, *FOV)
+    assert rc == 2 and err == "dzc: error: out.json: cannot write (no space left on device)\n"
+    monkeypatch.setattr(dzc.cli.fov, "run", raising(OSError(errno.EIO, "Input/output error")))
+    rc, out, err = cli(capsys, *FOV)
+    assert rc == 1 and err.startswith("dzc: internal error: OSError: [Errno 5]")
+
+
 def test_internal_error_with_verbose_prints_the_traceback():
     code = ("import sys, dzc.cli.fov\n"
             "def boom(args):\n    raise RuntimeError('kaput')\n"
