@@ -35,6 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from _claims import add_check_args, check
+from dzc.trajectory import EARTH_ROTATION_RATE_RAD_PER_S
 
 # README, "Is σ honest?" (the targets of issue 13; "Targets of issue 13 not yet all met"):
 # beyond 3σ (worse axis) ≤ 1 % for every pair count; mean σ ≤ 1.5 × the RMS error (each axis) from
@@ -205,9 +206,9 @@ def pooled_tail(recs: list[dict], min_pairs: int) -> str:
             f"({100 * k / len(z):.2f} %); P(≥ {k} | 0.27 % each) = {tail:.2f}")
 
 
-#: the longitude error of a time stamp late by 1 s: the sidereal day's rate (arcsec of longitude
-#: per second of UT1), times cos φ for the east-west arc
-SIDEREAL_ARCSEC_PER_S = 15.041067
+#: the longitude error of a time stamp late by 1 s: the Earth's rotation rate (arcsec of longitude
+#: per second of UT1, dzc.trajectory's), times cos φ for the east-west arc
+SIDEREAL_ARCSEC_PER_S = math.degrees(EARTH_ROTATION_RATE_RAD_PER_S) * 3600.0
 
 
 def pair_frames(k: int) -> tuple[int, int]:

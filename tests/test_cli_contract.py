@@ -155,6 +155,13 @@ def test_atomic_writer_refuses_to_replace_a_fits_file(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["f.dat"]   # no temporary file left
 
 
+def _no_space_left(*args, **kwargs):
+    """Stands in for a step of dzc's atomic writers on a full disk."""
+    import errno
+
+    raise OSError(errno.ENOSPC, "No space left on device")
+
+
 def test_a_full_disk_is_an_error_of_the_place_not_an_internal_error(tmp_path, monkeypatch, capsys):
     """ENOSPC while an output is written: one line naming the file and the cause, exit 2, no
     temporary file left and no half file; another OSError inside the block stays what it is."""
@@ -175,12 +182,9 @@ def test_a_full_disk_is_an_error_of_the_place_not_an_internal_error(tmp_path, mo
 
     import dzc._io as io
 
-    def full(*a, **k):
-        raise OSError(errno.ENOSPC, "No space left on device")
-
     # inside dzc's atomic writers only (a global os.replace would also fail numba's cache writes
     # on a machine whose kernel cache is not warm: a different error, not dzc's)
-    monkeypatch.setattr(io, "_normal_mode", full)
+    monkeypatch.setattr(io, "_normal_mode", _no_space_left)
     rc = main(["simulate", str(tmp_path / "sim"), "--preset", "small", "--frames", "2", "--noise-free"])
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and err[-1].startswith("dzc: error: ") and "no space left on device" in err[-1], err
@@ -190,17 +194,12 @@ def test_a_full_disk_is_an_error_of_the_place_not_an_internal_error(tmp_path, mo
 def test_a_full_cache_folder_costs_only_the_cache(tmp_path, monkeypatch):
     """dzc's own caches (EOP table, defect map, geoid window, catalogue summary) are written on a
     best-effort basis: a full disk there is no error of the command (the next process rebuilds)."""
-    import errno
-
     import dzc._io as io
     from dzc import eop, geoid
     from dzc.defects import DefectMap
 
-    def full(*a, **k):
-        raise OSError(errno.ENOSPC, "No space left on device")
-
     monkeypatch.setenv("DZC_CACHE_DIR", str(tmp_path / "cache"))
-    monkeypatch.setattr(io, "_normal_mode", full)
+    monkeypatch.setattr(io, "_normal_mode", _no_space_left)
     (tmp_path / "finals.txt").write_text("x")
     eop._store_table(tmp_path / "finals.txt", {"a": 1})
     geoid._store_window(tmp_path / "grid.bin", 0, 0, np.zeros((4, 4)))

@@ -148,7 +148,8 @@ def test_console_script_waits_for_a_running_thread(tmp_path):
 
 
 def test_console_script_output_to_a_full_disk_is_not_exit_0(tmp_path):
-    """Standard output that cannot be written at the final flush (/dev/full): exit 120, as Python."""
+    """Standard output on a full disk (/dev/full): never exit 0; the command's own write fails
+    first, so one line and exit 2 (a failure only at the final flush would be exit 120, as Python)."""
     import os
 
     if not os.path.exists("/dev/full"):

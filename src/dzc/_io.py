@@ -74,8 +74,7 @@ def _check_writable_folder(folder: Path, option: str, shown) -> None:
     try:
         fd, tmp = tempfile.mkstemp(prefix=".dzc-write-test.", dir=anc)
     except OSError as exc:
-        why = exc.strerror or type(exc).__name__
-        raise OutputError(f"{option}: cannot write into {anc} ({why.lower()})", shown) from None
+        raise OutputError(f"{option}: cannot write into {anc} ({os_error_reason(exc)})", shown) from None
     os.close(fd)
     os.unlink(tmp)
 
@@ -131,6 +130,14 @@ def check_output(path: str | os.PathLike | None, *, option: str, inputs=(), fold
 
 #: errors of writing a file (not of dzc): a full disk or quota, a failing or read-only device, too large a file
 _WRITE_ERRNOS = frozenset(getattr(errno, n) for n in ("ENOSPC", "EDQUOT", "EIO", "EROFS", "EFBIG") if hasattr(errno, n))
+#: those only a write can have: EIO is left out, a failing disk gives it to reads too (for an
+#: OSError whose origin is not known to be a write, :func:`dzc.cli.main`)
+_WRITE_ONLY_ERRNOS = _WRITE_ERRNOS - {errno.EIO}
+
+
+def os_error_reason(exc: OSError) -> str:
+    """An OSError's cause in a dzc error line: its strerror in lower case (``no space left on device``)."""
+    return (exc.strerror or type(exc).__name__).lower()
 
 
 def _normal_mode(tmp: str) -> None:
@@ -156,8 +163,7 @@ def atomic_path(path: str | os.PathLike, *, mkdir: bool = False, replace_fits: b
             folder.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=folder)
     except OSError as exc:
-        why = (exc.strerror or type(exc).__name__).lower()
-        raise OutputError(f"cannot write ({why})", path) from None
+        raise OutputError(f"cannot write ({os_error_reason(exc)})", path) from None
     os.close(fd)
     try:
         _normal_mode(tmp)
@@ -169,8 +175,7 @@ def atomic_path(path: str | os.PathLike, *, mkdir: bool = False, replace_fits: b
         except OSError:
             pass
         if isinstance(exc, OSError) and exc.errno in _WRITE_ERRNOS:   # a full disk is no bug of dzc's
-            raise OutputError(f"cannot write ({(exc.strerror or type(exc).__name__).lower()})",
-                              path) from None
+            raise OutputError(f"cannot write ({os_error_reason(exc)})", path) from None
         raise
 
 

@@ -31,6 +31,7 @@ from typing import Callable, Sequence
 import numpy as np
 
 from .errors import DzcError, SolveError
+from .trajectory import EARTH_ROTATION_RATE_RAD_PER_S
 from .geometry import ARCSEC_PER_RAD, gnomonic, lonlat_deg, tangent_basis, unit, unit_from_lonlat_deg, wrap_deg
 
 log = logging.getLogger("dzc.calibrate")
@@ -43,7 +44,7 @@ TILT_MAX_SIGMA_ANGLE_DEG = 1.0
 #: pairs whose tilt residual exceeds this many rms are left out (once)
 CLIP_RMS = 4.0
 #: Earth's rotation in longitude per second of time (arcsec/s): a clock offset δt moves Λ by −ω·δt
-EARTH_ROTATION_ARCSEC_PER_S = 15.041067
+EARTH_ROTATION_ARCSEC_PER_S = EARTH_ROTATION_RATE_RAD_PER_S * ARCSEC_PER_RAD   # 15.041067″/s
 #: alternations of the camera model's fit (per-frame plates ↔ the sensor's distortion)
 CAMERA_ITERATIONS = 12
 #: a session's axis pixel agrees with the others when the χ² test's p is above this

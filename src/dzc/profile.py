@@ -42,7 +42,7 @@ import os
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-from ._io import atomic_path, atomic_write_text
+from ._io import atomic_path, atomic_write_text, os_error_reason
 from .errors import DzcError
 
 ARCSEC_RAD = math.pi / (180.0 * 3600.0)
@@ -136,7 +136,7 @@ def read_stations_csv(path: str | os.PathLike) -> list[ProfileStation]:
         with open(path, newline="", encoding="utf-8-sig") as fh:
             lines = [(i, ln) for i, ln in enumerate(fh, 1) if ln.strip() and not ln.lstrip().startswith("#")]
     except OSError as exc:
-        raise ProfileError(f"cannot read ({(exc.strerror or type(exc).__name__).lower()})", path) from None
+        raise ProfileError(f"cannot read ({os_error_reason(exc)})", path) from None
     except UnicodeDecodeError:
         raise ProfileError("not a text (UTF-8) CSV file", path) from None
     if not lines:

@@ -1792,10 +1792,12 @@ def _check_scale(works, plates, ok_frames, warnings: list[str]) -> None:
     nominal = math.sqrt(info.pixel_scale_x_arcsec * info.pixel_scale_y_arcsec)
     rel = fitted / nominal - 1.0
     if abs(rel) > SCALE_WARN_FRACTION:
+        from .identify import SCALE_TOLERANCE
+
         warnings.append(f"the plate scale is {fitted:.4f}\"/px, {rel:+.1%} from the {nominal:.4f}\"/px of FOCALLEN "
                         f"{info.focal_length_mm:g} mm and XPIXSZ {info.pixel_size_x_um:g} µm: with these pixels the focal "
-                        f"length is {info.focal_length_mm * nominal / fitted:.1f} mm; correct FOCALLEN (beyond ±6 % the "
-                        "identification fails)")
+                        f"length is {info.focal_length_mm * nominal / fitted:.1f} mm; correct FOCALLEN (beyond "
+                        f"±{SCALE_TOLERANCE * 100:g} % the identification fails)")
 
 
 def _longitude_only_note(xi_arcsec: float, eta_arcsec: float, mean, lim_arcsec: float) -> str:

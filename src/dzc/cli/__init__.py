@@ -10,7 +10,6 @@ exist (yet) is skipped, so stages can land independently.
 from __future__ import annotations
 
 import argparse
-import errno
 import importlib
 import importlib.util
 import logging
@@ -127,12 +126,6 @@ def _setup_logging(args) -> None:
     pyw.propagate = False
 
 
-#: errors only a write can have (a full disk or quota, too large a file, a read-only file system;
-#: not EIO, which a failing disk gives a read too): a command ending in one is an error of the
-#: place it writes to, exit 2, not an internal error
-_WRITE_ONLY_ERRNOS = frozenset(getattr(errno, n) for n in ("ENOSPC", "EDQUOT", "EFBIG", "EROFS") if hasattr(errno, n))
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -159,8 +152,11 @@ def main(argv: list[str] | None = None) -> int:
               file=sys.stderr)
         return EXIT_INTERRUPTED
     except Exception as exc:  # unexpected: still one line, traceback with --verbose
-        if isinstance(exc, OSError) and exc.errno in _WRITE_ONLY_ERRNOS:   # e.g. standard output on a full disk
-            why = (exc.strerror or type(exc).__name__).lower()
+        from .._io import _WRITE_ONLY_ERRNOS, os_error_reason
+
+        # an error only a write can have (standard output on a full disk): of the place, not of dzc
+        if isinstance(exc, OSError) and exc.errno in _WRITE_ONLY_ERRNOS:
+            why = os_error_reason(exc)
             print(f"dzc: error: {exc.filename}: cannot write ({why})" if exc.filename else
                   f"dzc: error: cannot write the output ({why}; standard output or a file being written)",
                   file=sys.stderr)
