@@ -316,6 +316,14 @@ def test_tilt_check_sees_a_reversed_sign_and_a_stuck_meter():
     assert not chk.ok and "stuck" in chk.reason
 
 
+def test_a_tilt_that_stays_the_same_cannot_be_checked():
+    """A constant tilt moves the axis and the readings by constants: reversed readings fit as well."""
+    chk = check_tilt_readings(np.random.default_rng(1).normal(0, 1, (16, 2)), -0.37, 0.96, 18)
+    assert chk.ok and not chk.checked and chk.to_dict()["checked"] is False
+    chk = check_tilt_readings(np.random.default_rng(1).normal(0, 1, (16, 2)), 0.98, 0.05, 18)
+    assert chk.ok and chk.checked
+
+
 # --------------------------------------------------------------------------- rendered sessions
 
 @pytest.fixture(scope="module")
@@ -367,6 +375,8 @@ def test_full_session_sigma_is_measured(session):
     # realistic image motion (0.25" per frame): σ is neither formal nor huge
     assert 0.03 < r["sigma_latitude_arcsec"] < 0.2
     assert r["tilt"]["check"]["ok"] and r["tilt"]["source"] == "header"
+    # the axis wobbles (0.3" per frame): the readings were checked, no warning about them
+    assert r["tilt"]["check"]["checked"] and not any("could not be checked" in w for w in r["warnings"])
 
 
 def test_missing_tilt_refuses_or_counts_the_assumed_level(session, tmp_path):
@@ -402,6 +412,26 @@ def test_wrong_tilt_readings_are_caught(session, tmp_path, kind):
     r = solve_session(s, workers=1, assume_level_arcsec=6.0).to_dict()
     assert within_3_sigma(r, truth) and not r["tilt"]["check"]["ok"]
     assert any("tilt readings not used" in w for w in r["warnings"])
+
+
+def test_unchecked_tilt_readings_are_named(clean_session, tmp_path):
+    """Without wobble the tilt check cannot tell reversed readings from right ones (both fit): the
+    result says that Φ, Λ rely on the meter's signs and by how much (twice the correction)."""
+    d, truth = clean_session
+
+    def reverse(h):
+        h["TILTX"], h["TILTY"] = -h["TILTX"], -h["TILTY"]
+
+    for folder, right in ((d, True), (_copy(d, tmp_path / "reversed", reverse), False)):
+        r = solve_session(folder, workers=1).to_dict()
+        assert r["tilt"]["check"]["ok"] and not r["tilt"]["check"]["checked"]
+        w = [w for w in r["warnings"] if "could not be checked" in w]
+        assert len(w) == 1 and "reversed signs" in w[0], r["warnings"]
+        size = float(w[0].split("moved the plumb line by ")[1].split("″")[0])
+        assert size == pytest.approx(4.7, abs=0.1)      # the simulated axis tilt, (4.0, −2.5)″
+        assert within_3_sigma(r, truth) == right
+        if not right:    # the warning's bound holds
+            assert max(abs(e) for e in err_arcsec(r, truth)) <= 2 * size + 0.05
 
 
 def test_two_nights_in_one_folder_are_two_sessions(session, tmp_path):

@@ -103,8 +103,10 @@ def test_wrong_approximate_position_solved_blindly(clean_session):
     default) identifies every frame, and the answer is the right one (never a wrong answer)."""
     d, truth = clean_session
     r = solve_session(d, workers=1, approx_lat_deg=truth["geodetic_latitude_deg"] + 20.0).to_dict()
-    assert r["warnings"] == ["16 of 16 frames identified without a prior (blind identification): the local "
-                             "identification about the header position failed"]
+    # (and that the clean session's tilt, which does not wobble, could not be checked)
+    assert [w for w in r["warnings"] if "could not be checked" not in w] == [
+        "16 of 16 frames identified without a prior (blind identification): the local identification about the "
+        "header position failed"]
     dlat, dlon = err_arcsec(r, truth)
     assert abs(dlat) < 0.006 and abs(dlon) < 0.006, (dlat, dlon)   # as the right approximate position
     assert all(f["status"] == "ok" and f["identification"]["blind"]["ok"] for f in r["frames"])

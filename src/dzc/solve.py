@@ -1276,7 +1276,7 @@ def _solve_part(part: _Part, clock: tuple[float, float]):
     jump = _axis_jump(pairs, works)
     if jump is not None:
         return None, jump
-    check = _tilt_check(pairs, works)
+    check = _tilt_check([p for p, u in zip(pairs, mean.used) if u], works)   # (not the robust mean's outliers)
     if not check.ok:
         if settings.assume_level_arcsec is None:
             raise SolveError(f"{check.reason}: not used; give --assume-level ARCSEC to solve without the readings "
@@ -1456,7 +1456,7 @@ def _tilt_check(pairs: list[PairSolution], works):
     frames = sorted({k for p in with_t for k in p.ij})
     tilts = [(works[k].info.tilt_x_arcsec, works[k].info.tilt_y_arcsec) for k in frames]
     if not with_t:
-        return TiltCheck(None, None, True, "no readings")
+        return TiltCheck(None, None, True, "no readings", checked=False)
     A, T, M, P, V = _pair_arrays(with_t)
     g, sg, dof = tilt_gain(A, T, M, P, V) if len(with_t) >= 2 else (None, None, 0)
     return check_tilt_readings(tilts, g, sg, dof)
@@ -1558,6 +1558,7 @@ def _session_result(part: _Part, plates, pairs: list[PairSolution], mean, check,
     unc, systematic = _session_sigma(pairs, mean, settings, warnings)
     _add_instrument_sigma(ins, unc, [p for p in pairs if p.used])
     joint = _joint(plates, works, pairs, mean, warnings, use_tilt=check.ok, instrument=ins)
+    _unchecked_tilt(check, pairs, unc, ins, warnings)
     ok_frames = [k for k, p in enumerate(plates) if p is not None and p.plate is not None]
     site = _mean_site([works[k].info for k in ok_frames] or [part.session.frames[0]])
     xi, eta = deflection_arcsec(mean.lat_deg, mean.lon_deg, site[0], site[1])
@@ -1680,6 +1681,26 @@ def _position(mean, unc, site, xi, eta) -> dict:
         "geodetic_latitude_deg": site[0], "geodetic_longitude_deg": site[1], "geodetic_height_m": site[2],
         "xi_arcsec": xi, "eta_arcsec": eta,
     }
+
+
+def _unchecked_tilt(check, pairs: list[PairSolution], unc, ins, warnings: list[str]) -> None:
+    """Warn when tilt readings that could not be checked (:func:`dzc.zenith.check_tilt_readings`:
+    the tilt stayed the same) moved the plumb line by more than 1.5 σ: a meter with reversed
+    signs would then put Φ, Λ beyond 3 σ off, twice the correction.  A determined tiltmeter
+    calibration (``--instrument``) has checked the meter's signs and axes: no warning."""
+    if check.checked or (ins is not None and ins.tilt_matrix is not None):
+        return
+    used = [p for p in pairs if p.used and p.tilt_available]
+    if not used:
+        return
+    c = np.mean([[p.tilt_correction_lat_arcsec, p.tilt_correction_lon_arcsec] for p in used], axis=0)
+    size = float(math.hypot(c[0], c[1]))
+    if 2.0 * size <= 3.0 * max(unc.sigma_lat_arcsec, unc.sigma_lon_arcsec):
+        return
+    warnings.append(f"the tilt readings could not be checked against the astrometric axis ({check.reason}): Φ, Λ rely on TILTX/TILTY being along image +x, +y with the "
+                    f"signs of docs/frames.md; they moved the plumb line by {size:.1f}″, so a meter with reversed "
+                    f"signs or turned axes would put Φ, Λ up to {2 * size:.1f}″ off (calibrate it once: dzc calibrate, "
+                    "docs/calibration.md, and solve with --instrument)")
 
 
 def _tilt_summary(pairs: list[PairSolution], settings: SolveSettings, check) -> dict:

@@ -718,9 +718,14 @@ class TiltCheck:
     sigma_gain: float | None
     ok: bool
     reason: str
+    #: whether the readings could be checked: False when the instrument's tilt changed too little
+    #: during the session, against the pairs' scatter (a meter with reversed signs or turned axes
+    #: then goes unnoticed)
+    checked: bool = True
 
     def to_dict(self) -> dict:
-        return {"gain": self.gain, "sigma_gain": self.sigma_gain, "ok": self.ok, "reason": self.reason}
+        return {"gain": self.gain, "sigma_gain": self.sigma_gain, "ok": self.ok, "checked": self.checked,
+                "reason": self.reason}
 
 
 def tilt_gain(axis_en_rad: np.ndarray, tilt_en_rad: np.ndarray, M: Sequence[np.ndarray], p_px: np.ndarray,
@@ -772,13 +777,21 @@ def check_tilt_readings(tilts_arcsec: Sequence[tuple[float, float]], gain: float
     """Judge the tiltmeter readings of a session: stuck (the same values in every frame of a
     turning instrument), or a gain (:func:`tilt_gain`) that disagrees with 1 (a reversed sign
     gives −1) by more than Student's t at TILT_CHECK_ALPHA (two-sided) with ``dof`` degrees of
-    freedom, and by more than 0.35."""
+    freedom, and by more than 0.35.
+
+    Only a change of the tilt during the session tells: a tilt that stays the same moves the
+    astrometric axis and the readings by constants that the unknown plumb line and the meter's
+    zero offset take up, so readings with both signs reversed, or with the meter's axes turned,
+    fit as well as right ones.  When the gain is that poorly determined (σ > 0.5) the check is
+    ``ok`` but not ``checked``."""
     t = np.asarray(tilts_arcsec, float)
     if len(t) >= min_frames and np.ptp(t[:, 0]) == 0.0 and np.ptp(t[:, 1]) == 0.0:
         return TiltCheck(gain, sigma_gain, False, f"TILTX/TILTY are the same in all {len(t)} frames while the "
                          "instrument turns: the tiltmeter is stuck or not read")
     if gain is None or sigma_gain is None or sigma_gain > 0.5 or dof < 1:
-        return TiltCheck(gain, sigma_gain, True, "the readings vary too little to check them against the astrometric axis")
+        why = ("one pair is too few" if dof < 1 and gain is None else
+               "the tilt changed too little during the session to tell right readings from reversed ones")
+        return TiltCheck(gain, sigma_gain, True, why, checked=False)
     from scipy.special import stdtrit
 
     crit = float(stdtrit(dof, 1.0 - TILT_CHECK_ALPHA / 2.0))
