@@ -109,6 +109,17 @@ def test_instrument_encoder_and_reference_corrections():
     assert (lon - 9.0) * 3600 * math.cos(math.radians(lat)) == pytest.approx(0.18)
 
 
+def test_a_minimal_instrument_file_is_described(tmp_path):
+    """Only what load_instrument requires (a file written by hand or by another program): the
+    result's description of the changes does not need calibrate's extra keys."""
+    p = tmp_path / "instrument.json"
+    p.write_text('{"format": "dzc-instrument", "format_version": 1, '
+                 '"tiltmeter": {"determined": true, "matrix": [[1.01, 0], [0, 0.99]]}, '
+                 '"encoder": {"determined": true, "a_arcsec": 3.0, "b_arcsec": -4.0}}')
+    ch = load_instrument(p).record()["changes"]
+    assert "1.0100" in ch["tiltmeter"] and 'a +3.0"' in ch["encoder"]
+
+
 @pytest.mark.parametrize("content, why", [
     (None, "no such file"),
     ("{not json", "not JSON"),

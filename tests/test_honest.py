@@ -432,6 +432,13 @@ def test_unchecked_tilt_readings_are_named(clean_session, tmp_path):
         assert within_3_sigma(r, truth) == right
         if not right:    # the warning's bound holds
             assert max(abs(e) for e in err_arcsec(r, truth)) <= 2 * size + 0.05
+    # a determined tiltmeter calibration has checked the meter's signs and axes: no warning
+    ins = tmp_path / "instrument.json"
+    ins.write_text(json.dumps({"format": "dzc-instrument", "format_version": 1,
+                               "tiltmeter": {"determined": True, "matrix": [[1.0, 0.0], [0.0, 1.0]]}}))
+    r = solve_session(d, workers=1, instrument=str(ins)).to_dict()
+    assert not r["tilt"]["check"]["checked"] and not any("could not be checked" in w for w in r["warnings"])
+    assert within_3_sigma(r, truth)
 
 
 def test_two_nights_in_one_folder_are_two_sessions(session, tmp_path):

@@ -94,15 +94,22 @@ class Instrument:
         out = {}
         t = self.doc.get("tiltmeter") or {}
         if self.tilt_matrix is not None:
-            out["tiltmeter"] = (f"readings turned into image-axis tilts with matrix⁻¹ (scale_x {t.get('scale_x'):.4f}, "
-                                f"scale_y {t.get('scale_y'):.4f}, axes {t.get('axes_angle_deg'):+.3f} deg)")
+            sx, sy, sa = (t.get(k) for k in ("scale_x", "scale_y", "axes_angle_deg"))
+            if _finite(sx, sy, sa):
+                how = f"scale_x {sx:.4f}, scale_y {sy:.4f}, axes {sa:+.3f} deg"
+            else:   # (a file written by hand or another program: the matrix is what is required)
+                how = "matrix " + ", ".join(f"{v:.4f}" for v in self.tilt_matrix.ravel())
+            out["tiltmeter"] = f"readings turned into image-axis tilts with matrix⁻¹ ({how})"
         if self.encoder_ab_arcsec is not None:
             e = self.doc["encoder"]
-            out["encoder"] = (f"ROTATANG eccentricity removed ({e['eccentricity_arcsec']:.1f}\" at phase "
-                              f"{e['eccentricity_phase_deg']:.1f} deg)")
+            ecc, phase = e.get("eccentricity_arcsec"), e.get("eccentricity_phase_deg")
+            a, b = self.encoder_ab_arcsec
+            how = (f"{ecc:.1f}\" at phase {phase:.1f} deg" if _finite(ecc, phase) else f"a {a:+.1f}\", b {b:+.1f}\"")
+            out["encoder"] = f"ROTATANG eccentricity removed ({how})"
         if self.camera is not None:
-            out["camera"] = (f"stars corrected with the fixed camera model (max {self.doc['camera'].get('max_correction_px', 0):.3f} px); "
-                             f"each frame fits the {self.camera.plate_model} model")
+            mc = self.doc["camera"].get("max_correction_px")
+            out["camera"] = ("stars corrected with the fixed camera model" + (f" (max {mc:.3f} px)" if _finite(mc) else "")
+                             + f"; each frame fits the {self.camera.plate_model} model")
         if self.bias_lat_arcsec is not None:
             out["reference"] = (f"latitude bias {self.bias_lat_arcsec:+.3f}\" and longitude bias {self.bias_lon_arcsec:+.3f}\" "
                                 "removed (reference station)")
