@@ -336,6 +336,20 @@ def test_date_obs_refusals(text, words):
     assert "DATE-OBS" in msg and words in msg and "\n" not in msg
 
 
+def test_date_obs_with_the_time_of_day_in_time_obs():
+    """The older FITS convention: the date in DATE-OBS, the time of day in TIME-OBS."""
+    from dzc.frames import _time
+
+    t = _time({"DATE-OBS": "2016-02-15", "TIME-OBS": "19:20:00.125"}, "DATE-OBS", "f.fits")
+    assert t.isot == "2016-02-15T19:20:00.125"
+    for bad in ("19:20", "7:20:00", 72000.0):
+        with pytest.raises(FrameError, match="TIME-OBS .* is not a time of day.*'2016-02-15' has the date alone"):
+            _time({"DATE-OBS": "2016-02-15", "TIME-OBS": bad}, "DATE-OBS", "f.fits")
+    # a full DATE-OBS wins over a TIME-OBS (which is then not read)
+    t = _time({"DATE-OBS": "2016-02-15T19:20:01", "TIME-OBS": "00:00:00"}, "DATE-OBS", "f.fits")
+    assert t.isot == "2016-02-15T19:20:01.000"
+
+
 def test_date_obs_offset_refusal_gives_the_utc_instant():
     with pytest.raises(FrameError, match=r"'2026-03-01T20:00:00.000' is the same instant"):
         _date_obs("2026-03-01T21:00:00+01:00")

@@ -348,16 +348,30 @@ _ISO_FORM = "YYYY-MM-DDThh:mm:ss[.sss]"
 
 
 def _time(header, key, path) -> Time:
+    """The UTC epoch of header keyword ``key`` (ISO 8601 with the time of day).  A ``DATE-OBS``
+    with the date alone takes its time of day from ``TIME-OBS`` (the older FITS convention)."""
+    val = header[key]
+    if key == "DATE-OBS" and isinstance(val, str) and re.fullmatch(r"\d{4}-\d{2}-\d{2}", val.strip()) \
+            and "TIME-OBS" in header:
+        tod = header["TIME-OBS"]
+        if not isinstance(tod, str) or not re.fullmatch(r"\d{2}:\d{2}:\d{2}(\.\d*)?", tod.strip()):
+            raise FrameError(f"header keyword TIME-OBS = {tod!r} is not a time of day hh:mm:ss[.sss] (DATE-OBS = "
+                             f"{val!r} has the date alone)", path)
+        return _time_value(f"{val.strip()}T{tod.strip()}", "DATE-OBS + TIME-OBS", path)
+    return _time_value(val, key, path)
+
+
+def _time_value(val, key, path) -> Time:
     from astropy.time import Time
 
-    val = header[key]
     if not isinstance(val, str) or not val.strip():
         raise FrameError(f"header keyword {key} = {val!r} is not an ISO 8601 date-time string ({_ISO_FORM})", path)
     text = val.strip()
     m = _ISOT.fullmatch(text)
     if m is None:
         if re.fullmatch(r"\d{4}-\d{2}-\d{2}", text):
-            raise FrameError(f"header keyword {key} = {val!r} has no time of day (need {_ISO_FORM})", path)
+            raise FrameError(f"header keyword {key} = {val!r} has no time of day (need {_ISO_FORM}, or the time "
+                             "of day in TIME-OBS)", path)
         if re.fullmatch(r"\d{4}-\d{2}-\d{2}[Tt ]\d{2}:\d{2}", text):
             raise FrameError(f"header keyword {key} = {val!r} has no seconds (need {_ISO_FORM})", path)
         raise FrameError(f"header keyword {key} = {val!r} is not an ISO 8601 date-time ({_ISO_FORM}, UTC)", path)
