@@ -314,6 +314,9 @@ def test_tilt_check_sees_a_reversed_sign_and_a_stuck_meter():
     assert g == pytest.approx(-1.0, abs=0.15) and not chk.ok and "reversed sign" in chk.reason
     chk = check_tilt_readings(np.tile([1.2, -0.4], (16, 1)), None, None, 0)
     assert not chk.ok and "stuck" in chk.reason
+    # a gain below 0 that is not −1 (a zero drifting 1.5" in the session gave −0.23 ± 0.12) is no reversed sign
+    chk = check_tilt_readings(rng.normal(0, 1, (16, 2)), -0.23, 0.12, 20)
+    assert not chk.ok and "reversed" not in chk.reason and "drifting zero" in chk.reason
 
 
 def test_a_tilt_that_stays_the_same_cannot_be_checked():
@@ -486,6 +489,53 @@ def test_a_changed_set_up_without_a_gap_splits(tmp_path, change, why):
     assert why in res[1].data["part"]["begins"] and res[1].data["part"]["first_frame"] == "later_000.fits"
     for r, t in zip(res, (ta, tb)):
         assert within_3_sigma(r.to_dict(), t)
+
+
+def test_a_glitch_of_one_reading_is_no_set_up_change():
+    """The set-up split looks for a step in the pairs' series, not for one value far off: a
+    glitch at the end of a short side made a 'step' of half its size (solve._change_point)."""
+    from dzc.solve import _change_point
+
+    rng = np.random.default_rng(3)
+    Z = np.array([1.5, -0.8]) + rng.normal(0, 0.03, (8, 2))
+    glitch = Z.copy()
+    glitch[1, 0] += 5.0
+    assert _change_point(glitch, 2.0) is None
+    for at in (2, 4, 6):
+        step = Z.copy()
+        step[at:, 0] += 5.0
+        cp = _change_point(step, 2.0)
+        assert cp is not None and cp[1] == at and cp[0] == pytest.approx(5.0, abs=0.2)
+
+
+def test_one_wrong_reading_or_encoder_value(session, tmp_path):
+    """One frame's TILTX 10" off: its pair is rejected (not a re-zeroed meter splitting the
+    session); one frame's ROTATANG 45° off: it and the frame it belonged with are named as
+    unpaired."""
+    d, truth = session
+
+    def glitch(h):
+        h["TILTX"] = h["TILTX"] + 10.0
+
+    r = solve_session(_one_edited(d, tmp_path / "tilt", "frame_001.fits", glitch), workers=1).to_dict()
+    assert r["part"]["of"] == 1 and r["part"]["begins"] is None and len(r["pairs"]) == 8
+    assert [p["frames"] for p in r["pairs"] if not p["used"]] == [["frame_001.fits", "frame_005.fits"]]
+    assert within_3_sigma(r, truth)
+
+    def encoder(h):
+        h["ROTATANG"] = (h["ROTATANG"] + 45.0) % 360.0
+
+    r = solve_session(_one_edited(d, tmp_path / "rot", "frame_001.fits", encoder), workers=1).to_dict()
+    assert r["pairs_used"] == 7 and within_3_sigma(r, truth)
+    lone = [w for w in r["warnings"] if "without an opposite frame" in w]
+    assert len(lone) == 1 and lone[0].startswith("2 frame(s)") and "frame_001.fits (ROTATANG 90.0°)" in lone[0]
+
+
+def _one_edited(src, dst, name, edit):
+    _copy(src, dst)
+    with fits.open(dst / name, mode="update") as hdul:
+        edit(hdul[0].header)
+    return dst
 
 
 def test_header_position_two_degrees_off(session, tmp_path):

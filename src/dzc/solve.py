@@ -28,7 +28,7 @@ import numpy as np
 
 from . import __version__, _scratch
 from .errors import DzcError, SolveError
-from .frames import FrameInfo, Session, read_frame_data, read_session
+from .frames import OPPOSITE_TOLERANCE_DEG, FrameInfo, Session, read_frame_data, read_session
 from .geometry import ARCSEC_PER_RAD, east_arc_arcsec, gnomonic, lonlat_deg, pixel_angle_rad, tangent_basis, unit_from_lonlat_deg
 from .zenith import (
     axis_covariance, axis_point, check_tilt_readings, deflection_arcsec, honest_sigma, joint_adjustment,
@@ -1465,11 +1465,15 @@ def _tilt_check(pairs: list[PairSolution], works):
 def _change_point(P: np.ndarray, min_step: float):
     """The split of a time-ordered series of 2-vectors with the least scatter of both sides about
     their medians: ``(step between the medians, index of the first of the right side)``, or None
-    when the step is not above ``min_step`` and 10 times the scatter."""
+    when the step is not above ``min_step`` and 10 times the scatter.  Only splits where every
+    value is nearer its own side's median than the other side's count: one value far off (a
+    reading glitch in one frame) at the end of a short side is not a step."""
     best = None
     for s in range(2, len(P) - 1):
         L, R = P[:s], P[s:]
         mL, mR = np.median(L, axis=0), np.median(R, axis=0)
+        if np.any(np.hypot(*(L - mL).T) >= np.hypot(*(L - mR).T)) or np.any(np.hypot(*(R - mR).T) >= np.hypot(*(R - mL).T)):
+            continue
         res = np.r_[np.hypot(*(L - mL).T), np.hypot(*(R - mR).T)]
         cost = float(res.sum())
         if best is None or cost < best[2]:
@@ -1559,6 +1563,7 @@ def _session_result(part: _Part, plates, pairs: list[PairSolution], mean, check,
     _add_instrument_sigma(ins, unc, [p for p in pairs if p.used])
     joint = _joint(plates, works, pairs, mean, warnings, use_tilt=check.ok, instrument=ins)
     _unchecked_tilt(check, pairs, unc, ins, warnings)
+    _unpaired(works, part.session, warnings)
     ok_frames = [k for k, p in enumerate(plates) if p is not None and p.plate is not None]
     site = _mean_site([works[k].info for k in ok_frames] or [part.session.frames[0]])
     xi, eta = deflection_arcsec(mean.lat_deg, mean.lon_deg, site[0], site[1])
@@ -1681,6 +1686,18 @@ def _position(mean, unc, site, xi, eta) -> dict:
         "geodetic_latitude_deg": site[0], "geodetic_longitude_deg": site[1], "geodetic_height_m": site[2],
         "xi_arcsec": xi, "eta_arcsec": eta,
     }
+
+
+def _unpaired(works: list[FrameWork], session: Session, warnings: list[str]) -> None:
+    """Warn about the solved frames of the part that are in no opposite pair (no free frame at
+    ROTATANG + 180° ± 2°: a frame missing, or a wrong ROTATANG), which the session does not use."""
+    paired = {k for ij in session.pairs for k in ij}
+    lone = [w.info for k, w in enumerate(works) if k not in paired and w.outcome.ok]
+    if lone:
+        rot = lambda r: "no ROTATANG" if r is None else f"ROTATANG {r:.1f}°"   # noqa: E731
+        names = ", ".join(f"{f.name} ({rot(f.rotation_deg)})" for f in lone[:4]) + ("…" if len(lone) > 4 else "")
+        warnings.append(f"{len(lone)} frame(s) left without an opposite frame to pair with (ROTATANG 180° ± "
+                        f"{OPPOSITE_TOLERANCE_DEG:g}° apart), not used: {names}")
 
 
 def _unchecked_tilt(check, pairs: list[PairSolution], unc, ins, warnings: list[str]) -> None:

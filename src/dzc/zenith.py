@@ -797,8 +797,9 @@ def check_tilt_readings(tilts_arcsec: Sequence[tuple[float, float]], gain: float
     crit = float(stdtrit(dof, 1.0 - TILT_CHECK_ALPHA / 2.0))
     if abs(gain - 1.0) > max(crit * sigma_gain, 0.35):
         varies = len(t) >= 2 and (np.ptp(t[:, 0]) > 1.0 or np.ptp(t[:, 1]) > 1.0)
-        hint = " (reversed sign?)" if gain < 0 else (" (stuck or not read?)" if abs(gain) < 0.35 and not varies
-                                                      else " (wrong scale or axes?")
+        hint = (" (reversed sign?)" if abs(gain + 1.0) <= max(crit * sigma_gain, 0.35) else
+                " (stuck or not read?)" if abs(gain) < 0.35 and not varies else
+                " (wrong scale or axes, or a drifting zero?")
         if not hint.endswith(")"):
             hint += " calibrate the tiltmeter: dzc calibrate, docs/calibration.md)"
         return TiltCheck(gain, sigma_gain, False, f"the tilt readings disagree with the astrometric axis: gain "
