@@ -510,8 +510,8 @@ def test_a_glitch_of_one_reading_is_no_set_up_change():
 
 def test_one_wrong_reading_or_encoder_value(session, tmp_path):
     """One frame's TILTX 10" off: its pair is rejected (not a re-zeroed meter splitting the
-    session); one frame's ROTATANG 45° off: it and the frame it belonged with are named as
-    unpaired."""
+    session); one frame's ROTATANG 45° off: paired by its plate's turn, with a warning; a frame
+    missing: its partner is named as unpaired."""
     d, truth = session
 
     def glitch(h):
@@ -526,9 +526,16 @@ def test_one_wrong_reading_or_encoder_value(session, tmp_path):
         h["ROTATANG"] = (h["ROTATANG"] + 45.0) % 360.0
 
     r = solve_session(_one_edited(d, tmp_path / "rot", "frame_001.fits", encoder), workers=1).to_dict()
+    assert r["pairs_used"] == 8 and within_3_sigma(r, truth)
+    [w] = [w for w in r["warnings"] if "ROTATANG" in w]
+    assert "frame_001.fits (ROTATANG 90.0°, its plate 45.0°)" in w and "paired by the plates' turn" in w
+    assert ["frame_001.fits", "frame_005.fits"] in [p["frames"] for p in r["pairs"]]
+    # a frame missing: its partner is named
+    r = solve_session(_copy(d, tmp_path / "missing", names={f"frame_{k:03d}.fits" for k in range(16)} - {"frame_005.fits"}),
+                      workers=1).to_dict()
     assert r["pairs_used"] == 7 and within_3_sigma(r, truth)
-    lone = [w for w in r["warnings"] if "without an opposite frame" in w]
-    assert len(lone) == 1 and lone[0].startswith("2 frame(s)") and "frame_001.fits (ROTATANG 90.0°)" in lone[0]
+    [w] = [w for w in r["warnings"] if "without an opposite frame" in w]
+    assert w.startswith("1 frame(s)") and w.endswith("frame_001.fits (ROTATANG 45.0°)")
 
 
 def _one_edited(src, dst, name, edit):

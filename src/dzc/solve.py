@@ -1267,6 +1267,8 @@ def _sub_session(sess: Session, frames: list) -> Session:
 def _solve_part(part: _Part, clock: tuple[float, float]):
     """Stage 2 and the result of one set-up's frames.  Returns ``(SessionResult, None)`` or
     ``(None, (first frame of a new part, why))`` when the axis pixel or the tilt zero jumps."""
+    part.session = _pairs_by_plates(part)
+    _unpaired(part.works, part.session, part.warnings)
     part.session = _pairs_with_tilt(part)
     works, settings = part.works, part.settings
     t_sol = time.perf_counter()
@@ -1563,7 +1565,6 @@ def _session_result(part: _Part, plates, pairs: list[PairSolution], mean, check,
     _add_instrument_sigma(ins, unc, [p for p in pairs if p.used])
     joint = _joint(plates, works, pairs, mean, warnings, use_tilt=check.ok, instrument=ins)
     _unchecked_tilt(check, pairs, unc, ins, warnings)
-    _unpaired(works, part.session, warnings)
     ok_frames = [k for k, p in enumerate(plates) if p is not None and p.plate is not None]
     site = _mean_site([works[k].info for k in ok_frames] or [part.session.frames[0]])
     xi, eta = deflection_arcsec(mean.lat_deg, mean.lon_deg, site[0], site[1])
@@ -1686,6 +1687,67 @@ def _position(mean, unc, site, xi, eta) -> dict:
         "geodetic_latitude_deg": site[0], "geodetic_longitude_deg": site[1], "geodetic_height_m": site[2],
         "xi_arcsec": xi, "eta_arcsec": eta,
     }
+
+
+#: a frame whose ROTATANG is further than this from the turn its plate shows is re-paired by the plate
+ENCODER_CHECK_DEG = 5.0
+
+
+def _plate_turns_deg(works: list[FrameWork]):
+    """Each frame's turn as its first plate shows it: ``(frame indices, ROTATANG, turn implied by
+    the plate, plate − ROTATANG offset)`` with the direction (±1: the image turns with or against
+    ROTATANG; a mirrored camera turns the other way) and offset that most frames agree with; None
+    with fewer than 4 frames having both."""
+    from .geometry import wrap_deg
+
+    ks = [k for k, w in enumerate(works) if w.outcome.ok and w.plate0 is not None and w.plate0.plate is not None
+          and w.info.rotation_deg is not None]
+    if len(ks) < 4:
+        return None
+    R = np.array([works[k].info.rotation_deg for k in ks])
+    psi = np.array([works[k].plate0.plate.rotation_deg for k in ks])   # position angle of image +y at the tangent point
+    best = None
+    for d in (1.0, -1.0):
+        off = wrap_deg(psi - d * R)
+        # the offset most frames agree with: the frame offset with the least absolute deviation of all
+        cost = [float(np.abs(wrap_deg(off - o)).sum()) for o in off]
+        o = float(off[int(np.argmin(cost))])
+        res = wrap_deg(off - o)
+        if best is None or float(np.median(np.abs(res))) < best[0]:
+            best = (float(np.median(np.abs(res))), d, o, res)
+    _, d, o, res = best
+    implied = np.mod(d * (psi - o), 360.0)   # ROTATANG that the plate implies
+    return ks, R, implied, res
+
+
+def _pairs_by_plates(part: _Part) -> Session:
+    """ROTATANG checked against the frames' plates: a frame turned by more than ENCODER_CHECK_DEG
+    from what its header says (a wrong encoder reading, or a label swapped with another frame's)
+    is paired by the turn its plate shows, with a warning; the other frames keep their pairs.
+    When more than a quarter of the frames disagree, nothing is changed (a warning says so)."""
+    session = part.session
+    got = _plate_turns_deg(part.works)
+    if got is None:
+        return session
+    ks, R, implied, res = got
+    bad = [i for i in range(len(ks)) if abs(res[i]) > ENCODER_CHECK_DEG]
+    if not bad:
+        return session
+    names = ", ".join(f"{part.works[ks[i]].info.name} (ROTATANG {R[i]:.1f}°, its plate {implied[i]:.1f}°)" for i in bad[:4])
+    if len(bad) > len(ks) // 4:
+        part.warnings.append(f"ROTATANG disagrees with the plates' turn in {len(bad)} of {len(ks)} frames by more than "
+                             f"{ENCODER_CHECK_DEG:g}°: {names}{'…' if len(bad) > 4 else ''}; paired by ROTATANG")
+        return session
+    from .frames import find_opposite_pairs
+
+    rot = [f.rotation_deg for f in session.frames]
+    for i in bad:
+        rot[ks[i]] = float(implied[i])
+    t0 = session.frames[0].t_mid
+    pairs = find_opposite_pairs(rot, [(f.t_mid - t0).sec for f in session.frames])
+    part.warnings.append(f"ROTATANG of {len(bad)} frame(s) disagrees with the turn of their plates by more than "
+                         f"{ENCODER_CHECK_DEG:g}° (a wrong encoder reading?): {names}; paired by the plates' turn")
+    return Session(frames=session.frames, pairs=pairs, warnings=session.warnings, skipped=session.skipped)
 
 
 def _unpaired(works: list[FrameWork], session: Session, warnings: list[str]) -> None:
