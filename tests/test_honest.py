@@ -558,6 +558,46 @@ def test_header_position_two_degrees_off(session, tmp_path):
     assert any("not reported" in w and "SITELAT" in w and "Φ, Λ stand" in w for w in r["warnings"])
 
 
+def test_longitude_step_finds_a_step_not_noise_or_a_drift():
+    from dzc.solve import longitude_step
+
+    rng = np.random.default_rng(7)
+    false = sum(longitude_step(rng.normal(0, 1, 8)) is not None for _ in range(3000))
+    assert false <= 12                                  # CLOCK_STEP_ALPHA 1e-3 (3 expected)
+    d = rng.normal(0, 0.1, 8)
+    d[5:] -= 1.5
+    step, k = longitude_step(d)
+    assert k == 5 and step == pytest.approx(-1.5, abs=0.2)
+    assert longitude_step(rng.normal(0, 0.1, 16) + np.linspace(0, 1.5, 16)) is None   # a drift
+    assert longitude_step(d[:4]) is None                # too few pairs to tell
+
+
+def test_a_clock_that_jumps_mid_session(session, tmp_path):
+    """The second cycle's time stamps 0.2 s late (a clock stepped): its four pairs' longitudes
+    are 0.2 s × 15.04″ × cos φ off.  The step is found and named as the time it equals, and σ of
+    Λ includes half of it: the result is within 3σ (it was at the edge, 3.0σ, on the
+    independent session)."""
+    import re
+    from astropy.time import Time, TimeDelta
+
+    d, truth = session
+
+    def late(h):
+        h["DATE-OBS"] = (Time(h["DATE-OBS"], scale="utc") + TimeDelta(0.2, format="sec")).isot
+
+    dst = _copy(d, tmp_path / "jump")
+    for k in range(8, 16):
+        with fits.open(dst / f"frame_{k:03d}.fits", mode="update") as hdul:
+            late(hdul[0].header)
+    r = solve_session(dst, workers=1).to_dict()
+    w = next(w for w in r["warnings"] if "longitudes step" in w)
+    m = re.search(r"step by ([+-][0-9.]+)″ from the pair of frame_008.fits on \(as time stamps ([+-][0-9.]+) s late", w)
+    assert m, w
+    assert 0.15 < float(m.group(2)) < 0.25
+    assert r["sigma_longitude_arcsec"] >= abs(float(m.group(1))) / 2
+    assert within_3_sigma(r, truth)
+
+
 def test_gps_time_stamps_show_as_a_clock_error_in_the_warning(session, tmp_path):
     """DATE-OBS in GPS time (UTC + 18 s): Λ moves by −ω·18 s (η by ~−135″·cos φ … beyond 120″),
     Φ does not; the warning names the clock error that makes the longitude difference, with its

@@ -1464,10 +1464,10 @@ def _tilt_check(pairs: list[PairSolution], works):
     return check_tilt_readings(tilts, g, sg, dof)
 
 
-def _change_point(P: np.ndarray, min_step: float):
+def _change_point(P: np.ndarray, min_step: float, k_scatter: float = 10.0):
     """The split of a time-ordered series of 2-vectors with the least scatter of both sides about
     their medians: ``(step between the medians, index of the first of the right side)``, or None
-    when the step is not above ``min_step`` and 10 times the scatter.  Only splits where every
+    when the step is not above ``min_step`` and ``k_scatter`` times the scatter.  Only splits where every
     value is nearer its own side's median than the other side's count: one value far off (a
     reading glitch in one frame) at the end of a short side is not a step."""
     best = None
@@ -1480,7 +1480,7 @@ def _change_point(P: np.ndarray, min_step: float):
         cost = float(res.sum())
         if best is None or cost < best[2]:
             best = (float(np.hypot(*(mL - mR))), s, cost, 1.4826 * float(np.median(res)) + 1e-9)
-    if best is None or best[0] <= max(min_step, 10.0 * best[3]):
+    if best is None or best[0] <= max(min_step, k_scatter * best[3]):
         return None
     return best[0], best[1]
 
@@ -1563,6 +1563,7 @@ def _session_result(part: _Part, plates, pairs: list[PairSolution], mean, check,
     _remove_reference_bias(ins, pairs, mean)
     unc, systematic = _session_sigma(pairs, mean, settings, warnings)
     _add_instrument_sigma(ins, unc, [p for p in pairs if p.used])
+    _clock_step(pairs, mean, unc, warnings)
     joint = _joint(plates, works, pairs, mean, warnings, use_tilt=check.ok, instrument=ins)
     _unchecked_tilt(check, pairs, unc, ins, warnings)
     ok_frames = [k for k, p in enumerate(plates) if p is not None and p.plate is not None]
@@ -1643,6 +1644,80 @@ def _remove_reference_bias(ins, pairs: list[PairSolution], mean) -> None:
         p.astronomical_latitude_deg, p.astronomical_longitude_deg = ins.position(p.astronomical_latitude_deg,
                                                                                  p.astronomical_longitude_deg)
     mean.lat_deg, mean.lon_deg = ins.position(mean.lat_deg, mean.lon_deg)
+
+
+#: a step in the pairs' longitudes is looked for above this size (arc) ...
+CLOCK_STEP_MIN_ARCSEC = 0.3
+#: ... and reported when the two sides differ beyond Student's t at this false-alarm probability
+#: (two-sided, Bonferroni over the splits tried)
+CLOCK_STEP_ALPHA = 1e-3
+
+
+def longitude_step(d_arcsec, t_s=None) -> tuple[float, int] | None:
+    """A step in a time-ordered series of the pairs' longitudes (arc, ″; epochs ``t_s``, default
+    evenly spaced): ``(step, index of the first pair after it)``, the step the mean after minus
+    the mean before, or None.  The split is :func:`_change_point`'s (each side ≥ 2 pairs, every
+    pair nearer its own side); it counts when the sides' means differ by Student's t beyond
+    ``CLOCK_STEP_ALPHA`` with the pooled within-side scatter, by more than
+    ``CLOCK_STEP_MIN_ARCSEC``, and when a step fits the series at least twice as well (sum of
+    squares) as a straight line in time (a drift over a long occupation is no step)."""
+    from scipy.special import stdtrit
+
+    d = np.asarray(d_arcsec, float)
+    n = len(d)
+    if n < 5:
+        return None
+    cp = _change_point(np.column_stack([d, np.zeros(n)]), CLOCK_STEP_MIN_ARCSEC, k_scatter=3.0)
+    if cp is None:
+        return None
+    L, R = d[:cp[1]], d[cp[1]:]
+    dof = n - 2
+    sw = math.sqrt((float(np.sum((L - L.mean()) ** 2)) + float(np.sum((R - R.mean()) ** 2))) / dof)
+    step = float(R.mean() - L.mean())
+    t = abs(step) / max(sw * math.sqrt(1.0 / len(L) + 1.0 / len(R)), 1e-12)
+    if t <= float(stdtrit(dof, 1.0 - CLOCK_STEP_ALPHA / (2.0 * (n - 3)))) or abs(step) <= CLOCK_STEP_MIN_ARCSEC:
+        return None
+    tt = np.arange(n, dtype=float) if t_s is None else np.asarray(t_s, float)
+    X = np.column_stack([np.ones(n), tt - tt.mean()])
+    line = d - X @ np.linalg.lstsq(X, d, rcond=None)[0]
+    if 2.0 * sw * sw * dof >= float(line @ line):
+        return None
+    return step, cp[1]
+
+
+def _iso_seconds(iso: str, iso0: str) -> float:
+    """Seconds from one ISO 8601 UTC time to another (for ordering and spacing, not to 1 ms at a leap second)."""
+    from datetime import datetime
+
+    return (datetime.fromisoformat(iso) - datetime.fromisoformat(iso0)).total_seconds()
+
+
+def _clock_step(pairs: list[PairSolution], mean, unc, warnings: list[str]) -> None:
+    """A step in the used pairs' longitudes alone (their latitudes do not show it) is what a clock
+    that jumped during the session makes (Λ changes by −15.04″·cos φ per second late): the σ of
+    Λ gains half the step (the mean lies between the two sides and either may be the right one),
+    and a warning gives it and the time it equals."""
+    from .trajectory import EARTH_ROTATION_RATE_RAD_PER_S
+
+    used = sorted((p for p in pairs if p.used), key=lambda p: p.epoch_utc)
+    if len(used) < 5:
+        return
+    c = math.cos(math.radians(mean.lat_deg))
+    d = [((p.astronomical_longitude_deg - mean.lon_deg + 180.0) % 360.0 - 180.0) * 3600.0 * c for p in used]
+    t0 = used[0].epoch_utc
+    got = longitude_step(d, [_iso_seconds(p.epoch_utc, t0) for p in used])
+    if got is None:
+        return
+    step, k = got
+    half = abs(step) / 2.0
+    late_s = -step / (EARTH_ROTATION_RATE_RAD_PER_S * ARCSEC_PER_RAD * c)
+    unc.sigma_lon_arcsec = math.hypot(unc.sigma_lon_arcsec, half)
+    unc.systematic_lon_arcsec = math.hypot(unc.systematic_lon_arcsec, half)
+    if unc.sigma_arcsec is not None:
+        unc.sigma_arcsec = max(unc.sigma_lat_arcsec, unc.sigma_lon_arcsec)
+    warnings.append(f"the pairs' longitudes step by {step:+.2f}″ from the pair of {used[k].frames[0]} on (as time "
+                    f"stamps {late_s:+.3f} s late from there would make: a clock that jumped?): Λ is the mean of both "
+                    f"sides and its σ includes half the step ({half:.2f}″)")
 
 
 def _add_instrument_sigma(ins, unc, used: list[PairSolution]) -> None:
