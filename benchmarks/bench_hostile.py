@@ -21,7 +21,7 @@ The cases:
   as the frame contract defines them): the same sky, so Φ, Λ must not move (to 0.005″);
 * ``missing-frame``: one frame left out (its partner is named).
 
-``--check`` exits 1 when a case gives a result beyond 3σ without a warning that bounds it, or
+``--check`` prints ``CHECK OK:`` or one ``CHECK FAILED:`` line per case and exits 1 when a case gives a result beyond 3σ without a warning that bounds it, or
 an ``image-*`` case moves Φ or Λ by more than 0.005″ from the untouched session.
 """
 from __future__ import annotations
@@ -198,6 +198,7 @@ def main(argv=None) -> int:
     ap.add_argument("--workdir", type=Path, default=None)
     ap.add_argument("--only", default="", help="comma-separated case names (the baseline always runs)")
     ap.add_argument("--check", action="store_true")
+    ap.add_argument("--no-timing", action="store_true", help="(no timing figures here; accepted as the other benchmarks do)")
     args = ap.parse_args(argv)
     if not (args.session / "truth.json").is_file():
         print(f"bench_hostile: {args.session}: no truth.json (an independent session folder is needed)", file=sys.stderr)
@@ -217,8 +218,10 @@ def main(argv=None) -> int:
     if args.check:
         bad = check(rows)
         for b in bad:
-            print("MISSED:", b)
-        print("check:", "all cases refused, within 3σ or bounded by their warning" if not bad else f"{len(bad)} missed")
+            print("CHECK FAILED:", b)
+        if not bad:
+            print(f"CHECK OK: all {len(rows)} cases refused, within 3σ or bounded by their warning; the turned images "
+                  "within 0.005″")
         return 1 if bad else 0
     return 0
 

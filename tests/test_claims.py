@@ -45,3 +45,16 @@ def test_benchmark_meets_the_readme(name, tmp_path):
     report = "\n".join([ln for ln in lines if ln.startswith("CHECK")] or lines[-30:] + p.stderr.splitlines()[-30:])
     assert p.returncode == 0, f"{' '.join(cmd)} exited {p.returncode}:\n{report}"
     assert any(ln.startswith("CHECK OK:") for ln in lines), report
+
+
+def test_hostile_cases_on_the_independent_session():
+    """benchmarks/bench_hostile.py --check: wrong headers, glitches and turned images on the
+    independent defects session are refused, within 3σ, or bounded by their warning."""
+    session = ROOT.parent / "shared" / "independent-sessions" / "metsahovi-defects"
+    if not (session / "truth.json").is_file():
+        pytest.skip("the independent sessions (shared/independent-sessions, beside the repository) are not here")
+    cmd = [sys.executable, "benchmarks/bench_hostile.py", "--check", "--session", str(session)]
+    p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=280)
+    lines = p.stdout.splitlines()
+    report = "\n".join([ln for ln in lines if ln.startswith("CHECK")] or lines[-30:] + p.stderr.splitlines()[-30:])
+    assert p.returncode == 0 and any(ln.startswith("CHECK OK:") for ln in lines), report
