@@ -1467,9 +1467,9 @@ def _tilt_check(pairs: list[PairSolution], works):
 def _change_point(P: np.ndarray, min_step: float, k_scatter: float = 10.0):
     """The split of a time-ordered series of 2-vectors with the least scatter of both sides about
     their medians: ``(step between the medians, index of the first of the right side)``, or None
-    when the step is not above ``min_step`` and ``k_scatter`` times the scatter.  Only splits where every
-    value is nearer its own side's median than the other side's count: one value far off (a
-    reading glitch in one frame) at the end of a short side is not a step."""
+    when the step is not above ``min_step`` and ``k_scatter`` times the scatter.  Only splits
+    where every value is nearer its own side's median than the other side's count: one value far
+    off (a reading glitch in one frame) at the end of a short side is not a step."""
     best = None
     for s in range(2, len(P) - 1):
         L, R = P[:s], P[s:]
@@ -1851,8 +1851,9 @@ def _unchecked_tilt(check, pairs: list[PairSolution], unc, ins, warnings: list[s
     size = float(math.hypot(c[0], c[1]))
     if 2.0 * size <= 3.0 * max(unc.sigma_lat_arcsec, unc.sigma_lon_arcsec):
         return
-    warnings.append(f"the tilt readings could not be checked against the astrometric axis ({check.reason}): Φ, Λ rely on TILTX/TILTY being along image +x, +y with the "
-                    f"signs of docs/frames.md; they moved the plumb line by {size:.1f}″, so a meter with reversed "
+    warnings.append(f"the tilt readings could not be checked against the astrometric axis ({check.reason}): Φ, Λ "
+                    f"rely on TILTX/TILTY being along image +x, +y with the signs of docs/frames.md; they moved the "
+                    f"plumb line by {size:.1f}″, so a meter with reversed "
                     f"signs or turned axes would put Φ, Λ up to {2 * size:.1f}″ off (calibrate it once: dzc calibrate, "
                     "docs/calibration.md, and solve with --instrument)")
 
