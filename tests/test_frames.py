@@ -555,6 +555,16 @@ def test_no_pair_left_names_the_skipped_frames(tmp_path):
     assert "no opposite pair" in msg and "4 of 8 frames skipped, all for the same reason: empty file (0 bytes)" in msg
 
 
+def test_a_stuck_encoder_is_named(tmp_path):
+    """Every frame at the same ROTATANG (an encoder stuck or not read): the refusal says so."""
+    for p in write_session(tmp_path / "s1"):
+        with fits.open(p, mode="update") as hdul:
+            hdul[0].header["ROTATANG"] = 0.0
+    with pytest.raises(SessionError, match=r"no opposite pair: .*: all 8 frames with ROTATANG read 0\.0° .*encoder "
+                                           r"stuck or not read"):
+        read_session(tmp_path / "s1", require_pairs=True)
+
+
 def test_single_damaged_file_raises_its_frame_error(tmp_path):
     p = write_session(tmp_path / "s1", n=1)[0]
     _damage(p, "header")

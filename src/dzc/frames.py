@@ -1024,5 +1024,13 @@ def read_session(source, *, require_pairs: bool = False, split: bool = False) ->
         notes.append(f"no ROTATANG in {len(missing_rot)} frame(s) ({', '.join(missing_rot[:3])}{'…' if len(missing_rot) > 3 else ''}): they cannot be paired")
     if require_pairs and not pairs:
         also = f"; {skipped_summary(skipped, len(paths))}" if skipped else ""
+        rots = [f.rotation_deg for f in frames if f.rotation_deg is not None]
+        if not rots:
+            also = f": no frame has ROTATANG{also}"
+        elif len(frames) >= 2:
+            span = float(np.ptp(np.mod(np.asarray(rots) - rots[0] + 180.0, 360.0)))   # (wrap-safe about the first)
+            if span <= 2.0 * OPPOSITE_TOLERANCE_DEG:
+                also = (f": all {len(rots)} frames with ROTATANG read {rots[0]:.1f}° (within {span:.1f}°; the "
+                        f"encoder stuck or not read?){also}")
         raise SessionError(f"no opposite pair: no two frames whose ROTATANG differ by 180 deg (+-2){also}", where)
     return Session(frames=frames, pairs=pairs, warnings=notes, skipped=skipped)
