@@ -14,7 +14,7 @@ The cases:
 
 * ``tilt-*``: TILTX/TILTY reversed in both signs, turned ±90°, one axis reversed, swapped, a
   zero drifting 0.1″ a frame, one frame 10″ off;
-* ``rot-*``: one frame's ROTATANG 45° (or 5°) off, two frames' values swapped;
+* ``rot-*``: one frame's ROTATANG 45° (or 5.5°) off, every frame's stuck at 0°, two frames' values swapped;
 * ``clock-*``: one frame 1 s late, the second half of the frames 0.2 s late;
 * ``time-obs``: DATE-OBS with the date alone and the time of day in TIME-OBS;
 * ``image-*``: the pixels mirrored or turned (TILTX/TILTY rewritten along the new image axes,
@@ -89,6 +89,7 @@ CASES = {
     "tilt-one-frame+10": _frames({1}, _set("TILTX", lambda v, k: v + 10.0)),
     "rot-one-frame+45": _frames({1}, _set("ROTATANG", lambda v, k: (v + 45.0) % 360.0)),
     "rot-one-frame+5.5": _frames({1}, _set("ROTATANG", lambda v, k: (v + 5.5) % 360.0)),
+    "rot-stuck": _set("ROTATANG", lambda v, k: 0.0),
     "rot-two-swapped": lambda h, k: h.__setitem__("ROTATANG", {1: 90.0, 2: 45.0}[k]) if k in (1, 2) else None,
     "clock-one-frame+1s": _frames({1}, _late(1.0)),
     "clock-step+0.2s": _frames(set(range(8, 16)), _late(0.2)),
