@@ -844,6 +844,14 @@ def angle_diff_deg(a, b):
     return float(d) if np.ndim(d) == 0 else d
 
 
+def pair_frames(frames: Sequence[FrameInfo], rotations_deg: Sequence[float | None] | None = None) -> list[tuple[int, int]]:
+    """:func:`find_opposite_pairs` of time-ordered frames, by their ROTATANG or by
+    ``rotations_deg`` in their stead (dzc.solve: a turn shown by the plates)."""
+    t0 = frames[0].t_mid
+    rots = [f.rotation_deg for f in frames] if rotations_deg is None else rotations_deg
+    return find_opposite_pairs(rots, [(f.t_mid - t0).sec for f in frames])
+
+
 def find_opposite_pairs(rotations_deg: Sequence[float | None], times_s: Sequence[float],
                         tolerance_deg: float = OPPOSITE_TOLERANCE_DEG) -> list[tuple[int, int]]:
     """Pair frames whose encoder readings differ by 180° ± ``tolerance_deg``.
@@ -966,8 +974,7 @@ def sessions_of(session: Session, *, max_gap_s: float = MAX_GAP_S, site_tol_m: f
     out = []
     for idx, why in groups:
         frames = [session.frames[k] for k in idx]
-        t0 = frames[0].t_mid
-        pairs = find_opposite_pairs([f.rotation_deg for f in frames], [(f.t_mid - t0).sec for f in frames])
+        pairs = pair_frames(frames)
         names = {f.name for f in frames}
         # the frames skipped while reading belong to no part: every part lists them
         skip_notes = {skipped_note(p, r) for p, r in session.skipped}
@@ -1014,9 +1021,7 @@ def read_session(source, *, require_pairs: bool = False, split: bool = False) ->
     for a, b in zip(frames, frames[1:]):
         if abs((b.t_mid - a.t_mid).sec) < 1e-3:
             raise SessionError(f"has the same epoch as {a.name}: duplicate frame?", b.path)
-    t0 = frames[0].t_mid
-    times = [(f.t_mid - t0).sec for f in frames]
-    pairs = find_opposite_pairs([f.rotation_deg for f in frames], times)
+    pairs = pair_frames(frames)
     notes = [skipped_note(p, why) for p, why in skipped]
     notes += [f"{f.name}: {w}" for f in frames for w in f.warnings]
     missing_rot = [f.name for f in frames if f.rotation_deg is None]

@@ -1255,11 +1255,9 @@ def _part_results(source, full: Session, done, strays) -> list[SessionResult]:
 
 
 def _sub_session(sess: Session, frames: list) -> Session:
-    from .frames import find_opposite_pairs
+    from .frames import pair_frames
 
-    t0 = frames[0].t_mid
-    pairs = find_opposite_pairs([f.rotation_deg for f in frames], [(f.t_mid - t0).sec for f in frames])
-    return Session(frames=frames, pairs=pairs, warnings=list(sess.warnings))
+    return Session(frames=frames, pairs=pair_frames(frames), warnings=list(sess.warnings))
 
 
 # --------------------------------------------------------------------------- stage 2 of one part
@@ -1563,7 +1561,7 @@ def _session_result(part: _Part, plates, pairs: list[PairSolution], mean, check,
     _remove_reference_bias(ins, pairs, mean)
     unc, systematic = _session_sigma(pairs, mean, settings, warnings)
     _add_instrument_sigma(ins, unc, [p for p in pairs if p.used])
-    _clock_step(pairs, mean, unc, warnings)
+    _clock_step(works, pairs, mean, unc, warnings)
     joint = _joint(plates, works, pairs, mean, warnings, use_tilt=check.ok, instrument=ins)
     _unchecked_tilt(check, pairs, unc, ins, warnings)
     ok_frames = [k for k, p in enumerate(plates) if p is not None and p.plate is not None]
@@ -1685,27 +1683,24 @@ def longitude_step(d_arcsec, t_s=None) -> tuple[float, int] | None:
     return step, cp[1]
 
 
-def _iso_seconds(iso: str, iso0: str) -> float:
-    """Seconds from one ISO 8601 UTC time to another (for ordering and spacing, not to 1 ms at a leap second)."""
-    from datetime import datetime
-
-    return (datetime.fromisoformat(iso) - datetime.fromisoformat(iso0)).total_seconds()
-
-
-def _clock_step(pairs: list[PairSolution], mean, unc, warnings: list[str]) -> None:
+def _clock_step(works: list[FrameWork], pairs: list[PairSolution], mean, unc, warnings: list[str]) -> None:
     """A step in the used pairs' longitudes alone (their latitudes do not show it) is what a clock
     that jumped during the session makes (Λ changes by −15.04″·cos φ per second late): the σ of
     Λ gains half the step (the mean lies between the two sides and either may be the right one),
     and a warning gives it and the time it equals."""
     from .trajectory import EARTH_ROTATION_RATE_RAD_PER_S
 
-    used = sorted((p for p in pairs if p.used), key=lambda p: p.epoch_utc)
+    used = [p for p in pairs if p.used]
     if len(used) < 5:
         return
+    t0 = works[0].info.t_mid
+    t_s = np.array([0.5 * ((works[i].info.t_mid - t0).sec + (works[j].info.t_mid - t0).sec) for i, j in
+                    (p.ij for p in used)])               # the pairs' epochs (s)
+    order = np.argsort(t_s, kind="stable")
+    used = [used[k] for k in order]
     c = math.cos(math.radians(mean.lat_deg))
     d = [((p.astronomical_longitude_deg - mean.lon_deg + 180.0) % 360.0 - 180.0) * 3600.0 * c for p in used]
-    t0 = used[0].epoch_utc
-    got = longitude_step(d, [_iso_seconds(p.epoch_utc, t0) for p in used])
+    got = longitude_step(d, t_s[order])
     if got is None:
         return
     step, k = got
@@ -1813,13 +1808,12 @@ def _pairs_by_plates(part: _Part) -> Session:
         part.warnings.append(f"ROTATANG disagrees with the plates' turn in {len(bad)} of {len(ks)} frames by more than "
                              f"{ENCODER_CHECK_DEG:g}°: {names}{'…' if len(bad) > 4 else ''}; paired by ROTATANG")
         return session
-    from .frames import find_opposite_pairs
+    from .frames import pair_frames
 
     rot = [f.rotation_deg for f in session.frames]
     for i in bad:
         rot[ks[i]] = float(implied[i])
-    t0 = session.frames[0].t_mid
-    pairs = find_opposite_pairs(rot, [(f.t_mid - t0).sec for f in session.frames])
+    pairs = pair_frames(session.frames, rot)
     part.warnings.append(f"ROTATANG of {len(bad)} frame(s) disagrees with the turn of their plates by more than "
                          f"{ENCODER_CHECK_DEG:g}° (a wrong encoder reading?): {names}; paired by the plates' turn")
     return Session(frames=session.frames, pairs=pairs, warnings=session.warnings, skipped=session.skipped)

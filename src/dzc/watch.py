@@ -377,12 +377,11 @@ class _LiveSession:
 
     def new_frames(self, new: list[Path]) -> None:
         """The pairs with the new frames; a new solution when one of them is new."""
-        from .frames import find_opposite_pairs
+        from .frames import pair_frames
 
         infos = self.infos
         infos.sort(key=lambda f: (f.t_mid.jd1, f.t_mid.jd2, f.name))
-        tref = infos[0].t_mid
-        pairs = find_opposite_pairs([f.rotation_deg for f in infos], [(f.t_mid - tref).sec for f in infos])
+        pairs = pair_frames(infos)
         names = {(infos[i].name, infos[j].name) for i, j in pairs}
         fresh = sorted(names - self.known_pairs)
         for path in new:
